@@ -1,0 +1,12 @@
+# Demo preset: a small cohort that runs end to end on 2 CPU cores.
+simulate:
+  preset: demo
+  subjects: 3
+  seconds: 3.0
+  sensor: {color_width: 640, color_height: 360, depth_width: 424, depth_height: 240, fps: 30}
+segmentation:
+  batch_size: 4
+  trials: 2
+  search_space: {epochs: [2], input_size: [[128, 160]], decoder_filters: [16]}
+landmarks:
+  trials: 1

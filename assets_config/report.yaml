@@ -1,0 +1,1 @@
+contact_sheet_frames: 12

@@ -1,0 +1,335 @@
+"""The ``kneenav`` command: parses arguments, calls lib/, sim/ or Dagster. Thin by design.
+
+Bad input prints one line (``kneenav: error: ...``) and exits 2; ``--debug`` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from .lib.errors import KneeNavError
+from .lib.layout import resolve_data_root
+
+PROJECT_DIR = Path(__file__).resolve().parent.parent
+BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6}
+
+
+def _common() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--data", metavar="DIR", default=argparse.SUPPRESS,
+                   help="data root (default: $KNEENAV_DATA or ./data)")
+    p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks")
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = _common()
+    parser = argparse.ArgumentParser(prog="kneenav", parents=[common],
+                                     description="KneeNav: markerless surgical navigation pipeline for TKA")
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    p = sub.add_parser("demo", parents=[common], help="simulate a small cohort, materialize everything, print results")
+    p.add_argument("--json", metavar="PATH", help="also write the result table as JSON")
+    p.add_argument("--subjects", type=int, default=None)
+    p.add_argument("--seconds", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+
+    p = sub.add_parser("simulate", parents=[common], help="write simulated sessions in the RealSense format")
+    p.add_argument("--out", metavar="DATA", help="data root to write (default: --data)")
+    p.add_argument("--subjects", type=int, default=None)
+    p.add_argument("--seconds", type=float, default=None)
+    p.add_argument("--preset", choices=["ci", "demo", "full"], default="full")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--format", choices=["bag", "db3"], default=None)
+    p.add_argument("--sdk-trailer", action="store_true", help="imitate SDK-recorded bags (depth-units trailer)")
+    p.add_argument("--real-bones", metavar="DIR", help="folder of real bone meshes (e.g. ../shared/data/bones)")
+
+    p = sub.add_parser("sessions", parents=[common], help="list or add sessions")
+    ssub = p.add_subparsers(dest="sessions_verb", required=True)
+    ssub.add_parser("list", parents=[common], help="list sessions and their manifests")
+    a = ssub.add_parser("add", parents=[common], help="add a recording with its manifest")
+    a.add_argument("recording")
+    a.add_argument("--session", help="session key (default: the recording's file name)")
+    a.add_argument("--subject", required=True)
+    a.add_argument("--side", choices=["left", "right"], required=True)
+    a.add_argument("--role", choices=["train", "validation", "test"], required=True)
+    a.add_argument("--sex", choices=["F", "M", "unknown"], default="unknown")
+    a.add_argument("--sensor", default="D435")
+    a.add_argument("--femur", required=True, help="pre-op femur mesh (PLY/STL/OBJ)")
+    a.add_argument("--tibia", required=True, help="pre-op tibia mesh (PLY/STL/OBJ)")
+    a.add_argument("--units", choices=["mm", "m"], default="mm", help="units of the pre-op meshes")
+    a.add_argument("--landmarks", help="model-frame landmark file")
+    a.add_argument("--femur-markers", default="1", help="comma-separated ArUco ids on the femur")
+    a.add_argument("--tibia-markers", default="2", help="comma-separated ArUco ids on the tibia")
+    a.add_argument("--marker-dictionary", default="DICT_4X4_50")
+    a.add_argument("--marker-size-mm", type=float, default=20.0)
+    a.add_argument("--copy", action="store_true", help="copy the recording into raw/ (the sensor watches it)")
+
+    p = sub.add_parser("materialize", parents=[common], help="materialize assets through Dagster")
+    p.add_argument("--session", action="append", default=[], metavar="KEY")
+    p.add_argument("--all", action="store_true", help="every session with a manifest")
+    p.add_argument("--select", metavar="ASSETS", help="comma-separated asset keys (default: all)")
+    p.add_argument("--preset", choices=["ci", "demo"], default=None, help="parameter preset")
+
+    p = sub.add_parser("ui", parents=[common], help="the Dagster UI on 127.0.0.1")
+    p.add_argument("--port", type=int, default=3000)
+    p.add_argument("--preset", choices=["ci", "demo"], default=None)
+
+    p = sub.add_parser("bench", parents=[common], help="benchmarks against the named baselines")
+    p.add_argument("what", choices=sorted(BENCH_ISSUES))
+
+    p = sub.add_parser("results", parents=[common], help="the result table of a data root")
+    p.add_argument("--json", metavar="PATH", help="write JSON here ('-' for stdout)")
+
+    p = sub.add_parser("config", parents=[common], help="validate assets_config/*.yaml")
+    p.add_argument("config_verb", choices=["validate"])
+    p.add_argument("--dir", default=None, help="config folder (default: the project's assets_config)")
+    return parser
+
+
+# ------------------------------------------------------------------ verbs
+def cmd_sessions(args) -> int:
+    from .lib.layout import DataLayout
+    from .lib.manifest import MarkerSpec, PreopModel, PreopModels, SessionManifest, load_manifest, write_manifest
+
+    layout = DataLayout(resolve_data_root(getattr(args, "data", None)))
+    if args.sessions_verb == "list":
+        keys = layout.session_keys()
+        if not keys:
+            print(f"no sessions in {layout.sessions_dir}")
+        for key in keys:
+            try:
+                m = load_manifest(layout.manifest_path(key))
+            except KneeNavError as e:
+                print(f"{key:14s} INVALID  {e}")
+                continue
+            rec = m.recording_path(layout.root)
+            state = "ok" if rec.exists() else "recording missing"
+            print(f"{key:14s} {m.role:10s} {m.subject:10s} {m.knee_side:5s} {m.recording}  [{state}]")
+        return 0
+
+    from .defs.runner import use_data_root
+
+    rec = Path(args.recording).expanduser().absolute()
+    if not rec.is_file():
+        raise KneeNavError(f"recording {rec} does not exist")
+    if rec.suffix not in (".bag", ".db3"):
+        raise KneeNavError(f"recording {rec} is not a .bag or .db3 file")
+    session = args.session or rec.stem
+    layout = use_data_root(layout.root)
+
+    def ids(text: str, what: str) -> list[int]:
+        try:
+            return [int(x) for x in text.split(",") if x.strip()]
+        except ValueError:
+            raise KneeNavError(f"--{what}-markers {text!r}: give comma-separated integers") from None
+
+    def rel(p: Path) -> str:
+        p = p.expanduser().absolute()
+        return str(p.relative_to(layout.root)) if p.is_relative_to(layout.root) else str(p)
+
+    target = rec
+    if args.copy and not rec.is_relative_to(layout.raw_dir):
+        import shutil
+
+        from .lib.atomic import atomic_path
+
+        with atomic_path(layout.raw_dir / f"{session}{rec.suffix}") as tmp:
+            shutil.copyfile(rec, tmp)
+        target = layout.raw_dir / f"{session}{rec.suffix}"
+    try:
+        manifest = SessionManifest(
+            session=session, subject=args.subject, knee_side=args.side, sex=args.sex, sensor=args.sensor,
+            role=args.role, recording=rel(target),
+            preop=PreopModels(femur=PreopModel(path=rel(Path(args.femur)), units=args.units),
+                              tibia=PreopModel(path=rel(Path(args.tibia)), units=args.units)),
+            landmarks=rel(Path(args.landmarks)) if args.landmarks else None,
+            markers=MarkerSpec(dictionary=args.marker_dictionary, size_mm=args.marker_size_mm,
+                               femur=ids(args.femur_markers, "femur"), tibia=ids(args.tibia_markers, "tibia")))
+    except ValueError as e:  # pydantic ValidationError is a ValueError
+        raise KneeNavError(f"session {session}: {str(e).splitlines()[-1].strip()}") from None
+    path = write_manifest(layout.manifest_path(session), manifest)
+    from dagster import DagsterInstance
+
+    instance = DagsterInstance.get()
+    if session not in instance.get_dynamic_partitions("sessions"):
+        instance.add_dynamic_partitions("sessions", [session])
+    print(f"added session {session}: {path}")
+    return 0
+
+
+def _sessions_for(args, layout) -> list[str]:
+    from .lib.layout import check_session_key
+
+    if args.all:
+        keys = layout.session_keys()
+        if not keys:
+            raise KneeNavError(f"--all: no session manifests in {layout.sessions_dir}")
+        return keys
+    for key in args.session:
+        try:
+            check_session_key(key)
+        except ValueError as e:
+            raise KneeNavError(str(e)) from None
+        if not layout.manifest_path(key).is_file():
+            raise KneeNavError(f"session {key} has no manifest {layout.manifest_path(key)}")
+    return list(args.session)
+
+
+def run_materialize(layout, select: list[str], sessions: list[str], preset: str | None,
+                    debug: bool = False) -> None:
+    """Materialize with progress lines; raises KneeNavError naming the failed step."""
+    from .defs.runner import materialize_assets
+
+    def progress(keys, session):
+        print(f"materializing {','.join(keys)}" + (f" [{session}]" if session else ""), flush=True)
+
+    runs = materialize_assets(layout, select, sessions, preset=preset, progress=progress,
+                              log_level="DEBUG" if debug else "CRITICAL")
+    failed = [r for r in runs if not r.success]
+    if failed:
+        r = failed[0]
+        where = f" [{r.session}]" if r.session else ""
+        raise KneeNavError(f"materialize {','.join(r.assets)}{where} failed: {r.error}")
+
+
+def cmd_materialize(args) -> int:
+    from .defs.runner import use_data_root
+    from .definitions import ALL_ASSETS
+
+    layout = use_data_root(resolve_data_root(getattr(args, "data", None)))
+    select = [s.strip() for s in args.select.split(",") if s.strip()] if args.select else \
+        [k.to_user_string() for a in ALL_ASSETS for k in a.keys]
+    from .defs.runner import plan_phases
+
+    needs_sessions = any(p for p, _ in plan_phases(select))
+    sessions = _sessions_for(args, layout)
+    if needs_sessions and not sessions:
+        raise KneeNavError("give --session KEY (repeatable) or --all")
+    run_materialize(layout, select, sessions, args.preset, debug=getattr(args, "debug", False))
+    print("done")
+    return 0
+
+
+def cmd_results(args) -> int:
+    from .lib.layout import DataLayout
+    from .lib.results import build_result_table, format_result_table, write_result_json
+
+    table = build_result_table(DataLayout(resolve_data_root(getattr(args, "data", None))))
+    if args.json == "-":
+        print(json.dumps(table, indent=2))
+    elif args.json:
+        print(f"wrote {write_result_json(table, args.json)}")
+    else:
+        print(format_result_table(table))
+    return 0
+
+
+def cmd_config(args) -> int:
+    from .config import validate_config_dir
+
+    checked = validate_config_dir(args.dir)
+    print(f"config ok: {len(checked)} stage/preset combinations validated")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    raise KneeNavError(f"kneenav bench {args.what} is not implemented yet: see issue {BENCH_ISSUES[args.what]}")
+
+
+def cmd_simulate(args) -> int:
+    try:
+        from .sim.cohort import simulate_cohort_cli
+    except ImportError:
+        raise KneeNavError("kneenav simulate is not implemented yet: see issue 3") from None
+    return simulate_cohort_cli(args)
+
+
+def cmd_demo(args) -> int:
+    try:
+        from .sim.demo import run_demo
+    except ImportError:
+        raise KneeNavError("kneenav demo cannot run yet: it needs the simulator (issue 3) to make its "
+                           "sessions") from None
+    return run_demo(args)
+
+
+def cmd_ui(args) -> int:
+    from .defs.runner import use_data_root
+
+    layout = use_data_root(resolve_data_root(getattr(args, "data", None)))
+    env = dict(os.environ)
+    if args.preset:
+        env["KNEENAV_PRESET"] = args.preset
+    dagster_bin = Path(sys.executable).with_name("dagster")
+    cmd = [str(dagster_bin) if dagster_bin.exists() else "dagster", "dev", "-w",
+           str(PROJECT_DIR / "workspace.yaml"), "-h", "127.0.0.1", "-p", str(args.port)]
+
+    def _default_signals():
+        # A background shell starts children with SIGINT ignored; dagster dev then never stops.
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    print(f"Dagster UI on http://127.0.0.1:{args.port} (data root {layout.root}); Ctrl-C stops it", flush=True)
+    proc = subprocess.Popen(cmd, env=env, cwd=PROJECT_DIR, preexec_fn=_default_signals, start_new_session=True)
+    stopping = {"sig": None}
+
+    def _forward(signum, frame):
+        stopping["sig"] = signum
+        try:
+            os.killpg(proc.pid, signal.SIGINT)
+        except ProcessLookupError:
+            pass
+
+    signal.signal(signal.SIGINT, _forward)
+    signal.signal(signal.SIGTERM, _forward)
+    while True:
+        try:
+            rc = proc.wait(timeout=0.5)
+            break
+        except subprocess.TimeoutExpired:
+            if stopping["sig"] is not None:
+                deadline = time.monotonic() + 15
+                while proc.poll() is None and time.monotonic() < deadline:
+                    time.sleep(0.2)
+                if proc.poll() is None:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                rc = proc.wait()
+                break
+    if stopping["sig"] is not None:
+        print("Dagster UI stopped", flush=True)
+        return 0
+    return rc
+
+
+VERBS = {"demo": cmd_demo, "simulate": cmd_simulate, "sessions": cmd_sessions, "materialize": cmd_materialize,
+         "ui": cmd_ui, "bench": cmd_bench, "results": cmd_results, "config": cmd_config}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    debug = getattr(args, "debug", False)
+    if getattr(args, "data", None):
+        os.environ["KNEENAV_DATA"] = str(Path(args.data).expanduser().absolute())
+    try:
+        return VERBS[args.verb](args)
+    except KneeNavError as e:
+        if debug:
+            raise
+        print(f"kneenav: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("kneenav: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

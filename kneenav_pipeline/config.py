@@ -1,0 +1,218 @@
+"""Typed run parameters, read from ``assets_config/*.yaml`` (one file per stage).
+
+``assets_config/<stage>.yaml`` holds a stage's defaults; ``ci.yaml`` and ``demo.yaml`` are presets
+that override some of them, keyed by stage. Every section is a pydantic model that forbids unknown
+keys, so a typo or a wrong type is a one-line error naming the file and the key. Dagster-free: the
+CLI, the simulator and the Dagster resources all read parameters through :func:`load_stage_params`.
+"""
+
+from __future__ import annotations
+
+import copy
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .lib.errors import InputError
+
+PACKAGE_CONFIG_DIR = Path(__file__).resolve().parent.parent / "assets_config"
+PRESETS = ("ci", "demo")
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---------------------------------------------------------------- simulate
+class SensorParams(_Params):
+    color_width: int = Field(1920, gt=0)
+    color_height: int = Field(1080, gt=0)
+    depth_width: int = Field(848, gt=0)
+    depth_height: int = Field(480, gt=0)
+    fps: int = Field(30, gt=0, le=90)
+    color_hfov_deg: float = Field(69.0, gt=10, lt=170)
+    depth_hfov_deg: float = Field(87.0, gt=10, lt=170)
+    baseline_mm: float = Field(50.0, gt=0)
+    depth_to_color_mm: list[float] = Field(default=[15.0, 0.0, 0.0], min_length=3, max_length=3)
+    depth_noise_subpixel: float = Field(0.08, ge=0, description="stereo subpixel RMS (Intel z^2 formula)")
+    depth_bias_mm: float = 0.0
+    grazing_invalid_deg: float = Field(78.0, gt=0, le=90)
+    specular_invalid: bool = True
+    flying_pixels: bool = True
+    edge_invalid_px: int = Field(1, ge=0)
+
+
+class SceneParams(_Params):
+    camera_distance_mm: list[float] = Field(default=[250.0, 600.0], min_length=2, max_length=2)
+    flexion_deg: list[float] = Field(default=[70.0, 100.0], min_length=2, max_length=2)
+    occluders: bool = True
+    markers: bool = True
+    marker_size_mm: float = Field(20.0, gt=0)
+    aruco_dictionary: str = "DICT_4X4_50"
+    manual_label_every: int = Field(10, ge=1, description="every n-th frame gets a 'manual' label")
+
+
+class SimulateParams(_Params):
+    preset: Literal["ci", "demo", "full"] = "full"
+    subjects: int = Field(3, ge=1)
+    seconds: float = Field(10.0, gt=0)
+    format: Literal["bag", "db3"] = "bag"
+    sdk_trailer: bool = False
+    sensor: SensorParams = SensorParams()
+    scene: SceneParams = SceneParams()
+    real_bones_dir: str | None = Field(None, description="folder of real meshes (../shared/data/bones)")
+
+
+# ---------------------------------------------------------------- ingest
+class FramesParams(_Params):
+    fps: float = Field(10.0, gt=0, le=90)
+    image_format: Literal["png", "jpg"] = "png"
+    jpeg_quality: int = Field(95, ge=50, le=100)
+
+
+class MarkerParams(_Params):
+    dictionary: str | None = Field(None, description="None: take it from the manifest")
+    size_mm: float | None = Field(None, gt=0)
+    max_reprojection_px: float = Field(3.0, gt=0)
+
+
+class InpaintParams(_Params):
+    method: Literal["telea", "ns"] = "telea"
+    margin_px: int = Field(6, ge=0)
+    radius_px: int = Field(5, ge=1)
+
+
+class IngestParams(_Params):
+    frames: FramesParams = FramesParams()
+    marker_poses: MarkerParams = MarkerParams()
+    inpainted_frames: InpaintParams = InpaintParams()
+
+
+# ---------------------------------------------------------------- segmentation
+class SearchSpace(_Params):
+    epochs: list[int] = [4, 8, 12]
+    learning_rate: list[float] = Field(default=[1e-5, 1e-3], min_length=2, max_length=2)
+    dropout: list[float] = Field(default=[0.0, 0.7], min_length=2, max_length=2)
+    freeze_encoder: list[bool] = [False, True]
+    decoder_filters: list[Literal[16, 32]] = [16, 32]
+    input_size: list[list[int]] = [[256, 320]]
+
+
+class SegmentationParams(_Params):
+    batch_size: int = Field(10, ge=1)
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    trials: int = Field(8, ge=1)
+    search_space: SearchSpace = SearchSpace()
+    augment: bool = True
+    vgg11_weights: str | None = Field(None, description="torchvision-format VGG11 state dict file")
+
+
+# ---------------------------------------------------------------- registration
+class RegistrationParams(_Params):
+    voxel_mm: float = Field(2.0, gt=0)
+    inlier_threshold_mm: float = Field(2.0, gt=0)
+    thesis_min_inlier_ratio: float = Field(0.8, gt=0, le=1)
+    min_points: int = Field(200, ge=10)
+    depth_range_mm: list[float] = Field(default=[150.0, 1000.0], min_length=2, max_length=2)
+    tracking: bool = True
+    seed: int = 0
+
+
+# ---------------------------------------------------------------- landmarks
+class LandmarkParams(_Params):
+    band_width_px: int = Field(9, ge=1)
+    disc_radius_px: int = Field(8, ge=1)
+    seed: int = 0
+    trials: int = Field(4, ge=1)
+
+
+class ReportParams(_Params):
+    contact_sheet_frames: int = Field(12, ge=1)
+
+
+STAGES: dict[str, type[_Params]] = {
+    "simulate": SimulateParams,
+    "ingest": IngestParams,
+    "segmentation": SegmentationParams,
+    "registration": RegistrationParams,
+    "landmarks": LandmarkParams,
+    "report": ReportParams,
+}
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text()) if path.exists() else {}
+    except yaml.YAMLError as e:
+        raise InputError(f"config {path} is not valid YAML: {str(e).splitlines()[0]}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise InputError(f"config {path} must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _validate(stage: str, data: dict, source: str) -> _Params:
+    try:
+        return STAGES[stage].model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        key = ".".join(str(x) for x in first["loc"])
+        msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+        raise InputError(f"config {source}: {stage}.{key}: {msg}") from None
+
+
+def load_stage_params(stage: str, preset: str | None = None, config_dir: str | Path | None = None,
+                      overrides: dict | None = None) -> _Params:
+    """Parameters of one stage: ``<stage>.yaml``, then the preset's section, then ``overrides``."""
+    if stage not in STAGES:
+        raise InputError(f"unknown config stage {stage!r}; known: {', '.join(STAGES)}")
+    config_dir = Path(config_dir) if config_dir else PACKAGE_CONFIG_DIR
+    path = config_dir / f"{stage}.yaml"
+    data = _read_yaml(path)
+    source = str(path)
+    if preset:
+        if preset not in PRESETS:
+            raise InputError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+        preset_path = config_dir / f"{preset}.yaml"
+        preset_data = _read_yaml(preset_path)
+        unknown = set(preset_data) - set(STAGES)
+        if unknown:
+            raise InputError(f"config {preset_path}: unknown stage {sorted(unknown)[0]!r}")
+        data = _deep_merge(data, preset_data.get(stage) or {})
+        source = f"{path} + {preset_path}"
+    if overrides:
+        data = _deep_merge(data, overrides)
+        source += " + overrides"
+    return _validate(stage, data, source)
+
+
+@lru_cache(maxsize=64)
+def _cached(stage: str, preset: str | None, config_dir: str) -> _Params:
+    return load_stage_params(stage, preset, config_dir)
+
+
+def stage_params(stage: str, preset: str | None = None, config_dir: str | Path | None = None) -> _Params:
+    """Cached :func:`load_stage_params` (no overrides); the result must not be mutated."""
+    return _cached(stage, preset or None, str(config_dir or PACKAGE_CONFIG_DIR))
+
+
+def validate_config_dir(config_dir: str | Path | None = None) -> list[str]:
+    """Validate every stage file and every preset; returns the (stage, preset) combinations checked."""
+    checked = []
+    for preset in (None, *PRESETS):
+        for stage in STAGES:
+            load_stage_params(stage, preset, config_dir)
+            checked.append(f"{stage}:{preset or 'default'}")
+    return checked

@@ -1,0 +1,52 @@
+"""The Definitions object that workspace.yaml, ``dg`` and the CLI load.
+
+The data root comes from ``$KNEENAV_DATA`` (default ``./data``; the CLI sets it from ``--data``) and
+the parameter preset from ``$KNEENAV_PRESET`` (``ci``, ``demo`` or empty for the stage defaults).
+"""
+
+from __future__ import annotations
+
+import os
+
+from dagster import Definitions, in_process_executor, multiprocess_executor
+
+from .lib.layout import resolve_data_root
+from .defs import automation, ingest, landmarks, registration, report, segmentation
+from .defs.io_manager import ParquetIOManager
+from .defs.resources import ComputeDeviceResource, DataLayoutResource, FFmpegResource, ParamsResource
+
+STAGE_MODULES = [ingest, segmentation, registration, landmarks, report]
+
+
+def build_resources(data_root: str | None = None, preset: str | None = None) -> dict:
+    """The resources for one data root and parameter preset."""
+    root = str(resolve_data_root(data_root))
+    preset = os.environ.get("KNEENAV_PRESET", "") if preset is None else preset
+    return {
+        "data_layout": DataLayoutResource(root=root),
+        "params": ParamsResource(preset=preset),
+        "compute": ComputeDeviceResource(device=os.environ.get("KNEENAV_DEVICE", "auto")),
+        "ffmpeg": FFmpegResource(binary=os.environ.get("KNEENAV_FFMPEG", "")),
+        "io_manager": ParquetIOManager(root=root),
+    }
+
+
+ALL_ASSETS = [a for m in STAGE_MODULES for a in m.assets]
+ALL_ASSET_CHECKS = [c for m in STAGE_MODULES for c in m.asset_checks]
+
+
+def build_definitions(data_root: str | None = None, preset: str | None = None,
+                      in_process: bool = False) -> Definitions:
+    """Definitions for one data root; ``in_process`` uses the in-process executor (tests, CLI)."""
+    return Definitions(
+        assets=ALL_ASSETS,
+        asset_checks=ALL_ASSET_CHECKS,
+        jobs=automation.jobs,
+        sensors=automation.sensors,
+        schedules=automation.schedules,
+        resources=build_resources(data_root, preset),
+        executor=in_process_executor if in_process else multiprocess_executor,
+    )
+
+
+defs = build_definitions()

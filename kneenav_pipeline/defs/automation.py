@@ -1,0 +1,78 @@
+"""Jobs, the ``new_recordings`` sensor and the ``reprocess_sessions`` schedule."""
+
+
+from dagster import (AssetSelection, DefaultScheduleStatus, DefaultSensorStatus, RunRequest,
+                     ScheduleEvaluationContext, SensorEvaluationContext, SensorResult, SkipReason,
+                     define_asset_job, schedule, sensor)
+
+from ..lib.discovery import ScanState, latest_model_version, scan_recordings
+from .partitions import sessions_partitions
+from .resources import DataLayoutResource
+
+PER_SESSION_ASSETS = [
+    "recording", "frames", "marker_poses", "inpainted_frames", "propagated_labels", "bone_masks",
+    "bone_point_clouds", "bone_registrations", "registration_evaluation", "landmark_labels",
+    "landmark_predictions", "session_report",
+]
+INGEST_ASSETS = ["recording", "frames", "marker_poses", "inpainted_frames"]
+INFERENCE_ASSETS = ["bone_masks", "bone_point_clouds", "bone_registrations", "registration_evaluation",
+                    "landmark_predictions", "session_report"]
+TRAINING_ASSETS = ["segmentation_search", "segmentation_model", "landmark_model"]
+
+session_job = define_asset_job(
+    "session_job", selection=AssetSelection.assets(*PER_SESSION_ASSETS),
+    description="Every per-session asset for one session (the models are read, not trained).")
+ingest_job = define_asset_job(
+    "ingest_job", selection=AssetSelection.assets(*INGEST_ASSETS))
+inference_job = define_asset_job(
+    "inference_job", selection=AssetSelection.assets(*INFERENCE_ASSETS),
+    description="Re-run inference, registration, landmarks and the report for one session.")
+training_job = define_asset_job("training_job", selection=AssetSelection.assets(*TRAINING_ASSETS))
+
+
+@sensor(job=session_job, minimum_interval_seconds=30, default_status=DefaultSensorStatus.RUNNING,
+        description="Adds a `sessions` partition and requests its run for each new recording in "
+                    "raw/ that has a manifest and has stopped growing.")
+def new_recordings(context: SensorEvaluationContext, data_layout: DataLayoutResource):
+    result = scan_recordings(data_layout.layout(), ScanState.from_json(context.cursor))
+    for path, reason in result.skipped:
+        context.log.info(f"skipping {path}: {reason}")
+    for path, reason in result.waiting:
+        context.log.info(f"waiting for {path}: {reason}")
+    known = set(context.instance.get_dynamic_partitions(sessions_partitions.name))
+    new_keys = sorted({key for key, _ in result.ready} - known)
+    run_requests = [
+        RunRequest(partition_key=key, run_key=f"{key}:{result.state.fired[key][0]}:{result.state.fired[key][1]}",
+                   tags={"kneenav/recording": str(path)})
+        for key, path in result.ready
+    ]
+    if not run_requests:
+        reasons = [f"{p.name}: {r}" for p, r in result.skipped + result.waiting]
+        return SensorResult(skip_reason=SkipReason("; ".join(reasons) or "no new recordings"),
+                            cursor=result.state.to_json())
+    return SensorResult(run_requests=run_requests,
+                        dynamic_partitions_requests=[sessions_partitions.build_add_request(new_keys)] if new_keys else [],
+                        cursor=result.state.to_json())
+
+
+@schedule(job=inference_job, cron_schedule="0 2 * * *", default_status=DefaultScheduleStatus.STOPPED,
+          description="Nightly: re-run inference, registration, landmarks and reports for every session "
+                      "when a new segmentation or landmark model version exists (one run per version).")
+def reprocess_sessions(context: ScheduleEvaluationContext, data_layout: DataLayoutResource):
+    layout = data_layout.layout()
+    seg = latest_model_version(layout, "segmentation")
+    if seg is None:
+        return SkipReason(f"no segmentation model version under {layout.model_dir('segmentation')} yet")
+    lm = latest_model_version(layout, "landmarks") or "none"
+    keys = sorted(context.instance.get_dynamic_partitions(sessions_partitions.name))
+    if not keys:
+        return SkipReason("no sessions registered")
+    # The run key names the model versions: the schedule runs each session once per new version.
+    return [RunRequest(partition_key=k, run_key=f"{k}@seg={seg},lm={lm}",
+                       tags={"kneenav/segmentation_model": seg, "kneenav/landmark_model": lm})
+            for k in keys]
+
+
+jobs = [session_job, ingest_job, inference_job, training_job]
+sensors = [new_recordings]
+schedules = [reprocess_sessions]

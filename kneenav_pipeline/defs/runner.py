@@ -1,0 +1,108 @@
+"""Materializing assets from Python (the CLI's `materialize` and `demo`): phases and sessions.
+
+Partitioned (per-session) and unpartitioned (training) assets cannot share one run, so a selection
+is cut, in topological order, into phases of one partitioning each; partitioned phases run once per
+session, unpartitioned ones once.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..lib.errors import KneeNavError
+from ..lib.layout import DataLayout
+
+
+@dataclass
+class PhaseRun:
+    assets: list[str]
+    session: str | None
+    success: bool
+    error: str | None
+    run_id: str
+
+
+def use_data_root(root: Path) -> DataLayout:
+    """Point the environment at a data root (KNEENAV_DATA, DAGSTER_HOME) and make its folders."""
+    layout = DataLayout(root).ensure()
+    os.environ["KNEENAV_DATA"] = str(layout.root)
+    os.environ.setdefault("DAGSTER_HOME", str(layout.dagster_home))
+    Path(os.environ["DAGSTER_HOME"]).mkdir(parents=True, exist_ok=True)
+    dagster_yaml = Path(os.environ["DAGSTER_HOME"]) / "dagster.yaml"
+    if not dagster_yaml.exists():
+        dagster_yaml.write_text("telemetry:\n  enabled: false\n")
+    return layout
+
+
+def plan_phases(selected: list[str]) -> list[tuple[bool, list[str]]]:
+    """Cut ``selected`` asset keys into [(partitioned, keys)] phases in topological order."""
+    from ..definitions import ALL_ASSETS, build_definitions
+
+    graph = build_definitions(in_process=True).resolve_asset_graph()
+    known = [k.to_user_string() for k in graph.toposorted_asset_keys]
+    unknown = [s for s in selected if s not in known]
+    if unknown:
+        raise KneeNavError(f"unknown asset {unknown[0]!r}; known assets: {', '.join(known)}")
+    partitioned = {k.to_user_string(): a.partitions_def is not None
+                   for a in ALL_ASSETS for k in a.keys}
+    phases: list[tuple[bool, list[str]]] = []
+    for key in known:
+        if key not in selected:
+            continue
+        if phases and phases[-1][0] == partitioned[key]:
+            phases[-1][1].append(key)
+        else:
+            phases.append((partitioned[key], [key]))
+    return phases
+
+
+def _first_error(result) -> str:
+    for event in result.all_events:
+        if event.is_step_failure and event.step_failure_data and event.step_failure_data.error:
+            err = event.step_failure_data.error
+            while err.cause is not None and err.cls_name in ("DagsterExecutionStepExecutionError",):
+                err = err.cause
+            text = err.message.strip().splitlines()[0]
+            prefix = text.split(": ", 1)
+            if len(prefix) == 2 and prefix[0].endswith(err.cls_name):
+                text = prefix[1]  # drop the "module.ClassName: " of the exception
+            return f"{event.step_key}: {text}"
+    return "run failed (see the Dagster logs)"
+
+
+def materialize_assets(layout: DataLayout, selected: list[str], sessions: list[str], *,
+                       preset: str | None = None, progress=None, log_level: str = "WARNING") -> list[PhaseRun]:
+    """Materialize ``selected`` for ``sessions`` in a persistent instance; stops at the first failure."""
+    from dagster import AssetSelection, DagsterInstance, materialize
+
+    from ..definitions import ALL_ASSET_CHECKS, ALL_ASSETS, build_resources
+
+    phases = plan_phases(selected)
+    instance = DagsterInstance.get()
+    if sessions:
+        known = set(instance.get_dynamic_partitions("sessions"))
+        missing = [s for s in sessions if s not in known]
+        if missing:
+            instance.add_dynamic_partitions("sessions", missing)
+    resources = build_resources(str(layout.root), preset)
+    runs: list[PhaseRun] = []
+    for partitioned, keys in phases:
+        targets = sessions if partitioned else [None]
+        if partitioned and not sessions:
+            raise KneeNavError(f"assets {', '.join(keys)} are per session: give --session KEY or --all")
+        for session in targets:
+            if progress:
+                progress(keys, session)
+            result = materialize(
+                [*ALL_ASSETS, *ALL_ASSET_CHECKS], selection=AssetSelection.assets(*keys),
+                partition_key=session, instance=instance, resources=resources, raise_on_error=False,
+                run_config={"loggers": {"console": {"config": {"log_level": log_level}}}},
+                tags={"kneenav/cli": "materialize"})
+            run = PhaseRun(keys, session, result.success, None if result.success else _first_error(result),
+                           result.run_id)
+            runs.append(run)
+            if not run.success:
+                return runs
+    return runs

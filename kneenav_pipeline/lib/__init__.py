@@ -1,0 +1,1 @@
+"""The KneeNav domain: Dagster-free functions and small dataclasses (numpy in, numpy out)."""

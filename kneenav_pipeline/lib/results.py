@@ -1,0 +1,72 @@
+"""The result table (DESIGN.md): one row per evaluated session and bone, filled by each stage.
+
+Stages that have not run leave their fields null. ``build_result_table`` reads only what the
+assets wrote (manifests and Parquet tables), so it can be rebuilt at any time (``kneenav results``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .atomic import write_text_atomic
+from .errors import InputError
+from .layout import DataLayout
+from .manifest import load_manifest
+
+BONES = ("femur", "tibia")
+ROW_FIELDS = (
+    "frames", "seg_iou_median", "seg_dice_median", "reg_success_rate", "reg_rot_err_deg_median",
+    "reg_trans_err_mm_median", "reg_true_rot_err_deg_median", "reg_true_trans_err_mm_median",
+    "reg_seconds_median",
+)
+
+
+def _frame_count(layout: DataLayout, session: str) -> int | None:
+    path = layout.table_path("frames", session)
+    if not path.exists():
+        return None
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(path).metadata.num_rows
+
+
+def build_result_table(layout: DataLayout) -> dict:
+    """Rows for test sessions (all sessions when none has role test), per bone."""
+    manifests = []
+    for key in layout.session_keys():
+        try:
+            manifests.append(load_manifest(layout.manifest_path(key)))
+        except InputError:
+            continue  # a bad manifest is reported by `sessions list`; the table lists the good ones
+    evaluated = [m for m in manifests if m.role == "test"] or manifests
+    rows = []
+    for m in evaluated:
+        frames = _frame_count(layout, m.session)
+        for bone in BONES:
+            row = {"session": m.session, "subject": m.subject, "role": m.role, "bone": bone}
+            row.update({f: None for f in ROW_FIELDS})
+            row["frames"] = frames
+            row["landmarks"] = {}
+            rows.append(row)
+    return {"rows": rows}
+
+
+def write_result_json(table: dict, path: str | Path) -> Path:
+    return write_text_atomic(path, json.dumps(table, indent=2) + "\n")
+
+
+def format_result_table(table: dict) -> str:
+    """A fixed-width text rendering of the rows for the terminal."""
+    cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 8),
+            ("reg_success_rate", 8), ("reg_true_rot_err_deg_median", 9), ("reg_true_trans_err_mm_median", 9)]
+    heads = ["session", "bone", "role", "frames", "IoU", "reg ok", "rot deg", "trans mm"]
+    lines = ["  ".join(h.ljust(w) for h, (_, w) in zip(heads, cols))]
+    for row in table["rows"]:
+        cells = []
+        for key, w in cols:
+            v = row.get(key)
+            text = "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
+            cells.append(text.ljust(w))
+        lines.append("  ".join(cells))
+    return "\n".join(lines)

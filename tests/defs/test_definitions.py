@@ -1,0 +1,72 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from dagster import AssetKey, DagsterInstance, Definitions, DynamicPartitionsDefinition, materialize
+
+from kneenav_pipeline.definitions import ALL_ASSETS, build_definitions, build_resources, defs
+
+DESIGN_ASSET_KEYS = [
+    "recording", "frames", "marker_poses", "inpainted_frames", "propagated_labels", "segmentation_search",
+    "segmentation_model", "bone_masks", "bone_point_clouds", "bone_registrations",
+    "registration_evaluation", "landmark_labels", "landmark_model", "landmark_predictions", "session_report",
+]
+PROJECT = Path(__file__).resolve().parents[2]
+
+
+def test_definitions_load_and_hold_every_design_asset():
+    Definitions.validate_loadable(defs)
+    graph = defs.resolve_asset_graph()
+    keys = {k.to_user_string() for k in graph.get_all_asset_keys()}
+    assert set(DESIGN_ASSET_KEYS) <= keys
+
+
+def test_groups_and_partitions():
+    groups = {k.to_user_string(): a.group_names_by_key[k] for a in ALL_ASSETS for k in a.keys}
+    assert groups["frames"] == "ingest" and groups["bone_masks"] == "segmentation"
+    assert groups["bone_registrations"] == "registration" and groups["landmark_model"] == "landmarks"
+    assert groups["session_report"] == "report"
+    parts = {k.to_user_string(): a.partitions_def for a in ALL_ASSETS for k in a.keys}
+    assert isinstance(parts["frames"], DynamicPartitionsDefinition) and parts["frames"].name == "sessions"
+    assert parts["segmentation_model"] is None and parts["landmark_model"] is None
+    names = {s.name for s in defs.sensors} | {s.name for s in defs.schedules}
+    assert {"new_recordings", "reprocess_sessions"} <= names
+
+
+def test_lineage_follows_the_design():
+    graph = defs.resolve_asset_graph()
+    parents = lambda k: {p.to_user_string() for p in graph.get(AssetKey(k)).parent_keys}  # noqa: E731
+    assert parents("frames") == {"recording"}
+    assert "bone_masks" in parents("bone_point_clouds") and "segmentation_model" in parents("bone_masks")
+
+
+def test_placeholder_raises_clear_error(layout, dagster_instance):
+    unbuilt = [a for a in ALL_ASSETS if a.tags_by_key[next(iter(a.keys))].get("kneenav/status") == "placeholder"]
+    if not unbuilt:
+        pytest.skip("every stage is built")
+    target = unbuilt[-1]
+    key = next(iter(target.keys)).to_user_string()
+    assert "Placeholder: not implemented yet, see issue" in target.descriptions_by_key[next(iter(target.keys))]
+    kwargs = {}
+    if target.partitions_def is not None:
+        dagster_instance.add_dynamic_partitions("sessions", ["s01"])
+        kwargs["partition_key"] = "s01"
+    result = materialize([target], instance=dagster_instance, resources=build_resources(str(layout.root)),
+                         raise_on_error=False, **kwargs)
+    assert not result.success
+    failure = next(e for e in result.all_events if e.is_step_failure)
+    assert f"asset '{key}' is not implemented yet: see issue" in str(failure.step_failure_data.error)
+
+
+def test_dagster_cli_validates_workspace():
+    proc = subprocess.run([str(Path(sys.executable).with_name("dagster")), "definitions", "validate",
+                           "-w", "workspace.yaml"], cwd=PROJECT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Validation successful for code location kneenav_pipeline" in proc.stdout + proc.stderr
+
+
+def test_data_root_from_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("KNEENAV_DATA", str(tmp_path / "elsewhere"))
+    d = build_definitions(in_process=True)
+    assert d.resources["data_layout"].root == str(tmp_path / "elsewhere")

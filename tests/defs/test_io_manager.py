@@ -1,0 +1,41 @@
+import pandas as pd
+from dagster import asset, materialize
+
+from kneenav_pipeline.defs.io_manager import ParquetIOManager
+from kneenav_pipeline.defs.partitions import sessions_partitions
+
+
+class Unserializable:
+    pass
+
+
+def test_parquet_io_manager_layout_and_atomicity(layout, dagster_instance):
+    payload = {"df": pd.DataFrame({"frame_index": [0, 1, 2], "t_ms": [0.0, 100.0, 200.0]})}
+
+    @asset(name="frames", partitions_def=sessions_partitions)
+    def frames_table() -> pd.DataFrame:
+        return payload["df"]
+
+    @asset(name="segmentation_model")
+    def unpartitioned() -> pd.DataFrame:
+        return pd.DataFrame({"v": [1]})
+
+    dagster_instance.add_dynamic_partitions("sessions", ["s01"])
+    io = {"io_manager": ParquetIOManager(root=str(layout.root))}
+    assert materialize([frames_table], partition_key="s01", instance=dagster_instance, resources=io).success
+    path = layout.table_path("frames", "s01")
+    assert path == layout.root / "out" / "tables" / "frames" / "s01.parquet"
+    pd.testing.assert_frame_equal(pd.read_parquet(path), payload["df"])
+
+    good = path.read_bytes()
+    # pyarrow fails while converting the second column: the previous file must survive intact.
+    payload["df"] = pd.DataFrame({"frame_index": [0], "bad": [Unserializable()]})
+    result = materialize([frames_table], partition_key="s01", instance=dagster_instance, resources=io,
+                         raise_on_error=False)
+    assert not result.success
+    assert path.read_bytes() == good
+    assert sorted(p.name for p in path.parent.iterdir()) == ["s01.parquet"]
+
+    assert materialize([unpartitioned], instance=dagster_instance, resources=io).success
+    assert layout.table_path("segmentation_model").name == "all.parquet"
+    assert layout.table_path("segmentation_model").exists()
