@@ -1,0 +1,25 @@
+import numpy as np
+import pytest
+
+from kneenav_pipeline.config import load_stage_params
+from kneenav_pipeline.sim.cohort import simulate_cohort
+
+
+def tiny_params(**over):
+    base = {"subjects": 1, "seconds": 0.5}
+    base.update(over)
+    return load_stage_params("simulate", "ci", overrides=base)
+
+
+@pytest.fixture(scope="session")
+def sim_bag(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim_bag")
+    rows = simulate_cohort(root, tiny_params(), seed=11)
+    return root, rows[0]
+
+
+@pytest.fixture(scope="session")
+def sim_db3_trailer(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim_db3")
+    rows = simulate_cohort(root, tiny_params(format="db3", sdk_trailer=True), seed=12)
+    return root, rows[0]
