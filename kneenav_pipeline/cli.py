@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      description="KneeNav: markerless surgical navigation pipeline for TKA")
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    p = sub.add_parser("demo", parents=[common], help="simulate a small cohort, materialize everything, print results")
+    p = sub.add_parser("demo", parents=[common],
+                       help="simulate a small cohort, materialize everything, print results (default --data data/demo)")
     p.add_argument("--json", metavar="PATH", help="also write the result table as JSON")
     p.add_argument("--subjects", type=int, default=None)
     p.add_argument("--seconds", type=float, default=None)
@@ -245,19 +246,14 @@ def cmd_bench(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    try:
-        from .sim.cohort import simulate_cohort_cli
-    except ImportError:
-        raise KneeNavError("kneenav simulate is not implemented yet: see issue 3") from None
+    from .sim.cohort import simulate_cohort_cli
+
     return simulate_cohort_cli(args)
 
 
 def cmd_demo(args) -> int:
-    try:
-        from .sim.demo import run_demo
-    except ImportError:
-        raise KneeNavError("kneenav demo cannot run yet: it needs the simulator (issue 3) to make its "
-                           "sessions") from None
+    from .sim.demo import run_demo
+
     return run_demo(args)
 
 

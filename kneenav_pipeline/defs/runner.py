@@ -36,12 +36,31 @@ def use_data_root(root: Path) -> DataLayout:
     return layout
 
 
+def toposorted_asset_keys() -> list[str]:
+    """Every asset key, upstream first (ties broken by name, so the order is stable)."""
+    from graphlib import TopologicalSorter
+
+    from ..definitions import ALL_ASSETS
+
+    graph = {}
+    for a in ALL_ASSETS:
+        for k in a.keys:
+            graph[k.to_user_string()] = {d.to_user_string() for d in a.asset_deps[k]}
+    ts = TopologicalSorter(graph)
+    ts.prepare()
+    order = []
+    while ts.is_active():
+        ready = sorted(ts.get_ready())
+        order += ready
+        ts.done(*ready)
+    return order
+
+
 def plan_phases(selected: list[str]) -> list[tuple[bool, list[str]]]:
     """Cut ``selected`` asset keys into [(partitioned, keys)] phases in topological order."""
-    from ..definitions import ALL_ASSETS, build_definitions
+    from ..definitions import ALL_ASSETS
 
-    graph = build_definitions(in_process=True).resolve_asset_graph()
-    known = [k.to_user_string() for k in graph.toposorted_asset_keys]
+    known = toposorted_asset_keys()
     unknown = [s for s in selected if s not in known]
     if unknown:
         raise KneeNavError(f"unknown asset {unknown[0]!r}; known assets: {', '.join(known)}")

@@ -1,0 +1,140 @@
+"""Recording -> frames at a fixed rate (FFmpeg's fps filter) with the depth frame nearest in time.
+
+Color frames are decoded from the recording and piped as raw RGB into FFmpeg (ffmpeg-python with
+imageio-ffmpeg's binary; FFmpeg cannot demux ROS bags). The pipe runs at the source rate on the
+recording's own clock: a dropped source frame repeats the previous one, so the fps filter picks
+frames by recording time. Depth is matched per kept frame by timestamp (within half a depth frame
+period, else marked missing) and saved as 16-bit PNG. Everything streams: memory stays bounded
+whatever the recording length. Files appear atomically (written in a temporary folder, renamed).
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path
+from .errors import KneeNavError
+from .recording import Recording
+
+
+def _slot_stream(frames, src_fps: float, slots: list):
+    """Yield raw frames at a constant rate on the recording clock; ``slots[k]`` = (frame, t_ns)."""
+    t0 = None
+    last = None
+    for f in frames:
+        if t0 is None:
+            t0 = f.t_ns
+        slot = int(round((f.t_ns - t0) * src_fps / 1e9))
+        while last is not None and len(slots) < slot:     # dropped frames: repeat the previous one
+            slots.append(slots[-1])
+            yield last
+        if len(slots) > slot:                              # duplicate timestamp: keep the first
+            continue
+        last = np.ascontiguousarray(f.pixels).tobytes()
+        slots.append((f.frame_number, f.t_ns))
+        yield last
+
+
+def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_format: str = "png",
+                   jpeg_quality: int = 95, ffmpeg_exe: str | None = None, progress=None):
+    """Write ``out_dir/color/NNNNNN.<ext>`` and ``out_dir/depth/NNNNNN.png``; return the index table.
+
+    Columns: frame_index, color_frame_number, color_t_ns, depth_frame_number, depth_t_ns,
+    color_depth_offset_ms, depth_missing, color_path, depth_path (relative to ``out_dir``).
+    """
+    import cv2
+    import ffmpeg
+    import pandas as pd
+
+    if ffmpeg_exe is None:
+        import imageio_ffmpeg
+
+        ffmpeg_exe = imageio_ffmpeg.get_ffmpeg_exe()
+    color = rec.stream("color")
+    src_fps = color.fps or 30.0
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        (work / "color").mkdir()
+        (work / "depth").mkdir()
+        ext = "jpg" if image_format == "jpg" else "png"
+        out_args = {"start_number": 0}
+        if ext == "jpg":
+            out_args["q:v"] = max(1, int(round((100 - jpeg_quality) / 3)) + 1)
+        proc = (ffmpeg.input("pipe:", format="rawvideo", pix_fmt="rgb24", s=f"{color.width}x{color.height}",
+                             r=src_fps)
+                .filter("fps", fps=fps)
+                .output(str(work / "color" / f"%06d.{ext}"), **out_args)
+                .global_args("-loglevel", "error", "-nostdin")
+                .run_async(pipe_stdin=True, pipe_stderr=True, cmd=ffmpeg_exe))
+        slots: list = []
+        try:
+            for raw in _slot_stream(rec.iter_color(), src_fps, slots):
+                proc.stdin.write(raw)
+                if progress:
+                    progress(1)
+        except BrokenPipeError:
+            pass
+        finally:
+            proc.stdin.close()
+            err = proc.stderr.read().decode(errors="replace")
+            proc.wait()
+        if proc.returncode != 0:
+            raise KneeNavError(f"ffmpeg failed on {rec.path}: {(err.strip().splitlines() or ['?'])[-1]}")
+        written = sorted((work / "color").glob(f"*.{ext}"))
+        # FFmpeg's fps filter (rounding "near") emits for output k the last input frame whose time
+        # is at most (k + 0.5) / fps (checked frame by frame against the source in the tests).
+        rows = []
+        for k, path in enumerate(written):
+            slot = min(int(np.floor((k + 0.5) * src_fps / fps + 1e-9)), len(slots) - 1)
+            number, t_ns = slots[slot]
+            rows.append({"frame_index": k, "color_frame_number": number, "color_t_ns": t_ns,
+                         "color_path": f"color/{path.name}"})
+        _match_depth(rec, rows, work)
+        for sub in ("color", "depth"):
+            dest = out_dir / sub
+            dest.mkdir(parents=True, exist_ok=True)
+            for f in (work / sub).iterdir():
+                f.replace(dest / f.name)
+        # remove frames of an earlier, longer run of this session: never mix old and new frames
+        keep = {r["color_path"] for r in rows} | {r["depth_path"] for r in rows if r["depth_path"]}
+        for sub in ("color", "depth"):
+            for f in (out_dir / sub).iterdir():
+                if f"{sub}/{f.name}" not in keep:
+                    f.unlink()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    cols = ["frame_index", "color_frame_number", "color_t_ns", "depth_frame_number", "depth_t_ns",
+            "color_depth_offset_ms", "depth_missing", "color_path", "depth_path"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+def _match_depth(rec: Recording, rows: list[dict], work: Path) -> None:
+    """Nearest depth frame in time for each kept color frame (two-pointer over the depth stream)."""
+    import cv2
+
+    depth_fps = rec.stream("depth").fps or 30.0
+    tol_ns = 0.5e9 / depth_fps
+    it = rec.iter_depth()
+    prev, cur = None, next(it, None)
+    for row in rows:
+        t = row["color_t_ns"]
+        while cur is not None and cur.t_ns < t:
+            prev, cur = cur, next(it, None)
+        cands = [f for f in (prev, cur) if f is not None]
+        best = min(cands, key=lambda f: abs(f.t_ns - t)) if cands else None
+        if best is None or abs(best.t_ns - t) > tol_ns:
+            row.update(depth_frame_number=-1, depth_t_ns=-1, color_depth_offset_ms=np.nan,
+                       depth_missing=True, depth_path="")
+            continue
+        name = f"depth/{row['frame_index']:06d}.png"
+        with atomic_path(work / name) as tmp:
+            if not cv2.imwrite(str(tmp), best.pixels):
+                raise OSError(f"cannot write {work / name}")
+        row.update(depth_frame_number=best.frame_number, depth_t_ns=best.t_ns,
+                   color_depth_offset_ms=(best.t_ns - t) / 1e6, depth_missing=False, depth_path=name)
