@@ -97,8 +97,7 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
     tmp_bag = bag_path.with_name(f".{session}.sim.bag") if params.format == "db3" else bag_path
     lamp = scene.target() + 900.0 * scene.look.light_dir
     frame_rows, lm_rows, marker_rows = [], [], []
-    device = DeviceInfo(name="Intel RealSense D435I" if spec.sex else "Intel RealSense D435",
-                        serial=f"{abs(spec.seed) % 10**12:012d}")
+    device = DeviceInfo(name="Intel RealSense D435I", serial=f"{abs(spec.seed) % 10**12:012d}")
     manual_step = 3 * params.scene.manual_label_every * max(1, sensor.fps // 30)
     sheet_at = set(np.linspace(0, n_frames - 1, min(6, n_frames)).round().astype(int).tolist())
     sheet = []
@@ -182,7 +181,6 @@ def _landmark_rows(i, scene: KneeScene, t, T_cam_world, sensor: D435, hits, acti
     rows = []
     labels = np.array([o.label for o, _ in active] + [0])
     H, W = hits.obj.shape
-    T_world_cam = invert_T(T_cam_world)
     for (bone, name), pts_w in scene.landmarks_world(t).items():
         pts_c = pts_w @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
         uv = sensor.color.project(pts_c)
@@ -196,7 +194,6 @@ def _landmark_rows(i, scene: KneeScene, t, T_cam_world, sensor: D435, hits, acti
             rows.append({"frame_number": i, "bone": bone, "landmark": name, "point": k,
                          "x_mm": p[0], "y_mm": p[1], "z_mm": p[2], "u_px": q[0], "v_px": q[1],
                          "visible": visible})
-    del T_world_cam
     return rows
 
 
@@ -205,7 +202,7 @@ def build_manifest(layout: DataLayout, session: str, spec: SubjectSpec, rec_path
     rel = lambda p: str(Path(p).relative_to(layout.root))  # noqa: E731
     m = SessionManifest(
         session=session, subject=spec.subject, knee_side=spec.side, sex=spec.sex,
-        sensor="D435" , role=spec.role, recording=rel(rec_path),
+        sensor="D435", role=spec.role, recording=rel(rec_path),
         preop=PreopModels(femur=PreopModel(path=rel(preop["femur"]), units="mm"),
                           tibia=PreopModel(path=rel(preop["tibia"]), units="mm")),
         landmarks=rel(preop["landmarks"]),
