@@ -13,31 +13,44 @@ from tests.sim.conftest import tiny_params
 
 
 def _playback(path: Path):
+    """Every frame librealsense plays from the file, read through its sensor API.
+
+    Sensors stream into one frame queue that keeps every frame, with playback in non-real-time
+    mode, so a busy CI machine cannot drop frames the way the real-time pipeline does.
+    """
     import pyrealsense2 as rs
 
-    pipe, cfg = rs.pipeline(), rs.config()
-    cfg.enable_device_from_file(str(path), repeat_playback=False)
-    profile = pipe.start(cfg)
-    profile.get_device().as_playback().set_real_time(False)
-    out = {"depth_scale": profile.get_device().first_depth_sensor().get_depth_scale()}
-    ds = profile.get_stream(rs.stream.depth).as_video_stream_profile()
-    cs = profile.get_stream(rs.stream.color).as_video_stream_profile()
-    out["depth_intr"], out["color_intr"] = ds.get_intrinsics(), cs.get_intrinsics()
-    out["fps"] = ds.fps()
-    ext = ds.get_extrinsics_to(cs)
-    out["t_depth_to_color_m"] = np.array(ext.translation)
-    out["depth_frames"], out["color_frames"], out["depth_images"] = set(), set(), {}
+    dev = rs.context().load_device(str(path))
+    dev.as_playback().set_real_time(False)
+    queue = rs.frame_queue(100_000, keep_frames=True)
+    out = {"depth_frames": set(), "color_frames": set(), "depth_images": {}}
+    started = []
+    for sensor in dev.query_sensors():
+        profiles = [p for p in sensor.get_stream_profiles() if p.stream_type() in (rs.stream.depth, rs.stream.color)]
+        for p in profiles:
+            vp = p.as_video_stream_profile()
+            key = "depth" if p.stream_type() == rs.stream.depth else "color"
+            out[f"{key}_intr"], out[f"{key}_profile"] = vp.get_intrinsics(), vp
+            if key == "depth":
+                out["depth_scale"] = sensor.as_depth_sensor().get_depth_scale()
+                out["fps"] = vp.fps()
+        if profiles:
+            sensor.open(profiles)
+            sensor.start(queue)
+            started.append(sensor)
+    out["t_depth_to_color_m"] = np.array(out["depth_profile"].get_extrinsics_to(out["color_profile"]).translation)
     while True:
-        ok, fs = pipe.try_wait_for_frames(1000)
+        ok, f = queue.try_wait_for_frame(2000)
         if not ok:
             break
-        d, c = fs.get_depth_frame(), fs.get_color_frame()
-        if d:
-            out["depth_frames"].add(d.get_frame_number())
-            out["depth_images"][d.get_frame_number()] = np.asanyarray(d.get_data()).copy()
-        if c:
-            out["color_frames"].add(c.get_frame_number())
-    pipe.stop()
+        if f.get_profile().stream_type() == rs.stream.depth:
+            out["depth_frames"].add(f.get_frame_number())
+            out["depth_images"][f.get_frame_number()] = np.asanyarray(f.get_data()).copy()
+        else:
+            out["color_frames"].add(f.get_frame_number())
+    for sensor in started:
+        sensor.stop()
+        sensor.close()
     return out
 
 
@@ -59,7 +72,7 @@ def test_pyrealsense2_plays_the_recording(which, request):
     assert pb["depth_intr"].ppy == pytest.approx(cam["depth"]["ppy"], rel=1e-5)
     assert pb["fps"] == cam["fps"]
     np.testing.assert_allclose(pb["t_depth_to_color_m"], np.array(cam["T_color_depth"])[:3, 3] / 1000, atol=1e-6)
-    # the pipeline's frame matching may drop one frameset at the start; every number is in range
+    # librealsense may hold back the first frame of a stream; every number is in range
     assert len(pb["depth_frames"]) >= n - 2 and max(pb["depth_frames"]) == n - 1
     assert len(pb["color_frames"]) >= n - 2
     # a depth value against the ground truth: the femur surface seen by the depth camera
