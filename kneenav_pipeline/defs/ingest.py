@@ -32,9 +32,12 @@ def recording(context: AssetExecutionContext, data_layout: DataLayoutResource) -
 
     layout, manifest = _manifest(data_layout, context.partition_key)
     with open_recording(manifest.recording_path(layout.root)) as rec:
+        if rec.truncated:
+            context.log.warning(f"{rec.path} is truncated: ingesting the {rec.frame_counts['color']} color and "
+                                f"{rec.frame_counts['depth']} depth frames before the damage")
         table = rec.metadata_table()
         context.add_output_metadata({
-            "path": MetadataValue.path(str(rec.path)), "format": rec.format,
+            "path": MetadataValue.path(str(rec.path)), "format": rec.format, "truncated": bool(rec.truncated),
             "duration_s": round(float(rec.duration_s), 3), "depth_scale_m": float(rec.depth_scale_m),
             "color": f"{rec.color.width}x{rec.color.height}", "depth": f"{rec.depth.width}x{rec.depth.height}",
             "frames": MetadataValue.json(rec.frame_counts), "device": rec.device.get("Name", ""),

@@ -46,7 +46,6 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
     Columns: frame_index, color_frame_number, color_t_ns, depth_frame_number, depth_t_ns,
     color_depth_offset_ms, depth_missing, color_path, depth_path (relative to ``out_dir``).
     """
-    import cv2
     import ffmpeg
     import pandas as pd
 

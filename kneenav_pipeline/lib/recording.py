@@ -11,8 +11,10 @@ the 4-byte depth-units trailer, and compressed images of the 2.59 recorder. Bad 
 
 from __future__ import annotations
 
+import logging
 import re
 import struct
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -26,6 +28,11 @@ STREAM_INFO_MSG = "uint32 fps\nstring encoding\nbool is_recommended\n"
 COLOR_ENCODINGS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True)}
 DEPTH_ENCODINGS = {"mono16", "z16"}
 _STREAM_RE = re.compile(r"^/device_0/sensor_(\d+)/([A-Za-z]+)_(\d+)/")
+log = logging.getLogger(__name__)
+
+
+class TruncatedRecordingWarning(UserWarning):
+    """A recording was cut short; only the frames before the damage are read."""
 
 
 class RecordingError(InputError):
@@ -68,6 +75,7 @@ class Recording:
     depth_scale_m: float                          # metres per raw depth unit
     frame_counts: dict[str, int]
     duration_s: float
+    truncated: bool = False                       # True: read up to the damage only
     _reader: object = field(repr=False, default=None)
     _topics: dict = field(repr=False, default_factory=dict)
 
@@ -127,7 +135,7 @@ class Recording:
                          "coeffs": list(intr.coeffs) if intr else None,
                          "T_color_depth": self.T_color_depth.ravel().tolist(),
                          "depth_scale_m": self.depth_scale_m, "duration_s": self.duration_s,
-                         "format": self.format, "device": self.device.get("Name", ""),
+                         "format": self.format, "truncated": self.truncated, "device": self.device.get("Name", ""),
                          "serial": self.device.get("Serial Number", ""), "path": str(self.path)})
         return pd.DataFrame(rows)
 
@@ -217,8 +225,14 @@ def _sniff(path: Path) -> str:
 
 
 def open_recording(path: str | Path) -> Recording:
-    """Open a RealSense ``.bag`` or ``.db3``; raises RecordingError on bad input."""
+    """Open a RealSense ``.bag`` or ``.db3``; raises RecordingError on bad input.
+
+    A truncated file whose first part is readable opens with ``truncated=True``: its frames up to
+    the damage are read, and a :class:`TruncatedRecordingWarning` gives the count recovered.
+    """
     from rosbags.highlevel import AnyReader
+
+    from .salvage import SalvagedBag, SalvagedDb3
 
     path = Path(path)
     fmt = _sniff(path)
@@ -226,13 +240,32 @@ def open_recording(path: str | Path) -> Recording:
     try:
         reader = AnyReader([path], default_typestore=ros1 if fmt == "bag" else ros2)
         reader.open()
+        truncated = False
     except Exception as e:
-        raise RecordingError(f"recording {path} is truncated or corrupt: {_short(e)}") from None
+        damage = _short(e)
+        try:
+            reader = SalvagedBag(path, ros1) if fmt == "bag" else SalvagedDb3(path, ros2)
+        except Exception:
+            raise RecordingError(f"recording {path} is truncated or corrupt: {damage}") from None
+        truncated = True
     try:
-        return _read_static(path, fmt, reader, ros1)
+        rec = _read_static(path, fmt, reader, ros1)
+    except RecordingError as e:
+        reader.close()
+        if truncated:
+            raise RecordingError(f"recording {path} is truncated or corrupt ({damage}) and nothing usable "
+                                 f"precedes the damage: {str(e).removeprefix(f'recording {path} ')}") from None
+        raise
     except Exception:
         reader.close()
         raise
+    if truncated:
+        rec.truncated = True
+        msg = (f"recording {path} is truncated; recovered {rec.frame_counts['color']} color and "
+               f"{rec.frame_counts['depth']} depth frames up to the damage")
+        log.warning(msg)
+        warnings.warn(msg, TruncatedRecordingWarning, stacklevel=2)
+    return rec
 
 
 def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
