@@ -77,12 +77,16 @@ class MarkerParams(_Params):
     dictionary: str | None = Field(None, description="None: take it from the manifest")
     size_mm: float | None = Field(None, gt=0)
     max_reprojection_px: float = Field(3.0, gt=0)
+    corner_refinement: Literal["auto", "subpix", "apriltag", "contour"] = "auto"
 
 
 class InpaintParams(_Params):
     method: Literal["telea", "ns"] = "telea"
-    margin_px: int = Field(6, ge=0)
-    radius_px: int = Field(5, ge=1)
+    margin_px: int = Field(6, ge=0, description="mask dilation around plate and pin, px")
+    radius_px: int = Field(5, ge=1, description="cv2.inpaint neighbourhood radius, px")
+    plate_scale: float = Field(1.5, ge=1.0, le=4.0, description="plate edge / black-square edge")
+    pin_search_scale: float = Field(2.2, ge=1.0, le=6.0, description="pin search zone edge / plate edge")
+    pin_max_saturation: int = Field(40, ge=0, le=255, description="HSV saturation below which a pixel may be metal")
 
 
 class IngestParams(_Params):

@@ -6,7 +6,6 @@ import pandas as pd
 from dagster import (AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, MetadataValue, asset,
                      asset_check)
 
-from ._placeholder import placeholder_asset
 from .partitions import sessions_partitions
 from .resources import DataLayoutResource, FFmpegResource, ParamsResource
 
@@ -111,12 +110,95 @@ def frames_count_matches_duration(context, frames: pd.DataFrame, params: ParamsR
                             metadata={"frames": len(frames), "expected": round(float(expected), 2)})
 
 
-marker_poses = placeholder_asset(
-    "marker_poses", group=GROUP, deps=["frames"], issue=ISSUE,
-    what="ArUco marker detections and T_cam_marker poses (solvePnP IPPE square) per frame.")
-inpainted_frames = placeholder_asset(
-    "inpainted_frames", group=GROUP, deps=["frames", "marker_poses"], issue=ISSUE,
-    what="Frames with the markers and their pins masked and inpainted.")
+def _progress(context, what: str, total: int, every: int = 100):
+    done = {"n": 0}
+
+    def step(n: int) -> None:
+        done["n"] += n
+        if done["n"] % every == 0 or done["n"] == total:
+            context.log.info(f"{what}: {done['n']}/{total} frames")
+
+    return step
+
+
+@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+       description="ArUco markers in every 10 fps frame (cv2.aruco, sub-pixel corners) and their poses "
+                   "T_cam_marker by solvePnP (IPPE square), per frame and marker: id, bone, corners, pose "
+                   "(mm, color camera), RMS reprojection error, accepted (error <= max_reprojection_px).")
+def marker_poses(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
+                 recording: pd.DataFrame, frames: pd.DataFrame) -> pd.DataFrame:
+    from ..lib.markers import marker_pose_table
+    from ..lib.recording import stream_intrinsics
+
+    layout, manifest = _manifest(data_layout, context.partition_key)
+    p = params.stage("ingest").marker_poses
+    dictionary = p.dictionary or manifest.markers.dictionary
+    size_mm = p.size_mm or manifest.markers.size_mm
+    bone_of_id = {**{i: "femur" for i in manifest.markers.femur}, **{i: "tibia" for i in manifest.markers.tibia}}
+    table = marker_pose_table(layout.asset_dir("frames", context.partition_key), frames,
+                              stream_intrinsics(recording, "color"), dictionary=dictionary, size_mm=size_mm,
+                              bone_of_id=bone_of_id, max_reprojection_px=p.max_reprojection_px,
+                              corner_refinement=p.corner_refinement,
+                              progress=_progress(context, "marker_poses", len(frames)))
+    table.insert(0, "session", context.partition_key)
+    per_bone = {b: int(((table["bone"] == b) & table["accepted"]).sum()) for b in ("femur", "tibia", "unknown")}
+    context.add_output_metadata({
+        "detections": len(table), "frames": len(frames),
+        "frames_with_markers": int(table["frame_index"].nunique()) if len(table) else 0,
+        "accepted_per_bone": MetadataValue.json(per_bone), "dictionary": dictionary, "size_mm": float(size_mm),
+        "median_reprojection_px": float(table["reprojection_px"].median()) if len(table) else None,
+    })
+    return table
+
+
+@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+       description="The 10 fps frames with every detected marker plate and its pin masked (with a margin) "
+                   "and filled by cv2.inpaint, under out/inpainted_frames/<session>; frames without "
+                   "markers are copied unchanged. Table: frame index, path, markers, masked pixels.")
+def inpainted_frames(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
+                     recording: pd.DataFrame, frames: pd.DataFrame, marker_poses: pd.DataFrame) -> pd.DataFrame:
+    from ..lib.inpaint import inpaint_frames
+    from ..lib.recording import stream_intrinsics
+
+    layout = data_layout.layout()
+    p = params.stage("ingest").inpainted_frames
+    out_dir = layout.asset_dir("inpainted_frames", context.partition_key)
+    table = inpaint_frames(layout.asset_dir("frames", context.partition_key), frames, marker_poses,
+                           stream_intrinsics(recording, "color"), out_dir, method=p.method, radius_px=p.radius_px,
+                           margin_px=p.margin_px, plate_scale=p.plate_scale, pin_search_scale=p.pin_search_scale,
+                           pin_max_saturation=p.pin_max_saturation,
+                           progress=_progress(context, "inpainted_frames", len(frames)))
+    table.insert(0, "session", context.partition_key)
+    context.add_output_metadata({
+        "frames": len(table), "inpainted": int((~table["passthrough"]).sum()),
+        "passed_through": int(table["passthrough"].sum()), "method": p.method,
+        "mean_masked_px": float(table.loc[~table["passthrough"], "masked_px"].mean()) if (~table["passthrough"]).any() else 0.0,
+        "dir": MetadataValue.path(str(out_dir)),
+    })
+    return table
+
+
+@asset_check(asset=inpainted_frames, partitions_def=sessions_partitions,
+             description="cv2.aruco finds no marker in any inpainted frame.")
+def inpainted_frames_have_no_markers(context, inpainted_frames: pd.DataFrame, data_layout: DataLayoutResource,
+                                     params: ParamsResource) -> AssetCheckResult:
+    import cv2
+
+    from ..lib.markers import detect_marker_ids, make_detector
+
+    layout, manifest = _manifest(data_layout, context.partition_key)
+    dictionary = params.stage("ingest").marker_poses.dictionary or manifest.markers.dictionary
+    detector = make_detector(dictionary)
+    out_dir = layout.asset_dir("inpainted_frames", context.partition_key)
+    found = {}
+    for r in inpainted_frames.itertuples(index=False):
+        ids = detect_marker_ids(cv2.imread(str(out_dir / r.path))[..., ::-1], detector)
+        if ids:
+            found[int(r.frame_index)] = ids
+    return AssetCheckResult(passed=bool(not found), severity=AssetCheckSeverity.ERROR,
+                            metadata={"frames_checked": len(inpainted_frames), "frames_with_markers": len(found),
+                                      "first": MetadataValue.json(dict(list(found.items())[:10]))})
+
 
 assets = [recording, frames, marker_poses, inpainted_frames]
-asset_checks = [recording_has_required_streams, frames_count_matches_duration]
+asset_checks = [recording_has_required_streams, frames_count_matches_duration, inpainted_frames_have_no_markers]

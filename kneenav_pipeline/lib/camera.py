@@ -61,6 +61,31 @@ class Intrinsics:
                     y * radial + 2 * p2 * x * y + p1 * (r2 + 2 * y * y))
         return np.stack([self.fx * x + self.ppx, self.fy * y + self.ppy], axis=1)
 
+    def undistort_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """(N,2) measured pixel coordinates -> (N,2) pixel coordinates of the distortion-free
+        pinhole model with the same K (RealSense models: "Inverse Brown Conrady" maps measured to
+        ideal directly; "Brown Conrady" and "Modified Brown Conrady" are inverted iteratively)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if self.model == "None" or not any(self.coeffs):
+            return uv.copy()
+        k1, k2, p1, p2, k3 = self.coeffs
+        xd, yd = (uv[:, 0] - self.ppx) / self.fx, (uv[:, 1] - self.ppy) / self.fy
+
+        def brown(x, y):
+            r2 = x * x + y * y
+            radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+            return (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                    y * radial + 2 * p2 * x * y + p1 * (r2 + 2 * y * y))
+
+        if self.model == "Inverse Brown Conrady":
+            x, y = brown(xd, yd)
+        else:
+            x, y = xd.copy(), yd.copy()
+            for _ in range(20):      # fixed point: x = xd - (brown(x) - x)
+                bx, by = brown(x, y)
+                x, y = xd - (bx - x), yd - (by - y)
+        return np.stack([self.fx * x + self.ppx, self.fy * y + self.ppy], axis=1)
+
     def pixel_rays(self) -> np.ndarray:
         """(H,W,3) ray directions with z = 1 through every pixel centre (undistorted model)."""
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))

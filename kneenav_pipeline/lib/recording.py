@@ -382,3 +382,13 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
                      depth=depth_i, T_color_depth=T_color_depth, depth_scale_m=depth_scale, frame_counts=counts,
                      duration_s=max(0.0, (t1 - t0) / 1e9), _reader=reader,
                      _topics={"color_image": image_topics["color"], "depth_image": image_topics["depth"]})
+
+
+def stream_intrinsics(metadata: "pd.DataFrame", kind: str) -> Intrinsics:  # noqa: F821
+    """Intrinsics of the ``kind`` stream ("color" | "depth") from a ``recording`` asset table."""
+    rows = metadata[metadata["kind"] == kind]
+    if rows.empty:
+        raise InputError(f"the recording table has no {kind} stream")
+    r = rows.iloc[0]
+    return Intrinsics(int(r["width"]), int(r["height"]), float(r["fx"]), float(r["fy"]), float(r["ppx"]),
+                      float(r["ppy"]), str(r["distortion_model"]), tuple(float(c) for c in r["coeffs"]))

@@ -12,7 +12,7 @@ from tests.sim.conftest import sim_bag, sim_db3_trailer  # noqa: F401
 
 
 @pytest.mark.parametrize("which", ["sim_bag", "sim_db3_trailer"])
-def test_recording_and_frames_materialize(which, request, tmp_path, monkeypatch):
+def test_ingest_assets_materialize(which, request, tmp_path, monkeypatch):
     src, row = request.getfixturevalue(which)
     root = tmp_path / "data"
     shutil.copytree(src, root)
@@ -22,15 +22,22 @@ def test_recording_and_frames_materialize(which, request, tmp_path, monkeypatch)
     (root / ".dagster").mkdir(exist_ok=True)
     with DagsterInstance.get() as instance:
         instance.add_dynamic_partitions("sessions", ["s01"])
-        result = materialize([*ALL_ASSETS, *ALL_ASSET_CHECKS], selection=AssetSelection.assets("recording", "frames"),
+        result = materialize([*ALL_ASSETS, *ALL_ASSET_CHECKS], selection=AssetSelection.groups("ingest"),
                              partition_key="s01", instance=instance, resources=build_resources(str(root), "ci"))
         assert result.success
         checks = [e for e in result.all_events if e.event_type_value == "ASSET_CHECK_EVALUATION"]
-        assert len(checks) == 2 and all(e.event_specific_data.passed for e in checks)
+        assert len(checks) == 3 and all(e.event_specific_data.passed for e in checks)
     frames = pd.read_parquet(root / "out" / "tables" / "frames" / "s01.parquet")
     assert len(frames) == 5 and (root / "out" / "frames" / "s01" / frames.color_path[0]).exists()
     rec = pd.read_parquet(root / "out" / "tables" / "recording" / "s01.parquet")
     assert set(rec["kind"]) == {"color", "depth"}
+    poses = pd.read_parquet(root / "out" / "tables" / "marker_poses" / "s01.parquet")
+    # both bones' markers are seen in most frames, each with the manifest's bone
+    assert set(poses["bone"]) == {"femur", "tibia"} and poses["accepted"].mean() > 0.9
+    assert poses["frame_index"].nunique() >= 2
+    inpainted = pd.read_parquet(root / "out" / "tables" / "inpainted_frames" / "s01.parquet")
+    assert len(inpainted) == len(frames) and (inpainted["masked_px"] > 0).sum() == poses["frame_index"].nunique()
+    assert all((root / "out" / "inpainted_frames" / "s01" / p).exists() for p in inpainted["path"])
 
 
 def test_cli_materialize_session(sim_bag, tmp_path, capsys):

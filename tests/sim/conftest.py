@@ -23,3 +23,12 @@ def sim_db3_trailer(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_db3")
     rows = simulate_cohort(root, tiny_params(format="db3", sdk_trailer=True), seed=12)
     return root, rows[0]
+
+
+@pytest.fixture(scope="session")
+def sim_markers(tmp_path_factory):
+    """A short session at the demo's 640x360 color resolution, where markers are about 25 px wide."""
+    root = tmp_path_factory.mktemp("sim_markers")
+    sensor = {"color_width": 640, "color_height": 360}
+    rows = simulate_cohort(root, tiny_params(seconds=1.0, sensor=sensor), seed=21)
+    return root, rows[0]

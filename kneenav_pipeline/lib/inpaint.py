@@ -1,0 +1,126 @@
+"""Remove tracking markers from color frames: mask each marker plate and its pin, then inpaint.
+
+The plate is projected from the marker pose (the printed square plus its white border, edge
+``plate_scale`` x marker size). The pin is the part of the rig the pose does not give: the
+low-saturation (metal grey) pixels connected to the plate within a search zone around it. The
+union is dilated by ``margin_px`` and filled with cv2.inpaint (Telea or Navier-Stokes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import Intrinsics
+from .markers import MarkerDetection, plate_polygon_px
+
+
+def marker_mask(rgb: np.ndarray, detections: list[MarkerDetection], intr: Intrinsics, size_mm: float, *,
+                plate_scale: float = 1.5, margin_px: int = 6, pin_search_scale: float = 2.2,
+                pin_max_saturation: int = 40) -> np.ndarray:
+    """(H,W) bool mask of every detected marker's plate and pin, dilated by ``margin_px``.
+
+    ``rgb``: (H,W,3) uint8; ``size_mm``: black-square edge; ``plate_scale``: plate edge / marker
+    edge; ``pin_search_scale``: search zone edge / plate edge, around the plate centre;
+    ``pin_max_saturation``: HSV saturation (0-255) below which a pixel can be metal.
+    """
+    import cv2
+
+    h, w = rgb.shape[:2]
+    mask = np.zeros((h, w), np.uint8)
+    if not detections:
+        return mask.astype(bool)
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    metal = ((hsv[..., 1] < pin_max_saturation) & (hsv[..., 2] > 30)).astype(np.uint8)
+    for det in detections:
+        plate = plate_polygon_px(det, intr, size_mm * plate_scale)
+        plate_mask = np.zeros_like(mask)
+        cv2.fillConvexPoly(plate_mask, np.round(plate).astype(np.int32), 1)
+        # also the detected corners themselves: they are measured, the projection is estimated
+        cv2.fillConvexPoly(plate_mask, np.round(det.corners_px).astype(np.int32), 1)
+        centre = plate.mean(axis=0)
+        zone_poly = centre + (plate - centre) * pin_search_scale
+        zone = np.zeros_like(mask)
+        cv2.fillConvexPoly(zone, np.round(zone_poly).astype(np.int32), 1)
+        candidates = metal & zone & (1 - plate_mask)
+        n, labels = cv2.connectedComponents(candidates, connectivity=8)
+        touching = cv2.dilate(plate_mask, np.ones((5, 5), np.uint8)) > 0
+        pin_ids = np.unique(labels[touching & (labels > 0)])
+        mask |= plate_mask | np.isin(labels, pin_ids[pin_ids > 0]).astype(np.uint8)
+    if margin_px > 0:
+        k = 2 * margin_px + 1
+        mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    return mask.astype(bool)
+
+
+def inpaint(rgb: np.ndarray, mask: np.ndarray, *, method: str = "telea", radius_px: int = 5) -> np.ndarray:
+    """Fill ``mask`` (H,W bool) in an (H,W,3) uint8 RGB image with cv2.inpaint ("telea" | "ns")."""
+    import cv2
+
+    if method not in ("telea", "ns"):
+        raise ValueError(f"unknown inpainting method {method!r} (telea | ns)")
+    if not mask.any():
+        return rgb.copy()
+    flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
+    return cv2.inpaint(np.ascontiguousarray(rgb), mask.astype(np.uint8), radius_px, flag)
+
+
+def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out_dir, *, method: str = "telea",
+                   radius_px: int = 5, margin_px: int = 6, plate_scale: float = 1.5, pin_search_scale: float = 2.2,
+                   pin_max_saturation: int = 40, progress=None):
+    """Write ``out_dir/NNNNNN.png`` for every frame of the ``frames`` index, markers inpainted.
+
+    Every detected marker (accepted or not: a poor pose still marks where a marker is) is masked
+    and filled; frames without markers are copied unchanged. Files are written atomically, and
+    stale frames of an earlier, longer run are removed. Returns one row per frame: frame_index,
+    path (relative to ``out_dir``), markers, masked_px, passthrough.
+    """
+    import shutil
+    from pathlib import Path
+
+    import cv2
+    import pandas as pd
+
+    from .atomic import atomic_path
+    from .errors import InputError
+    from .markers import detections_from_table
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    by_frame = {k: g for k, g in marker_poses.groupby("frame_index")} if len(marker_poses) else {}
+    rows = []
+    for r in frames_index.itertuples(index=False):
+        src = Path(frames_dir) / r.color_path
+        name = f"{int(r.frame_index):06d}.png"
+        group = by_frame.get(int(r.frame_index))
+        if group is None:
+            with atomic_path(out_dir / name) as tmp:
+                if src.suffix.lower() == ".png":
+                    shutil.copyfile(src, tmp)
+                else:   # jpg frames: stored as png here so every inpainted frame is lossless
+                    bgr = cv2.imread(str(src), cv2.IMREAD_COLOR)
+                    if bgr is None or not cv2.imwrite(str(tmp), bgr):
+                        raise InputError(f"frame {src} cannot be read as an image")
+            rows.append({"frame_index": int(r.frame_index), "path": name, "markers": 0, "masked_px": 0,
+                         "passthrough": True})
+        else:
+            bgr = cv2.imread(str(src), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise InputError(f"frame {src} cannot be read as an image")
+            rgb = bgr[..., ::-1]
+            dets = detections_from_table(group)
+            size_mm = float(group["size_mm"].iloc[0])
+            mask = marker_mask(rgb, dets, intr, size_mm, plate_scale=plate_scale, margin_px=margin_px,
+                               pin_search_scale=pin_search_scale, pin_max_saturation=pin_max_saturation)
+            filled = inpaint(rgb, mask, method=method, radius_px=radius_px)
+            with atomic_path(out_dir / name) as tmp:
+                if not cv2.imwrite(str(tmp), np.ascontiguousarray(filled[..., ::-1])):
+                    raise OSError(f"cannot write {out_dir / name}")
+            rows.append({"frame_index": int(r.frame_index), "path": name, "markers": len(dets),
+                         "masked_px": int(mask.sum()), "passthrough": False})
+        if progress:
+            progress(1)
+    keep = {row["path"] for row in rows}
+    for f in out_dir.glob("*.png"):
+        if f.name not in keep:
+            f.unlink()
+    return pd.DataFrame(rows, columns=["frame_index", "path", "markers", "masked_px", "passthrough"])

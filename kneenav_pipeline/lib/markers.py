@@ -1,0 +1,173 @@
+"""ArUco marker detection and pose (cv2.aruco, sub-pixel corners, solvePnP IPPE square).
+
+Marker frame (OpenCV's convention): origin at the centre of the black square, x right and y up on
+the print, z out of its face. ``T_cam_marker`` maps marker-frame points (mm) into the color camera
+frame. Corners come in ArUco order: top-left, top-right, bottom-right, bottom-left.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Intrinsics
+from .errors import InputError
+
+
+@dataclass(frozen=True)
+class MarkerDetection:
+    marker_id: int
+    corners_px: np.ndarray      # (4,2) measured (distorted) pixel corners, ArUco order
+    T_cam_marker: np.ndarray    # (4,4) mm
+    reprojection_px: float      # RMS corner reprojection error, px
+    ambiguity: float = 0.0      # RMS error of the best / the other IPPE solution: near 1 = a flip may be wrong
+
+
+def aruco_dictionary(name: str):
+    """The cv2.aruco predefined dictionary called ``name`` (e.g. "DICT_4X4_50")."""
+    import cv2
+
+    if not name.startswith("DICT_") or not hasattr(cv2.aruco, name):
+        raise InputError(f"unknown ArUco dictionary {name!r} (expected a cv2.aruco name such as DICT_4X4_50)")
+    return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name))
+
+
+CORNER_REFINEMENT = {"none": 0, "subpix": 1, "contour": 2, "apriltag": 3}
+
+
+class MarkerDetector:
+    """cv2.aruco detection with sub-pixel corners; ``detect(gray)`` -> [((4,2) corners, id)].
+
+    "auto" (the default) runs AprilTag refinement (edge-fitted quads: on the simulator's 25 px
+    markers a third of cornerSubPix's pose error, without its inward bias) and adds, for ids it
+    misses, the "subpix" (cornerSubPix) detections, which find more small markers.
+    """
+
+    def __init__(self, dictionary: str, corner_refinement: str = "auto"):
+        import cv2
+
+        methods = ["apriltag", "subpix"] if corner_refinement == "auto" else [corner_refinement]
+        if any(m not in CORNER_REFINEMENT for m in methods):
+            raise InputError(f"unknown corner refinement {corner_refinement!r} "
+                             f"(auto | {' | '.join(CORNER_REFINEMENT)})")
+        self._detectors = []
+        for m in methods:
+            params = cv2.aruco.DetectorParameters()
+            params.cornerRefinementMethod = CORNER_REFINEMENT[m]
+            params.cornerRefinementWinSize = 3
+            params.cornerRefinementMaxIterations = 50
+            params.cornerRefinementMinAccuracy = 0.01
+            self._detectors.append(cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params))
+
+    def detect(self, gray: np.ndarray) -> list[tuple[np.ndarray, int]]:
+        found: dict[int, np.ndarray] = {}
+        for det in self._detectors:
+            corners, ids, _ = det.detectMarkers(gray)
+            if ids is None:
+                continue
+            for c, i in zip(corners, ids.ravel()):
+                found.setdefault(int(i), c.reshape(4, 2).astype(np.float64))
+        return [(c, i) for i, c in found.items()]
+
+
+def make_detector(dictionary: str, corner_refinement: str = "auto") -> MarkerDetector:
+    """A :class:`MarkerDetector` for a cv2.aruco dictionary name."""
+    return MarkerDetector(dictionary, corner_refinement)
+
+
+def marker_object_points(size_mm: float) -> np.ndarray:
+    """(4,3) corners of a square marker of edge ``size_mm`` in the marker frame, ArUco order."""
+    h = size_mm / 2.0
+    return np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]], dtype=np.float64)
+
+
+def detect_marker_ids(rgb: np.ndarray, detector) -> list[int]:
+    """Ids of every marker the detector finds in an (H,W,3) uint8 RGB image."""
+    import cv2
+
+    return sorted(i for _, i in detector.detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)))
+
+
+def detect_markers(rgb: np.ndarray, intr: Intrinsics, size_mm: float, detector) -> list[MarkerDetection]:
+    """Detect markers in an (H,W,3) uint8 RGB color frame and estimate each pose.
+
+    Corners are undistorted with the stream's own model, then solvePnP (IPPE square) gives the
+    pose on the distortion-free pinhole; the reprojection error is the RMS over the 4 corners.
+    """
+    import cv2
+
+    if size_mm <= 0:
+        raise InputError(f"marker size must be positive, got {size_mm} mm")
+    obj = marker_object_points(size_mm)
+    K = intr.K
+    out = []
+    for measured, marker_id in detector.detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)):
+        ideal = intr.undistort_pixels(measured)
+        # IPPE gives both poses of the planar ambiguity, best first, with their RMS errors
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, ideal, K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        if n == 0 or tvecs[0][2, 0] <= 0:
+            continue
+        errs = np.asarray(errs, float).ravel()
+        T = np.eye(4)
+        T[:3, :3], _ = cv2.Rodrigues(rvecs[0])
+        T[:3, 3] = tvecs[0].ravel()
+        ambiguity = float(errs[0] / errs[1]) if n > 1 and errs[1] > 0 else 0.0
+        out.append(MarkerDetection(int(marker_id), measured, T, float(errs[0]), ambiguity))
+    return out
+
+
+def plate_polygon_px(det: MarkerDetection, intr: Intrinsics, plate_mm: float) -> np.ndarray:
+    """(4,2) pixel corners of the square plate of edge ``plate_mm`` that carries the marker
+    (the print's white border included), projected with the estimated pose."""
+    from .camera import transform_points
+
+    pts = transform_points(det.T_cam_marker, marker_object_points(plate_mm))
+    return intr.project(pts)
+
+
+POSE_COLUMNS = ["frame_index", "color_frame_number", "marker_id", "bone", "size_mm", "corners_px",
+                "T_cam_marker", "reprojection_px", "ambiguity", "accepted"]
+
+
+def marker_pose_table(frames_dir, frames_index, intr: Intrinsics, *, dictionary: str, size_mm: float,
+                      bone_of_id: dict[int, str], max_reprojection_px: float, corner_refinement: str = "auto",
+                      progress=None):
+    """Detect and pose every marker in the ``frames`` asset's color images.
+
+    ``frames_index``: the frames table (frame_index, color_frame_number, color_path relative to
+    ``frames_dir``). Returns one row per frame and marker (columns ``POSE_COLUMNS``): corners as 8
+    floats (px), ``T_cam_marker`` as 16 floats row-major (mm), ``bone`` "femur" | "tibia" |
+    "unknown" (an id the manifest does not assign), ``accepted`` when the RMS reprojection error is
+    at most ``max_reprojection_px``; ``ambiguity`` as in :class:`MarkerDetection`.
+    """
+    from pathlib import Path
+
+    import cv2
+    import pandas as pd
+
+    detector = make_detector(dictionary, corner_refinement)
+    rows = []
+    for r in frames_index.itertuples(index=False):
+        path = Path(frames_dir) / r.color_path
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"frame {path} cannot be read as an image")
+        for det in detect_markers(bgr[..., ::-1], intr, size_mm, detector):
+            rows.append({"frame_index": int(r.frame_index), "color_frame_number": int(r.color_frame_number),
+                         "marker_id": det.marker_id, "bone": bone_of_id.get(det.marker_id, "unknown"),
+                         "size_mm": float(size_mm), "corners_px": det.corners_px.ravel().tolist(),
+                         "T_cam_marker": det.T_cam_marker.ravel().tolist(),
+                         "reprojection_px": det.reprojection_px, "ambiguity": det.ambiguity,
+                         "accepted": bool(det.reprojection_px <= max_reprojection_px)})
+        if progress:
+            progress(1)
+    return pd.DataFrame(rows, columns=POSE_COLUMNS)
+
+
+def detections_from_table(rows) -> list[MarkerDetection]:
+    """MarkerDetections back from rows of :func:`marker_pose_table`."""
+    return [MarkerDetection(int(r.marker_id), np.asarray(r.corners_px, float).reshape(4, 2),
+                            np.asarray(r.T_cam_marker, float).reshape(4, 4), float(r.reprojection_px),
+                            float(r.ambiguity))
+            for r in rows.itertuples(index=False)]
