@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", parents=[common], help="benchmarks against the named baselines")
     p.add_argument("what", choices=sorted(BENCH_ISSUES))
+    p.add_argument("--seconds", type=float, default=None, help="length of the simulated input (ingest: 3)")
+    p.add_argument("--repeats", type=int, default=5, help="timed repeats of each side (default 5)")
+    p.add_argument("--results", default=None, help="RESULTS.md to update (default benchmarks/RESULTS.md)")
 
     p = sub.add_parser("results", parents=[common], help="the result table of a data root")
     p.add_argument("--json", metavar="PATH", help="write JSON here ('-' for stdout)")
@@ -241,8 +244,35 @@ def cmd_config(args) -> int:
     return 0
 
 
+BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
+BUILT_BENCHES = {"ingest"}
+
+
+def _load_bench(name: str):
+    """benchmarks/<name>.py of the source checkout (benchmarks are not part of the wheel)."""
+    import importlib.util
+
+    path = BENCHES_DIR / f"{name}.py"
+    if not path.is_file():
+        raise KneeNavError(f"benchmark {path} not found: run kneenav bench from a source checkout")
+    spec = importlib.util.spec_from_file_location(f"kneenav_benchmarks_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def cmd_bench(args) -> int:
-    raise KneeNavError(f"kneenav bench {args.what} is not implemented yet: see issue {BENCH_ISSUES[args.what]}")
+    if args.what not in BUILT_BENCHES:
+        raise KneeNavError(f"kneenav bench {args.what} is not implemented yet: see issue {BENCH_ISSUES[args.what]}")
+    bench = _load_bench(args.what)
+    kwargs = {"repeats": args.repeats}
+    if args.seconds is not None:
+        kwargs["seconds"] = args.seconds
+    if args.results:
+        kwargs["results"] = Path(args.results)
+    md = bench.run(**kwargs, progress=lambda m: print(f"bench {args.what}: {m}", flush=True))
+    print(md)
+    return 0
 
 
 def cmd_simulate(args) -> int:

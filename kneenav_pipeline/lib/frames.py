@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +35,25 @@ def _slot_stream(frames, src_fps: float, slots: list):
             yield last
         if len(slots) > slot:                              # duplicate timestamp: keep the first
             continue
-        last = np.ascontiguousarray(f.pixels).tobytes()
+        last = memoryview(np.ascontiguousarray(f.pixels)).cast("B")
         slots.append((f.frame_number, f.t_ns))
         yield last
+
+
+def _widen_pipe(stream, nbytes: int) -> None:
+    """Grow a Linux pipe to hold a whole frame: FFmpeg then wakes once per frame, not per 64 KiB."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(stream.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), min(max(nbytes, 1 << 16), 1 << 20))
+    except (OSError, ImportError, ValueError):
+        pass  # not Linux, or above /proc/sys/fs/pipe-max-size: the default pipe works, slower
+
+
+def _kept_slot(k: int, src_fps: float, fps: float) -> int:
+    # FFmpeg's fps filter (rounding "near") emits for output k the last input frame whose time
+    # is at most (k + 0.5) / fps (checked frame by frame against the source in the tests).
+    return int(np.floor((k + 0.5) * src_fps / fps + 1e-9))
 
 
 def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_format: str = "png",
@@ -45,9 +62,15 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
 
     Columns: frame_index, color_frame_number, color_t_ns, depth_frame_number, depth_t_ns,
     color_depth_offset_ms, depth_missing, color_path, depth_path (relative to ``out_dir``).
+    Depth is matched in a worker thread (its own reader of the file) while FFmpeg encodes.
     """
+    import queue
+    import threading
+
     import ffmpeg
     import pandas as pd
+
+    from .recording import TruncatedRecordingWarning, open_recording
 
     if ffmpeg_exe is None:
         import imageio_ffmpeg
@@ -71,34 +94,64 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
                 .output(str(work / "color" / f"%06d.{ext}"), **out_args)
                 .global_args("-loglevel", "error", "-nostdin")
                 .run_async(pipe_stdin=True, pipe_stderr=True, cmd=ffmpeg_exe))
+        _widen_pipe(proc.stdin, 3 * color.width * color.height)
+        # stderr is drained in a thread so a chatty FFmpeg can never block on a full pipe
+        err_chunks: list[bytes] = []
+        drain = threading.Thread(target=lambda: err_chunks.append(proc.stderr.read()), daemon=True)
+        drain.start()
+        todo: queue.Queue = queue.Queue()
+        depth_rows: dict[int, dict] = {}
+        failure: list[BaseException] = []
+
+        def depth_worker():
+            try:
+                with warnings.catch_warnings():      # the caller has been told of a truncation
+                    warnings.simplefilter("ignore", TruncatedRecordingWarning)
+                    depth_rec = open_recording(rec.path)
+                with depth_rec:
+                    _match_depth(depth_rec, iter(todo.get, None), work, depth_rows)
+            except BaseException as e:  # reported in the caller's thread
+                failure.append(e)
+
+        worker = threading.Thread(target=depth_worker, daemon=True)
+        worker.start()
         slots: list = []
+        queued = 0
         try:
             for raw in _slot_stream(rec.iter_color(), src_fps, slots):
                 proc.stdin.write(raw)
+                while _kept_slot(queued, src_fps, fps) < len(slots):
+                    todo.put((queued, slots[_kept_slot(queued, src_fps, fps)][1]))
+                    queued += 1
                 if progress:
                     progress(1)
         except BrokenPipeError:
             pass
         finally:
             proc.stdin.close()
-            err = proc.stderr.read().decode(errors="replace")
             proc.wait()
-        if proc.returncode != 0:
-            raise KneeNavError(f"ffmpeg failed on {rec.path}: {(err.strip().splitlines() or ['?'])[-1]}")
+            drain.join()
         written = sorted((work / "color").glob(f"*.{ext}"))
-        # FFmpeg's fps filter (rounding "near") emits for output k the last input frame whose time
-        # is at most (k + 0.5) / fps (checked frame by frame against the source in the tests).
+        for k in range(queued, len(written)):      # outputs past the last slot: the last frame
+            todo.put((k, slots[min(_kept_slot(k, src_fps, fps), len(slots) - 1)][1]))
+        todo.put(None)
+        worker.join()
+        if proc.returncode != 0:
+            err = b"".join(err_chunks).decode(errors="replace")
+            raise KneeNavError(f"ffmpeg failed on {rec.path}: {(err.strip().splitlines() or ['?'])[-1]}")
+        if failure:
+            raise failure[0]
         rows = []
         for k, path in enumerate(written):
-            slot = min(int(np.floor((k + 0.5) * src_fps / fps + 1e-9)), len(slots) - 1)
-            number, t_ns = slots[slot]
+            number, t_ns = slots[min(_kept_slot(k, src_fps, fps), len(slots) - 1)]
             rows.append({"frame_index": k, "color_frame_number": number, "color_t_ns": t_ns,
-                         "color_path": f"color/{path.name}"})
-        _match_depth(rec, rows, work)
+                         "color_path": f"color/{path.name}", **depth_rows[k]})
         for sub in ("color", "depth"):
             dest = out_dir / sub
             dest.mkdir(parents=True, exist_ok=True)
             for f in (work / sub).iterdir():
+                if sub == "depth" and int(f.stem) >= len(written):
+                    continue                              # predicted beyond what FFmpeg wrote
                 f.replace(dest / f.name)
         # remove frames of an earlier, longer run of this session: never mix old and new frames
         keep = {r["color_path"] for r in rows} | {r["depth_path"] for r in rows if r["depth_path"]}
@@ -113,27 +166,27 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
     return pd.DataFrame(rows, columns=cols)
 
 
-def _match_depth(rec: Recording, rows: list[dict], work: Path) -> None:
-    """Nearest depth frame in time for each kept color frame (two-pointer over the depth stream)."""
+def _match_depth(rec: Recording, wanted, work: Path, out: dict[int, dict]) -> None:
+    """Nearest depth frame in time for each (frame_index, color t_ns) of ``wanted`` (increasing
+    times), by a two-pointer walk over the depth stream; fills ``out[frame_index]``."""
     import cv2
 
     depth_fps = rec.stream("depth").fps or 30.0
     tol_ns = 0.5e9 / depth_fps
     it = rec.iter_depth()
     prev, cur = None, next(it, None)
-    for row in rows:
-        t = row["color_t_ns"]
+    for k, t in wanted:
         while cur is not None and cur.t_ns < t:
             prev, cur = cur, next(it, None)
         cands = [f for f in (prev, cur) if f is not None]
         best = min(cands, key=lambda f: abs(f.t_ns - t)) if cands else None
         if best is None or abs(best.t_ns - t) > tol_ns:
-            row.update(depth_frame_number=-1, depth_t_ns=-1, color_depth_offset_ms=np.nan,
-                       depth_missing=True, depth_path="")
+            out[k] = dict(depth_frame_number=-1, depth_t_ns=-1, color_depth_offset_ms=np.nan,
+                          depth_missing=True, depth_path="")
             continue
-        name = f"depth/{row['frame_index']:06d}.png"
+        name = f"depth/{k:06d}.png"
         with atomic_path(work / name) as tmp:
             if not cv2.imwrite(str(tmp), best.pixels):
                 raise OSError(f"cannot write {work / name}")
-        row.update(depth_frame_number=best.frame_number, depth_t_ns=best.t_ns,
-                   color_depth_offset_ms=(best.t_ns - t) / 1e6, depth_missing=False, depth_path=name)
+        out[k] = dict(depth_frame_number=best.frame_number, depth_t_ns=best.t_ns,
+                      color_depth_offset_ms=(best.t_ns - t) / 1e6, depth_missing=False, depth_path=name)

@@ -39,36 +39,59 @@ CORNER_REFINEMENT = {"none": 0, "subpix": 1, "contour": 2, "apriltag": 3}
 class MarkerDetector:
     """cv2.aruco detection with sub-pixel corners; ``detect(gray)`` -> [((4,2) corners, id)].
 
-    "auto" (the default) runs AprilTag refinement (edge-fitted quads: on the simulator's 25 px
-    markers a third of cornerSubPix's pose error, without its inward bias) and adds, for ids it
-    misses, the "subpix" (cornerSubPix) detections, which find more small markers.
+    "auto" (the default) finds markers with cornerSubPix refinement (fast, finds small markers),
+    then refines each one with AprilTag's edge-fitted quad on a crop around it (on the simulator's
+    25 px markers, a third of cornerSubPix's pose error and without its inward bias; on a crop it
+    costs a few ms instead of ~90 ms a 640x360 frame). A marker AprilTag cannot refit keeps its
+    cornerSubPix corners.
     """
 
     def __init__(self, dictionary: str, corner_refinement: str = "auto"):
-        import cv2
-
-        methods = ["apriltag", "subpix"] if corner_refinement == "auto" else [corner_refinement]
-        if any(m not in CORNER_REFINEMENT for m in methods):
+        if corner_refinement != "auto" and corner_refinement not in CORNER_REFINEMENT:
             raise InputError(f"unknown corner refinement {corner_refinement!r} "
                              f"(auto | {' | '.join(CORNER_REFINEMENT)})")
-        self._detectors = []
-        for m in methods:
-            params = cv2.aruco.DetectorParameters()
-            params.cornerRefinementMethod = CORNER_REFINEMENT[m]
-            params.cornerRefinementWinSize = 3
-            params.cornerRefinementMaxIterations = 50
-            params.cornerRefinementMinAccuracy = 0.01
-            self._detectors.append(cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params))
+        self.auto = corner_refinement == "auto"
+        self._find = self._detector(dictionary, "subpix" if self.auto else corner_refinement)
+        self._refine = self._detector(dictionary, "apriltag") if self.auto else None
+
+    @staticmethod
+    def _detector(dictionary: str, method: str):
+        import cv2
+
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = CORNER_REFINEMENT[method]
+        params.cornerRefinementWinSize = 3
+        params.cornerRefinementMaxIterations = 50
+        params.cornerRefinementMinAccuracy = 0.01
+        return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), params)
 
     def detect(self, gray: np.ndarray) -> list[tuple[np.ndarray, int]]:
-        found: dict[int, np.ndarray] = {}
-        for det in self._detectors:
-            corners, ids, _ = det.detectMarkers(gray)
-            if ids is None:
-                continue
-            for c, i in zip(corners, ids.ravel()):
-                found.setdefault(int(i), c.reshape(4, 2).astype(np.float64))
-        return [(c, i) for i, c in found.items()]
+        corners, ids, _ = self._find.detectMarkers(gray)
+        if ids is None:
+            return []
+        out = []
+        for c, marker_id in zip(corners, ids.ravel()):
+            c = c.reshape(4, 2).astype(np.float64)
+            if self.auto:
+                c = self._refit(gray, c, int(marker_id))
+            out.append((c, int(marker_id)))
+        return out
+
+    def _refit(self, gray: np.ndarray, corners: np.ndarray, marker_id: int) -> np.ndarray:
+        h, w = gray.shape
+        side = np.ptp(corners, axis=0).max()
+        lo = np.maximum(np.floor(corners.min(axis=0) - side).astype(int), 0)
+        hi = np.minimum(np.ceil(corners.max(axis=0) + side).astype(int), [w, h])
+        crop = np.ascontiguousarray(gray[lo[1]:hi[1], lo[0]:hi[0]])
+        found, ids, _ = self._refine.detectMarkers(crop)
+        if ids is None:
+            return corners
+        for c, i in zip(found, ids.ravel()):
+            c = c.reshape(4, 2).astype(np.float64) + lo
+            # the same marker, not a neighbour: corners within a quarter of its side
+            if int(i) == marker_id and np.abs(c - corners).max() < 0.25 * side:
+                return c
+        return corners
 
 
 def make_detector(dictionary: str, corner_refinement: str = "auto") -> MarkerDetector:

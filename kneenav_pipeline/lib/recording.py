@@ -11,6 +11,7 @@ the 4-byte depth-units trailer, and compressed images of the 2.59 recorder. Bad 
 
 from __future__ import annotations
 
+import functools
 import logging
 import re
 import struct
@@ -174,7 +175,10 @@ def _decode_color(msg, path: Path) -> np.ndarray:
     ch, bgr = COLOR_ENCODINGS[enc]
     data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data, np.uint8)
     img = data.reshape(msg.height, msg.step)[:, : msg.width * ch].reshape(msg.height, msg.width, ch)[..., :3]
-    return img[..., ::-1].copy() if bgr else img.copy()
+    if bgr:
+        return img[..., ::-1].copy()
+    # a packed rgb8 frame is used as is: the message owns a fresh buffer, so no copy is needed
+    return img if img.flags.c_contiguous else img.copy()
 
 
 def _decode_depth(msg, path: Path) -> np.ndarray:
@@ -203,6 +207,7 @@ def _kv_string(text: str) -> dict[str, str]:
     return out
 
 
+@functools.lru_cache(maxsize=1)
 def _typestores():
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
