@@ -50,11 +50,12 @@ def test_cli_materialize_session(sim_bag, tmp_path, capsys):
     shutil.copytree(src, root)
     env = {k: v for k, v in os.environ.items() if k not in ("DAGSTER_HOME", "KNEENAV_DATA")}
     proc = subprocess.run([sys.executable, "-m", "kneenav_pipeline", "--data", str(root), "materialize",
-                           "--session", "s01", "--select", "recording,frames"],
+                           "--session", "s01", "--select", "recording,frames,marker_poses,inpainted_frames"],
                           capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "materializing recording,frames [s01]" in proc.stdout
-    assert (root / "out" / "tables" / "frames" / "s01.parquet").exists()
+    assert "materializing recording,frames,marker_poses,inpainted_frames [s01]" in proc.stdout
+    for asset in ("frames", "marker_poses", "inpainted_frames"):
+        assert (root / "out" / "tables" / asset / "s01.parquet").exists()
     assert (root / ".dagster" / "dagster.yaml").exists()          # DAGSTER_HOME defaults to <data>/.dagster
     capsys.readouterr()
     assert main(["--data", str(root), "results", "--json", "-"]) == 0
