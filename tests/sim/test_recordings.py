@@ -3,6 +3,7 @@
 import hashlib
 import json
 import struct
+import time
 from pathlib import Path
 
 import numpy as np
@@ -39,10 +40,18 @@ def _playback(path: Path):
             sensor.start(queue)
             started.append(sensor)
     out["t_depth_to_color_m"] = np.array(out["depth_profile"].get_extrinsics_to(out["color_profile"]).translation)
-    while True:
-        ok, f = queue.try_wait_for_frame(2000)
+    playback = dev.as_playback()
+    start = time.monotonic()
+    got_any = False
+    while time.monotonic() - start < 300:
+        ok, f = queue.try_wait_for_frame(500)
         if not ok:
-            break
+            # a busy machine may start playback late: stop once playback has run and ended
+            stopped = playback.current_status() == rs.playback_status.stopped
+            if stopped and (got_any or time.monotonic() - start > 30):
+                break
+            continue
+        got_any = True
         if f.get_profile().stream_type() == rs.stream.depth:
             out["depth_frames"].add(f.get_frame_number())
             out["depth_images"][f.get_frame_number()] = np.asanyarray(f.get_data()).copy()
