@@ -26,6 +26,7 @@ def _playback(path: Path):
     queue = rs.frame_queue(100_000, keep_frames=True)
     out = {"depth_frames": set(), "color_frames": set(), "depth_images": {}}
     started = []
+    dev.as_playback().pause()
     for sensor in dev.query_sensors():
         profiles = [p for p in sensor.get_stream_profiles() if p.stream_type() in (rs.stream.depth, rs.stream.color)]
         for p in profiles:
@@ -39,6 +40,7 @@ def _playback(path: Path):
             sensor.open(profiles)
             sensor.start(queue)
             started.append(sensor)
+    dev.as_playback().resume()       # paused until every sensor streams: no frame is lost at the start
     out["t_depth_to_color_m"] = np.array(out["depth_profile"].get_extrinsics_to(out["color_profile"]).translation)
     playback = dev.as_playback()
     start = time.monotonic()
