@@ -4,9 +4,11 @@ simulate:
   subjects: 3
   seconds: 3.0
   sensor: {color_width: 640, color_height: 360, depth_width: 424, depth_height: 240, fps: 30}
+  scene: {manual_label_every: 2}
 segmentation:
   batch_size: 4
   trials: 2
-  search_space: {epochs: [2], input_size: [[128, 160]], decoder_filters: [16]}
+  search_space: {epochs: [4], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [3.0e-4, 1.0e-3]}
+  propagation: {epochs: 8, min_steps: 120, input_size: [128, 160]}
 landmarks:
   trials: 1

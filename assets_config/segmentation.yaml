@@ -12,3 +12,12 @@ search_space:
   freeze_encoder: [false, true]
   decoder_filters: [16, 32]
   input_size: [[256, 320]]
+propagation:            # the thesis's semi-supervised labels, one model per bone instance (session)
+  frames_per_instance: 100   # K manual frames, spread evenly over the session
+  holdout_every: 5           # every 5th manual frame is held out to measure agreement (0: none)
+  epochs: 12
+  min_steps: 300           # fitting one instance from few frames needs steps, not epochs
+  learning_rate: 1.0e-3
+  decoder_filters: 16
+  input_size: [256, 320]
+overlays: 6             # bone_masks: prediction-vs-label overlay PNGs per session

@@ -105,6 +105,17 @@ class SearchSpace(_Params):
     input_size: list[list[int]] = [[256, 320]]
 
 
+class PropagationParams(_Params):
+    """The thesis's semi-supervised labelling: a model fitted to one bone instance's labels."""
+    frames_per_instance: int = Field(100, ge=1, description="K manual frames per session, spread over time")
+    holdout_every: int = Field(5, ge=0, description="every n-th manual frame is held out for agreement; 0: none")
+    epochs: int = Field(12, ge=1)
+    min_steps: int = Field(300, ge=1, description="at least this many optimizer steps (more epochs when K is small)")
+    learning_rate: float = Field(1e-3, gt=0)
+    decoder_filters: Literal[16, 32] = 16
+    input_size: list[int] = Field(default=[256, 320], min_length=2, max_length=2)
+
+
 class SegmentationParams(_Params):
     batch_size: int = Field(10, ge=1)
     seed: int = 0
@@ -113,6 +124,8 @@ class SegmentationParams(_Params):
     search_space: SearchSpace = SearchSpace()
     augment: bool = True
     vgg11_weights: str | None = Field(None, description="torchvision-format VGG11 state dict file")
+    propagation: PropagationParams = PropagationParams()
+    overlays: int = Field(6, ge=0, description="bone_masks: overlay PNGs per session")
 
 
 # ---------------------------------------------------------------- registration

@@ -50,9 +50,10 @@ def _widen_pipe(stream, nbytes: int) -> None:
         pass  # not Linux, or above /proc/sys/fs/pipe-max-size: the default pipe works, slower
 
 
-def _kept_slot(k: int, src_fps: float, fps: float) -> int:
-    # FFmpeg's fps filter (rounding "near") emits for output k the last input frame whose time
-    # is at most (k + 0.5) / fps (checked frame by frame against the source in the tests).
+def kept_source_frame(k: int, src_fps: float, fps: float) -> int:
+    """Index of the source frame FFmpeg's fps filter keeps as output ``k`` (for a recording
+    without drops: its frame number). The filter (rounding "near") emits for output k the last
+    input frame whose time is at most (k + 0.5) / fps (checked frame by frame in the tests)."""
     return int(np.floor((k + 0.5) * src_fps / fps + 1e-9))
 
 
@@ -120,8 +121,8 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
         try:
             for raw in _slot_stream(rec.iter_color(), src_fps, slots):
                 proc.stdin.write(raw)
-                while _kept_slot(queued, src_fps, fps) < len(slots):
-                    todo.put((queued, slots[_kept_slot(queued, src_fps, fps)][1]))
+                while kept_source_frame(queued, src_fps, fps) < len(slots):
+                    todo.put((queued, slots[kept_source_frame(queued, src_fps, fps)][1]))
                     queued += 1
                 if progress:
                     progress(1)
@@ -133,7 +134,7 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
             drain.join()
         written = sorted((work / "color").glob(f"*.{ext}"))
         for k in range(queued, len(written)):      # outputs past the last slot: the last frame
-            todo.put((k, slots[min(_kept_slot(k, src_fps, fps), len(slots) - 1)][1]))
+            todo.put((k, slots[min(kept_source_frame(k, src_fps, fps), len(slots) - 1)][1]))
         todo.put(None)
         worker.join()
         if proc.returncode != 0:
@@ -143,7 +144,7 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
             raise failure[0]
         rows = []
         for k, path in enumerate(written):
-            number, t_ns = slots[min(_kept_slot(k, src_fps, fps), len(slots) - 1)]
+            number, t_ns = slots[min(kept_source_frame(k, src_fps, fps), len(slots) - 1)]
             rows.append({"frame_index": k, "color_frame_number": number, "color_t_ns": t_ns,
                          "color_path": f"color/{path.name}", **depth_rows[k]})
         for sub in ("color", "depth"):

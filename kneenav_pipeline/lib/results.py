@@ -31,6 +31,22 @@ def _frame_count(layout: DataLayout, session: str) -> int | None:
     return pq.ParquetFile(path).metadata.num_rows
 
 
+def _segmentation_scores(layout: DataLayout, session: str) -> dict[str, dict]:
+    """{bone: {seg_iou_median, seg_dice_median}} from the bone_masks table, when it exists."""
+    path = layout.table_path("bone_masks", session)
+    if not path.exists():
+        return {}
+    import pandas as pd
+
+    table = pd.read_parquet(path)
+    out = {}
+    for bone in BONES:
+        if f"iou_{bone}" in table and table[f"iou_{bone}"].notna().any():
+            out[bone] = {"seg_iou_median": float(table[f"iou_{bone}"].median()),
+                         "seg_dice_median": float(table[f"dice_{bone}"].median())}
+    return out
+
+
 def build_result_table(layout: DataLayout) -> dict:
     """Rows for test sessions (all sessions when none has role test), per bone."""
     manifests = []
@@ -43,10 +59,12 @@ def build_result_table(layout: DataLayout) -> dict:
     rows = []
     for m in evaluated:
         frames = _frame_count(layout, m.session)
+        seg = _segmentation_scores(layout, m.session)
         for bone in BONES:
             row = {"session": m.session, "subject": m.subject, "role": m.role, "bone": bone}
             row.update({f: None for f in ROW_FIELDS})
             row["frames"] = frames
+            row.update(seg.get(bone, {}))
             row["landmarks"] = {}
             rows.append(row)
     return {"rows": rows}

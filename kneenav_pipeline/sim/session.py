@@ -98,7 +98,12 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
     lamp = scene.target() + 900.0 * scene.look.light_dir
     frame_rows, lm_rows, marker_rows = [], [], []
     device = DeviceInfo(name="Intel RealSense D435I", serial=f"{abs(spec.seed) % 10**12:012d}")
-    manual_step = 3 * params.scene.manual_label_every * max(1, sensor.fps // 30)
+    # Annotators label the exported 10 fps frames: every manual_label_every-th of them, named by
+    # the recording's frame number (the identity of a frame whatever fps the ingest uses).
+    from ..lib.frames import kept_source_frame
+
+    n_kept = int(np.ceil(n_frames * 10.0 / sensor.fps))
+    manual_frames = {kept_source_frame(k, sensor.fps, 10.0) for k in range(0, n_kept, params.scene.manual_label_every)}
     sheet_at = set(np.linspace(0, n_frames - 1, min(6, n_frames)).round().astype(int).tolist())
     sheet = []
     with RealSenseBagWriter(tmp_bag, depth=sensor.depth, color=sensor.color, fps=sensor.fps,
@@ -124,7 +129,7 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
             if i in sheet_at:
                 sheet.append((i, rgb, depth_raw, mask))
             _write_png(masks_dir / f"{i:06d}.png", mask)
-            if i % manual_step == 0:
+            if i in manual_frames:
                 _write_png(manual_dir / f"{i:06d}.png", _annotator_noise(mask, frame_rng))
             T_cam_world = invert_T(T_world_cam)
             row = {"frame_number": i, "t_ns": t_ns, "flexion_deg": scene.flexion_deg(t),

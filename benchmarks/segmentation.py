@@ -1,0 +1,163 @@
+"""`kneenav bench segmentation`: inference speed per runtime, and accuracy on a simulated cohort.
+
+1. Speed: frames per second of UNet11 inference at the default input size (assets_config
+   segmentation.yaml: the first search-space input size, 16 and 32 decoder filters) for eager
+   PyTorch (NCHW), channels-last, and torch.compile (inductor) on channels-last, in one run,
+   ``repeats`` timed batches each after warm-up; the output difference against eager (max
+   absolute probability difference, share of pixels whose class differs).
+2. Accuracy: the test sessions' ``bone_masks`` medians (IoU, Dice per bone, against the
+   simulator's ground truth) of a data root where the segmentation stage has run (``kneenav demo``
+   makes one), beside the thesis's numbers on real unseen knees.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "RESULTS.md"
+THESIS = {"femur": "IoU 0.794 / 0.854, Dice 0.885 / 0.921", "tibia": "IoU 0.610 / 0.689, Dice 0.758 / 0.816"}
+
+
+def _load_ingest_helpers():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_ingest_helpers", Path(__file__).with_name("ingest.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _time(fn, x, repeats: int) -> list[float]:
+    import torch
+
+    with torch.inference_mode():
+        for _ in range(2):
+            fn(x)
+        out = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn(x)
+            out.append(time.perf_counter() - t)
+    return out
+
+
+def speed_rows(input_size: tuple[int, int], batch: int, repeats: int, progress=print) -> list[dict]:
+    import torch
+
+    from kneenav_pipeline.lib.segmentation.model import UNet11
+
+    rows = []
+    torch.manual_seed(0)
+    x = torch.randn(batch, 3, *input_size)
+    for filters in (16, 32):
+        model = UNet11(num_filters=filters).eval()
+        with torch.inference_mode():
+            ref = model.probabilities(model(x))
+        variants = [("eager (NCHW)", model, x)]
+        cl_model = UNet11(num_filters=filters).eval()
+        cl_model.load_state_dict(model.state_dict())
+        cl_model = cl_model.to(memory_format=torch.channels_last)
+        x_cl = x.contiguous(memory_format=torch.channels_last)
+        variants.append(("channels-last", cl_model, x_cl))
+        try:
+            compiled = torch.compile(cl_model, mode="max-autotune-no-cudagraphs", dynamic=False)
+            variants.append(("torch.compile + channels-last", compiled, x_cl))
+        except Exception as e:  # noqa: BLE001  (recorded in the table, not hidden)
+            rows.append({"filters": filters, "runtime": "torch.compile", "note": f"unavailable: {e}"})
+        for name, m, inp in variants:
+            progress(f"{filters} filters, {name}")
+            try:
+                secs = _time(lambda t: m(t), inp, repeats)
+            except Exception as e:  # noqa: BLE001
+                rows.append({"filters": filters, "runtime": name, "note": f"failed: {str(e).splitlines()[0]}"})
+                continue
+            with torch.inference_mode():
+                prob = model.probabilities(m(inp)).contiguous()
+            fps = [batch / s for s in secs]
+            rows.append({"filters": filters, "runtime": name,
+                         "frames/s median (IQR)": f"{np.median(fps):.2f} ({np.percentile(fps, 25):.2f}-"
+                                                  f"{np.percentile(fps, 75):.2f})",
+                         "ms/frame median": 1000 * np.median(secs) / batch,
+                         "speed-up vs eager": None,
+                         "max |dp| vs eager": float((prob - ref).abs().max()),
+                         "class differs (% px)": 100 * float((prob.argmax(1) != ref.argmax(1)).float().mean())})
+        eager = next(r["ms/frame median"] for r in rows if r.get("filters") == filters and r["runtime"].startswith("eager"))
+        for r in rows:
+            if r.get("filters") == filters and "ms/frame median" in r:
+                r["speed-up vs eager"] = eager / r["ms/frame median"]
+    return rows
+
+
+def accuracy_rows(data_root: Path) -> list[dict]:
+    import pandas as pd
+
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.manifest import load_manifest
+
+    layout = DataLayout(data_root)
+    rows = []
+    for s in layout.session_keys():
+        m = load_manifest(layout.manifest_path(s))
+        path = layout.table_path("bone_masks", s)
+        if m.role != "test" or not path.exists():
+            continue
+        t = pd.read_parquet(path)
+        for bone in ("femur", "tibia"):
+            if f"iou_{bone}" not in t:
+                continue
+            iou, dice = t[f"iou_{bone}"].dropna(), t[f"dice_{bone}"].dropna()
+            rows.append({"session": s, "subject": m.subject, "bone": bone, "frames": len(iou),
+                         "IoU median (IQR)": f"{iou.median():.3f} ({iou.quantile(.25):.3f}-{iou.quantile(.75):.3f})",
+                         "Dice median": f"{dice.median():.3f}", "reference": str(t["reference"].dropna().iloc[0]),
+                         "model": str(t["model_version"].iloc[0]), "thesis (2 real unseen knees)": THESIS[bone]})
+    return rows
+
+
+def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS, data: str | None = None,
+        batch: int = 4, progress=print) -> str:
+    import pandas as pd
+    import torch
+
+    from kneenav_pipeline.config import load_stage_params
+
+    seg = load_stage_params("segmentation")
+    input_size = tuple(seg.search_space.input_size[0])
+    speed = speed_rows(input_size, batch, repeats, progress)
+    root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
+    acc = accuracy_rows(root) if root.is_dir() else []
+    parts = [
+        "## Segmentation (`kneenav bench segmentation`)",
+        "",
+        f"Command: `kneenav bench segmentation --repeats {repeats}`; date {date.today()}; machine: "
+        f"{platform.machine()} with {os.cpu_count()} cores, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads), device cpu.",
+        "",
+        f"### Inference speed: UNet11 at {input_size[0]}x{input_size[1]} (the default input size), batches of "
+        f"{batch}, {repeats} timed batches after 2 warm-ups",
+        "",
+        pd.DataFrame(speed).to_markdown(index=False, floatfmt=".3g"),
+        "",
+        "Output difference: maximum absolute difference of the softmax probabilities against eager, and the "
+        "share of pixels whose argmax class differs.",
+        "",
+        f"### Accuracy on a simulated cohort (test sessions of `{root}`)",
+        "",
+    ]
+    if acc:
+        parts += [pd.DataFrame(acc).to_markdown(index=False), "",
+                  "Trained at demo scale on 2 CPU cores (`kneenav demo`: leave-one-subject-out search, final "
+                  "model on the train-role subjects, tested on the unseen subject); random initialisation "
+                  "(no ImageNet weights can be downloaded here). The thesis's numbers are on real cadaver "
+                  "knees with ImageNet VGG11 weights: not the same task, shown for scale."]
+    else:
+        parts += [f"No test session with bone masks under {root}: run `kneenav demo` first."]
+    md = "\n".join(parts) + "\n"
+    _load_ingest_helpers().write_section(Path(results), "segmentation", md)
+    return md

@@ -1,0 +1,163 @@
+"""The segmentation stage's per-session work, Dagster-free: label propagation and bone masks.
+
+Frames are the ``inpainted_frames`` images; labels are (H,W) uint8 masks (0 background, 1 femur,
+2 tibia) written as PNG under ``out/<asset>/<session>/NNNNNN.png`` (NNNNNN = frame_index).
+References for metrics: the simulator's ground-truth masks when the session has them (named by
+recording frame number), else the session's manual labels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import atomic_path
+from ..errors import InputError
+from ..layout import DataLayout
+from .labels import load_label, read_manual_labels, read_mask_png
+from .metrics import iou_dice
+from .search import split_for_propagation
+from .train import Sample, TrainConfig, predict, read_rgb, train_model
+
+
+def write_mask_png(path: Path, mask: np.ndarray) -> None:
+    import cv2
+
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), mask.astype(np.uint8)):
+            raise OSError(f"cannot write {path}")
+
+
+def truth_masks(layout: DataLayout, session: str) -> dict[int, Path]:
+    """{recording frame number: simulator ground-truth mask path}; empty for real sessions."""
+    d = layout.sim_ground_truth_dir(session) / "masks"
+    return {int(p.stem): p for p in d.glob("*.png")} if d.is_dir() else {}
+
+
+def _bone_scores(pred: np.ndarray, ref: np.ndarray, prefix: str) -> dict:
+    s = iou_dice(pred, ref)
+    return {f"{prefix}iou_femur": s[1][0], f"{prefix}dice_femur": s[1][1],
+            f"{prefix}iou_tibia": s[2][0], f"{prefix}dice_tibia": s[2][1]}
+
+
+def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: TrainConfig, *, k: int,
+                     holdout_every: int, min_steps: int = 1, vgg11_weights: str | None = None,
+                     device: str = "auto", log=print):
+    """The thesis's semi-supervised labels for one session (bone instance).
+
+    Picks up to ``k`` manual frames spread over time (every ``holdout_every``-th manual frame held
+    out), trains a model on them that deliberately fits this instance, predicts every frame.
+    Manual frames keep their manual label. Returns (per-frame table, summary dict).
+    """
+    import pandas as pd
+
+    manual = read_manual_labels(layout.manual_labels_dir(session))
+    if not manual:
+        raise InputError(f"session {session} has no manual labels in {layout.manual_labels_dir(session)}")
+    number_of = dict(zip(frames["frame_index"].astype(int), frames["color_frame_number"].astype(int)))
+    index_of = {n: i for i, n in number_of.items()}
+    labelled = {index_of[n]: v for n, v in manual.items() if n in index_of}
+    if not labelled:
+        raise InputError(f"session {session}: none of its {len(manual)} manual labels names a frame of the "
+                         f"frames asset (labels are named by the recording's color frame number)")
+    img_dir = layout.asset_dir("inpainted_frames", session)
+    path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
+    train_idx, held = split_for_propagation(list(labelled), k, holdout_every)
+    train = [Sample(img_dir / path_of[i], labelled[i], f"{session}/{i}") for i in train_idx]
+    steps_per_epoch = -(-len(train) // cfg.batch_size)
+    cfg = replace(cfg, epochs=max(cfg.epochs, -(-min_steps // steps_per_epoch)))
+    log(f"{session}: {len(manual)} manual labels, {len(train)} used for training ({cfg.epochs} epochs), "
+        f"{len(held)} held out")
+    result = train_model(train, cfg, vgg11_weights=vgg11_weights, device=device, log=log)
+    truth = truth_masks(layout, session)
+    out_dir = layout.asset_dir("propagated_labels", session)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    order = sorted(path_of)
+    for start in range(0, len(order), 16):
+        chunk = order[start: start + 16]
+        imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
+        for i, pred in zip(chunk, predict(result.model, imgs, cfg.input_size)):
+            manual_mask = load_label(labelled[i]) if i in labelled else None
+            final = manual_mask if manual_mask is not None else pred
+            name = f"{i:06d}.png"
+            write_mask_png(out_dir / name, final)
+            row = {"frame_index": i, "color_frame_number": number_of[i], "label_path": name,
+                   "source": "manual" if manual_mask is not None else "propagated", "held_out": i in held,
+                   "femur_px": int((final == 1).sum()), "tibia_px": int((final == 2).sum())}
+            if i in held:
+                row.update(_bone_scores(pred, manual_mask, "agree_"))
+            if number_of[i] in truth:
+                row.update(_bone_scores(final, read_mask_png(truth[number_of[i]]), "truth_"))
+            rows.append(row)
+    keep = {r["label_path"] for r in rows}
+    for f in out_dir.glob("*.png"):
+        if f.name not in keep:
+            f.unlink()
+    table = pd.DataFrame(rows)
+    summary = {"manual_labels": len(manual), "trained_on": len(train), "held_out": len(held),
+               "train_seconds": round(result.seconds, 1), "final_loss": result.history[-1]["loss"]}
+    for col in [c for c in table.columns if c.startswith(("agree_iou", "truth_iou"))]:
+        sel = table[col] if col.startswith("agree_") else table.loc[table["source"] == "propagated", col]
+        summary[f"{col}_median"] = float(sel.median()) if sel.notna().any() else None
+    return table, summary
+
+
+def session_samples(layout: DataLayout, session: str, labels_table, inpainted) -> list[Sample]:
+    """Training samples of a session: its inpainted frames with their propagated labels."""
+    img_dir = layout.asset_dir("inpainted_frames", session)
+    lab_dir = layout.asset_dir("propagated_labels", session)
+    path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
+    return [Sample(img_dir / path_of[int(r.frame_index)], lab_dir / r.label_path, f"{session}/{r.frame_index}")
+            for r in labels_table.itertuples(index=False) if int(r.frame_index) in path_of]
+
+
+def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, model, cfg: TrainConfig, *,
+                       overlays: int = 6, log=print):
+    """Masks for every frame with ``model``; per-frame stats and metrics against the reference
+    (simulator truth, else manual labels), overlays for ``overlays`` frames, a box plot."""
+    import cv2
+    import pandas as pd
+
+    from .metrics import boxplot_png, overlay
+
+    number_of = dict(zip(frames["frame_index"].astype(int), frames["color_frame_number"].astype(int)))
+    truth = truth_masks(layout, session)
+    manual = {} if truth else read_manual_labels(layout.manual_labels_dir(session))
+    img_dir = layout.asset_dir("inpainted_frames", session)
+    out_dir = layout.asset_dir("bone_masks", session)
+    (out_dir / "overlays").mkdir(parents=True, exist_ok=True)
+    path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
+    order = sorted(path_of)
+    show = set(np.unique(np.round(np.linspace(0, len(order) - 1, min(overlays, len(order)))).astype(int)).tolist()) \
+        if overlays and order else set()
+    rows = []
+    for start in range(0, len(order), 16):
+        chunk = order[start: start + 16]
+        imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
+        for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size))):
+            name = f"{i:06d}.png"
+            write_mask_png(out_dir / name, pred)
+            n = number_of.get(i, -1)
+            ref, kind = None, None
+            if n in truth:
+                ref, kind = read_mask_png(truth[n]), "truth"
+            elif n in manual:
+                ref, kind = load_label(manual[n]), "manual"
+            row = {"frame_index": i, "color_frame_number": n, "mask_path": name, "femur_px": int((pred == 1).sum()),
+                   "tibia_px": int((pred == 2).sum()), "reference": kind}
+            if ref is not None:
+                row.update(_bone_scores(pred, ref, ""))
+            if start + j in show:
+                with atomic_path(out_dir / "overlays" / name) as tmp:
+                    cv2.imwrite(str(tmp), np.ascontiguousarray(overlay(rgb, pred, ref)[..., ::-1]))
+            rows.append(row)
+        log(f"{session}: {min(start + 16, len(order))}/{len(order)} frames segmented")
+    table = pd.DataFrame(rows)
+    if "iou_femur" in table:
+        long = pd.concat([pd.DataFrame({"session": session, "bone": b, "iou": table[f"iou_{b}"],
+                                        "dice": table[f"dice_{b}"]}) for b in ("femur", "tibia")])
+        boxplot_png(long, out_dir / "metrics.png", f"{session}: IoU and Dice per frame vs {table['reference'].dropna().iloc[0]}")
+    return table

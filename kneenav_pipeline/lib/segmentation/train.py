@@ -1,0 +1,302 @@
+"""Training, prediction and checkpoints of the bone segmentation network.
+
+Loss CE + (1 - soft Dice) over the softmax classes (the thesis's), Adam, albumentations
+augmentation, deterministic for a seed (torch, numpy and albumentations seeded; one process).
+Images are resized to the configured input size (H, W; multiples of 32) and normalised with the
+ImageNet statistics the VGG11 encoder expects; predictions are resized back to the frame.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 4
+    learning_rate: float = 1e-4
+    dropout: float = 0.0
+    freeze_encoder: bool = False
+    decoder_filters: int = 16
+    input_size: tuple[int, int] = (256, 320)     # (H, W) px, multiples of 32
+    batch_size: int = 10
+    seed: int = 0
+    augment: bool = True
+    num_classes: int = 3
+
+    def __post_init__(self):
+        h, w = self.input_size
+        if h % 32 or w % 32 or h <= 0 or w <= 0:
+            raise InputError(f"input size {self.input_size} must be positive multiples of 32")
+        object.__setattr__(self, "input_size", (int(h), int(w)))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["input_size"] = list(self.input_size)
+        return d
+
+
+@dataclass
+class Sample:
+    image: Path                     # RGB frame (png/jpg)
+    label: Path | np.ndarray        # (H,W) uint8 mask or its PNG path
+    key: str = ""                   # "session/frame_index", for reports
+
+
+@dataclass
+class TrainResult:
+    model: object
+    history: list[dict] = field(default_factory=list)   # per epoch: loss, val metrics, seconds
+    seconds: float = 0.0
+
+
+def resolve_device(device: str = "auto") -> str:
+    """"auto" -> "cuda" when torch sees a GPU, else "cpu"."""
+    import torch
+
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise InputError("device cuda requested but torch sees no GPU")
+    return device
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(f"frame {path} cannot be read as an image")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def _label_array(label) -> np.ndarray:
+    from .labels import load_label
+
+    return load_label(label)
+
+
+def fingerprint(samples: list[Sample]) -> str:
+    """SHA-256 over the training data: every image's and label's bytes, in order."""
+    h = hashlib.sha256()
+    for s in samples:
+        h.update(Path(s.image).read_bytes())
+        h.update(s.label.tobytes() if isinstance(s.label, np.ndarray) else Path(s.label).read_bytes())
+    return h.hexdigest()
+
+
+def code_version() -> str:
+    """Hash of the segmentation source files: a checkpoint says which code trained it."""
+    h = hashlib.sha256()
+    for p in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _augmenter(cfg: TrainConfig):
+    import albumentations as A
+
+    if not cfg.augment:
+        return None
+    return A.Compose([
+        A.HorizontalFlip(p=0.5),
+        A.Affine(translate_percent=(-0.08, 0.08), scale=(0.85, 1.15), rotate=(-15, 15), p=0.7),
+        A.RandomBrightnessContrast(brightness_limit=0.2, contrast_limit=0.2, p=0.5),
+    ], seed=cfg.seed)
+
+
+def to_tensor(rgb: np.ndarray, size: tuple[int, int]):
+    """(H,W,3) uint8 -> (3,h,w) float tensor resized to ``size`` and ImageNet-normalised."""
+    import cv2
+    import torch
+
+    from .model import IMAGENET_MEAN, IMAGENET_STD
+
+    h, w = size
+    x = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    x = (x - np.array(IMAGENET_MEAN, np.float32)) / np.array(IMAGENET_STD, np.float32)
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+
+
+class _Dataset:
+    def __init__(self, samples: list[Sample], cfg: TrainConfig, augment: bool):
+        self.samples, self.cfg = samples, cfg
+        self.aug = _augmenter(cfg) if augment else None
+
+    def __len__(self):
+        return len(self.samples)
+
+    def __getitem__(self, i):
+        import cv2
+        import torch
+
+        s = self.samples[i]
+        rgb, label = read_rgb(s.image), _label_array(s.label)
+        if label.shape != rgb.shape[:2]:
+            label = cv2.resize(label, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
+        h, w = self.cfg.input_size
+        rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        label = cv2.resize(label, (w, h), interpolation=cv2.INTER_NEAREST)
+        if self.aug is not None:
+            out = self.aug(image=rgb, mask=label)
+            rgb, label = out["image"], out["mask"]
+        return to_tensor(rgb, (h, w)), torch.from_numpy(label.astype(np.int64))
+
+
+def dice_ce_loss(logits, target, num_classes: int):
+    """CE + (1 - mean soft Dice over classes), the thesis's loss."""
+    import torch.nn.functional as F
+
+    ce = F.cross_entropy(logits, target)
+    prob = logits.softmax(1)
+    onehot = F.one_hot(target, num_classes).permute(0, 3, 1, 2).to(prob.dtype)
+    inter = (prob * onehot).sum((0, 2, 3))
+    denom = prob.sum((0, 2, 3)) + onehot.sum((0, 2, 3))
+    dice = (2 * inter + 1.0) / (denom + 1.0)
+    return ce + (1 - dice.mean())
+
+
+def build_model(cfg: TrainConfig, vgg11_weights: str | None = None, head: str = "softmax"):
+    from .model import UNet11, load_vgg11_weights
+
+    model = UNet11(num_classes=cfg.num_classes, num_filters=cfg.decoder_filters, dropout=cfg.dropout,
+                   freeze_encoder=cfg.freeze_encoder, head=head)
+    if vgg11_weights:
+        try:
+            load_vgg11_weights(model, vgg11_weights)
+        except ValueError as e:
+            raise InputError(str(e)) from None
+    return model
+
+
+def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | None = None,
+                vgg11_weights: str | None = None, device: str = "auto", log=print) -> TrainResult:
+    """Train a UNet11 on ``train``; evaluate on ``val`` after each epoch when given.
+
+    ``log(str)`` receives per-step progress and per-epoch metrics.
+    """
+    import torch
+
+    if not train:
+        raise InputError("no training samples")
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    dev = resolve_device(device)
+    model = build_model(cfg, vgg11_weights).to(dev)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate)
+    ds = _Dataset(train, cfg, augment=cfg.augment)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    loader = torch.utils.data.DataLoader(ds, batch_size=min(cfg.batch_size, len(ds)), shuffle=True,
+                                         generator=gen, num_workers=0, drop_last=False)
+    result = TrainResult(model)
+    t_start = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        model.train()
+        t0, losses = time.perf_counter(), []
+        for step, (x, y) in enumerate(loader):
+            x, y = x.to(dev), y.to(dev)
+            opt.zero_grad(set_to_none=True)
+            loss = dice_ce_loss(model(x), y, cfg.num_classes)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            log(f"epoch {epoch + 1}/{cfg.epochs} step {step + 1}/{len(loader)} loss {losses[-1]:.4f}")
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "seconds": time.perf_counter() - t0}
+        if val:
+            entry.update(evaluate(model, val, cfg, device=dev))
+        log("epoch " + " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in entry.items()))
+        result.history.append(entry)
+    result.seconds = time.perf_counter() - t_start
+    return result
+
+
+def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, device: str | None = None,
+            batch_size: int = 8) -> list[np.ndarray]:
+    """(H,W) uint8 class masks for RGB frames, resized back to each frame's size."""
+    import cv2
+    import torch
+
+    dev = device or next(model.parameters()).device
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(images), batch_size):
+            chunk = images[i: i + batch_size]
+            x = torch.stack([to_tensor(im, input_size) for im in chunk]).to(dev)
+            prob = model.probabilities(model(x)).float().cpu().numpy()
+            for im, p in zip(chunk, prob):
+                h, w = im.shape[:2]
+                # resize probabilities, then argmax: smoother borders than resizing labels
+                up = np.stack([cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR) for c in p])
+                out.append(up.argmax(0).astype(np.uint8))
+    return out
+
+
+def evaluate(model, samples: list[Sample], cfg: TrainConfig, device=None) -> dict:
+    """Median IoU / Dice per bone over ``samples`` (metrics convention of :mod:`.metrics`)."""
+    import pandas as pd
+
+    from .metrics import metric_rows
+
+    imgs = [read_rgb(s.image) for s in samples]
+    preds = predict(model, imgs, cfg.input_size, device=device)
+    rows = pd.DataFrame(metric_rows(preds, [_label_array(s.label) for s in samples], range(len(samples))))
+    out = {}
+    for bone in ("femur", "tibia"):
+        sel = rows[rows["bone"] == bone]
+        out[f"{bone}_iou_median"] = float(sel["iou"].median()) if sel["iou"].notna().any() else float("nan")
+        out[f"{bone}_dice_median"] = float(sel["dice"].median()) if sel["dice"].notna().any() else float("nan")
+    vals = [v for k, v in out.items() if k.endswith("iou_median") and not np.isnan(v)]
+    out["bone_iou_mean"] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+def save_checkpoint(folder: Path, model, cfg: TrainConfig, *, metrics: dict, data_fingerprint: str,
+                    extra: dict | None = None) -> Path:
+    """``folder/model.pt`` (state dict) + ``folder/checkpoint.json`` (config, metrics, code version,
+    data fingerprint), written in a temporary folder and renamed into place (atomic)."""
+    import shutil
+    import tempfile
+
+    import torch
+
+    folder = Path(folder)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        torch.save(model.state_dict(), tmp / "model.pt")
+        meta = {"config": cfg.to_dict(), "metrics": metrics, "code_version": code_version(),
+                "data_fingerprint": data_fingerprint, "torch": torch.__version__,
+                "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **(extra or {})}
+        (tmp / "checkpoint.json").write_text(json.dumps(meta, indent=2, default=float) + "\n")
+        if folder.exists():
+            shutil.rmtree(folder)
+        tmp.rename(folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return folder
+
+
+def load_checkpoint(folder: Path, device: str = "auto"):
+    """(model, TrainConfig, metadata) from a folder written by :func:`save_checkpoint`."""
+    import torch
+
+    folder = Path(folder)
+    meta_path = folder / "checkpoint.json"
+    if not meta_path.is_file() or not (folder / "model.pt").is_file():
+        raise InputError(f"{folder} is not a segmentation checkpoint (model.pt + checkpoint.json)")
+    meta = json.loads(meta_path.read_text())
+    c = dict(meta["config"])
+    c["input_size"] = tuple(c["input_size"])
+    cfg = TrainConfig(**c)
+    model = build_model(cfg)
+    model.load_state_dict(torch.load(folder / "model.pt", map_location="cpu", weights_only=True))
+    return model.to(resolve_device(device)).eval(), cfg, meta

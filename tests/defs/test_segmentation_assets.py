@@ -1,0 +1,55 @@
+"""The segmentation stage end to end on a tiny ci cohort, through `kneenav materialize`."""
+
+import os
+import subprocess
+import sys
+
+import cv2
+import pandas as pd
+import pytest
+
+from kneenav_pipeline.sim.cohort import simulate_cohort
+from tests.sim.conftest import tiny_params
+
+SEG_ASSETS = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
+             "segmentation_model,bone_masks"
+
+
+@pytest.fixture(scope="module")
+def ci_cohort(tmp_path_factory):
+    root = tmp_path_factory.mktemp("seg_cohort")
+    simulate_cohort(root, tiny_params(subjects=3, seconds=1.0), seed=31)
+    return root
+
+
+def test_segmentation_stage_materializes_end_to_end(ci_cohort):
+    root = ci_cohort
+    env = {k: v for k, v in os.environ.items() if k not in ("DAGSTER_HOME", "KNEENAV_DATA")}
+    env["KNEENAV_PRESET"] = "ci"
+    proc = subprocess.run([sys.executable, "-m", "kneenav_pipeline", "--data", str(root), "materialize", "--all",
+                           "--select", SEG_ASSETS], capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    tables = root / "out" / "tables"
+    for s in ("s01", "s02", "s03"):
+        labels = pd.read_parquet(tables / "propagated_labels" / f"{s}.parquet")
+        frames = pd.read_parquet(tables / "frames" / f"{s}.parquet")
+        assert len(labels) == len(frames)
+        assert set(labels["source"]) == {"manual", "propagated"}
+        assert labels["truth_iou_femur"].notna().any()             # scored against the simulator's truth
+        assert labels["held_out"].any() and labels.loc[labels["held_out"], "agree_iou_femur"].notna().all()
+        for p in labels["label_path"]:
+            m = cv2.imread(str(root / "out" / "propagated_labels" / s / p), cv2.IMREAD_UNCHANGED)
+            assert m is not None and m.max() <= 2
+    search = pd.read_parquet(tables / "segmentation_search" / "all.parquet")
+    assert len(search) == 1 and search["folds"].iloc[0] == 2          # 2 training subjects: 2 folds
+    per_fold = pd.read_parquet(tables / "segmentation_search" / "per_fold.parquet")
+    assert set(per_fold["fold"]) == {"sub01", "sub02"}
+    model = pd.read_parquet(tables / "segmentation_model" / "all.parquet")
+    ckpt = root / "models" / "segmentation" / model["version"].iloc[0]
+    assert (ckpt / "model.pt").exists() and (ckpt / "checkpoint.json").exists()
+    masks = pd.read_parquet(tables / "bone_masks" / "s03.parquet")
+    assert len(masks) == len(pd.read_parquet(tables / "frames" / "s03.parquet"))
+    assert (masks["reference"] == "truth").all() and masks["model_version"].nunique() == 1
+    out = root / "out" / "bone_masks" / "s03"
+    assert (out / "metrics.png").exists() and len(list((out / "overlays").glob("*.png"))) == 2
+    assert all((out / p).exists() for p in masks["mask_path"])

@@ -1,0 +1,156 @@
+"""Segmentation library: the network, weight loading, metrics on hand-made masks, training that
+learns, deterministic seeds, checkpoints, labels (PNG and COCO), folds and frame picking."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from kneenav_pipeline.lib.errors import InputError
+from kneenav_pipeline.lib.segmentation.labels import read_coco, read_manual_labels
+from kneenav_pipeline.lib.segmentation.metrics import iou_dice
+from kneenav_pipeline.lib.segmentation.model import UNet11, load_vgg11_weights, vgg11_features
+from kneenav_pipeline.lib.segmentation.search import loso_folds, sample_configs, split_for_propagation
+from kneenav_pipeline.lib.segmentation.train import (Sample, TrainConfig, load_checkpoint, predict,
+                                                     save_checkpoint, train_model)
+
+
+@pytest.mark.parametrize("filters", [16, 32])
+def test_unet11_shapes_for_both_decoder_widths(filters):
+    m = UNet11(num_classes=3, num_filters=filters, dropout=0.5)
+    assert m(torch.zeros(2, 3, 64, 96)).shape == (2, 3, 64, 96)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        m(torch.zeros(1, 3, 60, 96))
+
+
+def test_frozen_encoder_and_sigmoid_head():
+    m = UNet11(num_classes=4, freeze_encoder=True, head="sigmoid")
+    assert not any(p.requires_grad for p in m.encoder.parameters())
+    assert all(p.requires_grad for p in m.final.parameters())
+    with torch.no_grad():
+        p = m.probabilities(m(torch.zeros(1, 3, 32, 32)))
+    assert p.shape == (1, 4, 32, 32) and float(p.min()) >= 0 and float(p.max()) <= 1
+
+
+def test_loads_a_torchvision_format_vgg11_state_dict(tmp_path):
+    torch.manual_seed(1)
+    donor = vgg11_features()
+    state = {f"features.{k}": v.clone() for k, v in donor.state_dict().items()}
+    state["classifier.0.weight"] = torch.zeros(4096, 25088)[:2]       # present in real files, ignored
+    path = tmp_path / "vgg11.pth"
+    torch.save(state, path)
+    m = UNet11(num_filters=16)
+    assert load_vgg11_weights(m, path) == 16
+    assert torch.equal(m.encoder[0].weight, donor[0].weight) and torch.equal(m.conv5[2].bias, donor[18].bias)
+    torch.save({"features.0.weight": torch.zeros(3)}, tmp_path / "bad.pth")
+    with pytest.raises(ValueError, match="not a torchvision vgg11 state dict"):
+        load_vgg11_weights(m, tmp_path / "bad.pth")
+    (tmp_path / "junk.pth").write_text("not torch")
+    with pytest.raises(ValueError, match="cannot be read by torch.load"):
+        load_vgg11_weights(m, tmp_path / "junk.pth")
+
+
+def test_iou_and_dice_on_hand_made_masks():
+    label = np.zeros((10, 10), np.uint8)
+    label[0:4, 0:5] = 1          # femur: 20 px
+    pred = np.zeros_like(label)
+    pred[0:4, 0:4] = 1           # 16 px inside the femur
+    pred[9, 9] = 2               # tibia predicted, absent from the label
+    s = iou_dice(pred, label)
+    assert s[1] == pytest.approx((16 / 20, 32 / 36))
+    assert s[2] == (0.0, 0.0)                      # absent but predicted -> 0
+    s = iou_dice(np.zeros_like(label), np.zeros_like(label))
+    assert np.isnan(s[1][0]) and np.isnan(s[2][1])  # absent and not predicted -> NaN (excluded)
+    with pytest.raises(ValueError):
+        iou_dice(pred, label[:5])
+
+
+def _toy_samples(tmp_path, n=4, size=(64, 96)):
+    """Frames of a bright disc (femur) and a square (tibia) on noise, with exact labels."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        img = rng.integers(0, 60, size=(*size, 3), dtype=np.uint8)
+        lab = np.zeros(size, np.uint8)
+        cx = 20 + 10 * i
+        cv2.circle(lab, (cx, 22), 12, 1, -1)
+        lab[40:58, 50 + 5 * i:70 + 5 * i] = 2
+        img[lab == 1] = (230, 220, 200)
+        img[lab == 2] = (200, 120, 90)
+        cv2.imwrite(str(tmp_path / f"{i}.png"), img[..., ::-1])
+        cv2.imwrite(str(tmp_path / f"{i}_l.png"), lab)
+        out.append(Sample(tmp_path / f"{i}.png", tmp_path / f"{i}_l.png", str(i)))
+    return out
+
+
+def test_training_lowers_the_loss_and_is_deterministic(tmp_path):
+    samples = _toy_samples(tmp_path)
+    cfg = TrainConfig(epochs=12, learning_rate=1e-3, input_size=(64, 96), batch_size=4, seed=3, augment=False)
+    a = train_model(samples, cfg, log=lambda m: None)
+    losses = [h["loss"] for h in a.history]
+    assert losses[-1] < 0.7 * losses[0]
+    b = train_model(samples, cfg, log=lambda m: None)
+    assert [h["loss"] for h in b.history] == pytest.approx(losses, rel=1e-5)
+    # a checkpoint gives back the same predictions
+    folder = save_checkpoint(tmp_path / "models" / "v1", a.model, cfg, metrics={"loss": losses[-1]},
+                             data_fingerprint="abc")
+    model, cfg2, meta = load_checkpoint(folder, "cpu")
+    import cv2
+
+    img = cv2.imread(str(samples[0].image))[..., ::-1].copy()
+    assert cfg2 == cfg and meta["data_fingerprint"] == "abc" and len(meta["code_version"]) == 12
+    assert np.array_equal(predict(model, [img], cfg.input_size)[0], predict(a.model, [img], cfg.input_size)[0])
+
+
+def test_augmented_training_runs(tmp_path):
+    cfg = TrainConfig(epochs=1, input_size=(64, 96), batch_size=2, augment=True, freeze_encoder=True, dropout=0.3)
+    res = train_model(_toy_samples(tmp_path, n=2), cfg, log=lambda m: None)
+    assert np.isfinite(res.history[0]["loss"])
+
+
+def test_manual_labels_from_png_and_coco(tmp_path):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "000004.png"), np.full((8, 10), 1, np.uint8))
+    coco = {"images": [{"id": 7, "file_name": "frames/s01/000031.png", "width": 10, "height": 8}],
+            "categories": [{"id": 1, "name": "Femur"}, {"id": 2, "name": "tibia"}],
+            "annotations": [{"id": 1, "image_id": 7, "category_id": 2,
+                             "segmentation": [[2, 2, 6, 2, 6, 5, 2, 5]]}]}
+    (tmp_path / "labels.json").write_text(json.dumps(coco))
+    labels = read_manual_labels(tmp_path)
+    assert sorted(labels) == [4, 31]
+    m = labels[31]
+    assert m.shape == (8, 10) and m[3, 4] == 2 and m[0, 0] == 0 and (m == 2).sum() == 5 * 4
+    coco["categories"][0]["name"] = "patella"
+    (tmp_path / "labels.json").write_text(json.dumps(coco))
+    with pytest.raises(InputError, match="unknown categories"):
+        read_coco(tmp_path / "labels.json")
+
+
+def test_leave_one_subject_out_never_splits_a_subject():
+    subject_of = {"s01": "a", "s02": "a", "s03": "b", "s04": "c"}
+    folds = loso_folds(subject_of)
+    assert [f[0] for f in folds] == ["a", "b", "c"]
+    for held, train, val in folds:
+        assert {subject_of[s] for s in val} == {held} and held not in {subject_of[s] for s in train}
+    with pytest.raises(InputError, match="at least 2 training subjects"):
+        loso_folds({"s01": "a"})
+
+
+def test_search_configs_come_from_the_space():
+    space = {"epochs": [2, 4], "learning_rate": [1e-5, 1e-3], "dropout": [0.0, 0.7], "freeze_encoder": [True],
+             "decoder_filters": [16, 32], "input_size": [[64, 96]]}
+    cfgs = sample_configs(space, 20, 0, {"batch_size": 2})
+    assert all(c.epochs in (2, 4) and 1e-5 <= c.learning_rate <= 1e-3 and 0 <= c.dropout <= 0.7 for c in cfgs)
+    assert {c.decoder_filters for c in cfgs} == {16, 32} and all(c.freeze_encoder for c in cfgs)
+    assert sample_configs(space, 5, 0, {}) == sample_configs(space, 5, 0, {})
+
+
+def test_propagation_frames_are_spread_and_held_out_frames_disjoint():
+    train, held = split_for_propagation(list(range(0, 200, 2)), 10, 5)
+    assert len(train) == 10 and not set(train) & set(held) and len(held) == 20
+    assert train[0] == 0 and train[-1] == 198                       # spread over the whole session
+    assert split_for_propagation([3], 100, 5) == ([3], [])
