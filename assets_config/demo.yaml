@@ -7,8 +7,8 @@ simulate:
   scene: {manual_label_every: 2}
 segmentation:
   batch_size: 4
-  trials: 2
-  search_space: {epochs: [4], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [3.0e-4, 1.0e-3]}
-  propagation: {epochs: 8, min_steps: 120, input_size: [128, 160]}
+  trials: 1
+  search_space: {epochs: [12], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
+  propagation: {epochs: 8, min_steps: 100, input_size: [128, 160]}
 landmarks:
   trials: 1

@@ -67,7 +67,7 @@ def speed_rows(input_size: tuple[int, int], batch: int, repeats: int, progress=p
         x_cl = x.contiguous(memory_format=torch.channels_last)
         variants.append(("channels-last", cl_model, x_cl))
         try:
-            compiled = torch.compile(cl_model, mode="max-autotune-no-cudagraphs", dynamic=False)
+            compiled = torch.compile(cl_model, dynamic=False)
             variants.append(("torch.compile + channels-last", compiled, x_cl))
         except Exception as e:  # noqa: BLE001  (recorded in the table, not hidden)
             rows.append({"filters": filters, "runtime": "torch.compile", "note": f"unavailable: {e}"})

@@ -190,6 +190,8 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     dev = resolve_device(device)
+    if cfg.freeze_encoder and not vgg11_weights:
+        log("warning: freeze_encoder with no vgg11_weights keeps a randomly initialised encoder frozen")
     model = build_model(cfg, vgg11_weights).to(dev)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate)
     ds = _Dataset(train, cfg, augment=cfg.augment)
