@@ -1,0 +1,116 @@
+"""Depth to color alignment and bone point clouds (thesis equations 3.5-3.7).
+
+A depth pixel (u, v) with raw value d becomes the depth-camera point P_d = d * scale * K_d^-1 (u, v, 1)
+(undistorted with the depth stream's model), moves into the color camera by P_c = R P_d + t
+(``T_color_depth``, mm), and lands on the color pixel K_rgb * proj(P_c) (with the color stream's
+distortion). Where several land on one color pixel the nearest wins (z-buffer). All in mm, arrays
+in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Intrinsics, transform_points
+
+
+@dataclass
+class DepthInColor:
+    points_mm: np.ndarray      # (N,3) valid depth points in the color camera frame, mm
+    uv: np.ndarray             # (N,2) their color pixel coordinates (float)
+    pixel: np.ndarray          # (N,) linear color pixel index (row * width + col), -1 outside
+    visible: np.ndarray        # (N,) bool: nearest point on its color pixel (within z_tol_mm)
+
+
+def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
+                          T_color_depth: np.ndarray, *, z_tol_mm: float = 3.0) -> DepthInColor:
+    """Every valid depth pixel as a color-frame point with its color pixel and z-buffer visibility.
+
+    ``depth_raw``: (Hd,Wd) uint16 raw units (``depth_scale_m`` metres each, 0 = no depth).
+    A point is ``visible`` when it is within ``z_tol_mm`` of the nearest point on its color pixel
+    (points hidden from the color camera behind nearer surfaces are not).
+    """
+    d = np.asarray(depth_raw)
+    if d.shape != (depth.height, depth.width):
+        raise ValueError(f"depth image {d.shape} does not match the depth intrinsics "
+                         f"{depth.height}x{depth.width}")
+    v, u = np.nonzero(d)
+    z = d[v, u].astype(np.float64) * depth_scale_m * 1000.0
+    ideal = depth.undistort_pixels(np.stack([u, v], axis=1).astype(np.float64))
+    x = (ideal[:, 0] - depth.ppx) / depth.fx
+    y = (ideal[:, 1] - depth.ppy) / depth.fy
+    pts = transform_points(T_color_depth, np.stack([x * z, y * z, z], axis=1))
+    front = pts[:, 2] > 1e-6
+    uv = np.full((len(pts), 2), np.nan)
+    uv[front] = color.project(pts[front])
+    col, row = np.round(uv[:, 0]), np.round(uv[:, 1])
+    inside = front & (col >= 0) & (col < color.width) & (row >= 0) & (row < color.height)
+    pixel = np.full(len(pts), -1, np.int64)
+    pixel[inside] = row[inside].astype(np.int64) * color.width + col[inside].astype(np.int64)
+    zbuf = np.full(color.width * color.height, np.inf)
+    np.minimum.at(zbuf, pixel[inside], pts[inside, 2])
+    visible = np.zeros(len(pts), bool)
+    visible[inside] = pts[inside, 2] <= zbuf[pixel[inside]] + z_tol_mm
+    return DepthInColor(pts, uv, pixel, visible)
+
+
+def align_depth_to_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
+                         T_color_depth: np.ndarray) -> np.ndarray:
+    """(Hc,Wc) float32 z-depth in mm on the color image grid (0 where no depth point lands);
+    the nearest point wins on each color pixel."""
+    dc = depth_points_in_color(depth_raw, depth_scale_m, depth, color, T_color_depth, z_tol_mm=0.0)
+    zbuf = np.full(color.width * color.height, np.inf)
+    ok = dc.pixel >= 0
+    np.minimum.at(zbuf, dc.pixel[ok], dc.points_mm[ok, 2])
+    zbuf[~np.isfinite(zbuf)] = 0.0
+    return zbuf.reshape(color.height, color.width).astype(np.float32)
+
+
+def bone_clouds(dc: DepthInColor, mask: np.ndarray, *, labels: dict[str, int] | None = None,
+                depth_range_mm: tuple[float, float] = (105.0, 1000.0)) -> dict[str, np.ndarray]:
+    """{bone: (N,3) mm} the visible depth points whose color pixel the (Hc,Wc) ``mask`` labels as
+    that bone, within ``depth_range_mm`` of the color camera (z)."""
+    labels = labels or {"femur": 1, "tibia": 2}
+    flat = np.asarray(mask).ravel()
+    z = dc.points_mm[:, 2]
+    ok = dc.visible & (dc.pixel >= 0) & (z >= depth_range_mm[0]) & (z <= depth_range_mm[1])
+    lab = np.zeros(len(z), np.int64)
+    lab[ok] = flat[dc.pixel[ok]]
+    return {bone: dc.points_mm[ok & (lab == k)] for bone, k in labels.items()}
+
+
+def clean_cloud(points_mm: np.ndarray, *, nb_neighbors: int = 20, std_ratio: float = 2.0,
+                normal_radius_mm: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+    """Statistical outlier removal, then normals (radius ``normal_radius_mm``, 30 neighbours at
+    most) oriented toward the camera at the origin. Returns (points (M,3) mm, normals (M,3))."""
+    import open3d as o3d
+
+    pts = np.asarray(points_mm, np.float64)
+    if len(pts) < max(nb_neighbors, 3):
+        return pts.reshape(-1, 3), np.zeros((len(pts), 3))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc, _ = pc.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius_mm, max_nn=30))
+    pc.orient_normals_towards_camera_location(np.zeros(3))
+    return np.asarray(pc.points), np.asarray(pc.normals)
+
+
+def write_ply(path, points_mm: np.ndarray, normals: np.ndarray | None = None) -> None:
+    """Binary PLY (float32 x y z [nx ny nz], mm), written atomically."""
+    from .atomic import atomic_path
+
+    pts = np.asarray(points_mm, np.float32).reshape(-1, 3)
+    cols = [pts]
+    props = ["x", "y", "z"]
+    if normals is not None:
+        cols.append(np.asarray(normals, np.float32).reshape(-1, 3))
+        props += ["nx", "ny", "nz"]
+    data = np.ascontiguousarray(np.concatenate(cols, axis=1).astype("<f4"))
+    header = ("ply\nformat binary_little_endian 1.0\ncomment units mm, color camera frame\n"
+              f"element vertex {len(pts)}\n" + "".join(f"property float {p}\n" for p in props) + "end_header\n")
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(data.tobytes())
