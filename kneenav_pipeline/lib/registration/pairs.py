@@ -1,0 +1,129 @@
+"""Oriented point pairs: rigid invariants, the hashed model-side table, closed-form poses.
+
+For an oriented pair (p1, n1), (p2, n2): d = p2 - p1, L = |d|, u = d / L; t1 = angle(n1, u),
+t2 = angle(n2, u); a = n1 - (n1.u) u, b = n2 - (n2.u) u; phi = atan2(u.(a x b), a.b), the signed
+dihedral angle (Raposo & Barreto 2017's 2 point+normal sets; see registration.md). A pair's local
+frame is e1 = u, e2 = normalize(a/|a| + b/|b|), e3 = e1 x e2; a scene pair matching a model pair
+gives R = F_scene F_model^T, t = mean(q) - R mean(p). Lengths in mm, angles in radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_PERP = 0.3          # |a|, |b| below this: a normal nearly along the pair, frame ill-defined
+
+
+def invariants(p1, n1, p2, n2):
+    """(L, t1, t2, phi, ok) for (N,3) arrays; ``ok`` is False for degenerate pairs."""
+    d = p2 - p1
+    L = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(L, 1e-12)[:, None]
+    c1, c2 = np.sum(n1 * u, axis=1), np.sum(n2 * u, axis=1)
+    a = n1 - c1[:, None] * u
+    b = n2 - c2[:, None] * u
+    na, nb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    phi = np.arctan2(np.sum(u * np.cross(a, b), axis=1), np.sum(a * b, axis=1))
+    ok = (na > MIN_PERP) & (nb > MIN_PERP) & (L > 1e-9)
+    return L, np.arccos(np.clip(c1, -1, 1)), np.arccos(np.clip(c2, -1, 1)), phi, ok
+
+
+def frames(p1, n1, p2, n2) -> np.ndarray:
+    """(N,3,3) pair frames with columns e1, e2, e3 (see module docstring)."""
+    d = p2 - p1
+    u = d / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
+    a = n1 - np.sum(n1 * u, axis=1)[:, None] * u
+    b = n2 - np.sum(n2 * u, axis=1)[:, None] * u
+    e2 = a / np.maximum(np.linalg.norm(a, axis=1), 1e-12)[:, None] + b / np.maximum(np.linalg.norm(b, axis=1), 1e-12)[:, None]
+    e2 /= np.maximum(np.linalg.norm(e2, axis=1), 1e-12)[:, None]
+    e3 = np.cross(u, e2)
+    return np.stack([u, e2, e3], axis=2)
+
+
+@dataclass(frozen=True)
+class Quantizer:
+    length_mm: float = 3.0
+    angle_rad: float = np.radians(10.0)
+
+    def bins(self, L, t1, t2, phi):
+        return (np.floor(L / self.length_mm).astype(np.int64), np.floor(t1 / self.angle_rad).astype(np.int64),
+                np.floor(t2 / self.angle_rad).astype(np.int64),
+                np.floor((phi + np.pi) / self.angle_rad).astype(np.int64))
+
+    @staticmethod
+    def key(bL, b1, b2, bp):
+        # 12 bits each is ample: L bins < 4096 at 3 mm, angle bins < 40
+        return (((bL << 12) | (b1 & 0xFFF)) << 12 | (b2 & 0xFFF)) << 12 | (bp & 0xFFF)
+
+
+@dataclass
+class PairTable:
+    """Model pairs sorted by hash key: ``keys`` (M,), ``i``/``j`` (M,) point indices."""
+    points: np.ndarray
+    normals: np.ndarray
+    keys: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    quantizer: Quantizer
+    band_mm: tuple[float, float]
+
+
+def build_pair_table(points: np.ndarray, normals: np.ndarray, band_mm: tuple[float, float],
+                     quantizer: Quantizer = Quantizer(), chunk: int = 512) -> PairTable:
+    """All ordered model pairs with L in ``band_mm``, hashed by their quantized invariants."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    keys, ii, jj = [], [], []
+    n = len(points)
+    for start in range(0, n, chunk):
+        idx = np.arange(start, min(n, start + chunk))
+        neigh = tree.query_ball_point(points[idx], band_mm[1])
+        i = np.repeat(idx, [len(x) for x in neigh])
+        j = np.concatenate([np.asarray(x, np.int64) for x in neigh]) if len(i) else np.zeros(0, np.int64)
+        L, t1, t2, phi, ok = invariants(points[i], normals[i], points[j], normals[j])
+        ok &= L >= band_mm[0]
+        keys.append(quantizer.key(*quantizer.bins(L[ok], t1[ok], t2[ok], phi[ok])))
+        ii.append(i[ok].astype(np.int32))
+        jj.append(j[ok].astype(np.int32))
+    keys = np.concatenate(keys)
+    order = np.argsort(keys, kind="stable")
+    return PairTable(points, normals, keys[order], np.concatenate(ii)[order], np.concatenate(jj)[order],
+                     quantizer, band_mm)
+
+
+def lookup(table: PairTable, L, t1, t2, phi, max_hits: int, rng: np.random.Generator):
+    """For each scene base, model pairs in its bin and the neighbouring bins (3^4); at most
+    ``max_hits`` per base (sampled). Returns (base index, model i, model j) arrays."""
+    q = table.quantizer
+    bL, b1, b2, bp = q.bins(L, t1, t2, phi)
+    offs = np.array(np.meshgrid(*[[-1, 0, 1]] * 4, indexing="ij")).reshape(4, -1).T
+    base_idx, mi, mj = [], [], []
+    for k in range(len(L)):
+        cand = q.key(bL[k] + offs[:, 0], b1[k] + offs[:, 1], b2[k] + offs[:, 2], bp[k] + offs[:, 3])
+        lo = np.searchsorted(table.keys, cand, "left")
+        hi = np.searchsorted(table.keys, cand, "right")
+        hits = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi) if b > a]) if (hi > lo).any() else None
+        if hits is None:
+            continue
+        if len(hits) > max_hits:
+            hits = rng.choice(hits, max_hits, replace=False)
+        base_idx.append(np.full(len(hits), k))
+        mi.append(table.i[hits])
+        mj.append(table.j[hits])
+    if not base_idx:
+        z = np.zeros(0, np.int64)
+        return z, z, z
+    return np.concatenate(base_idx), np.concatenate(mi), np.concatenate(mj)
+
+
+def poses_from_matches(q1, qn1, q2, qn2, p1, pn1, p2, pn2) -> np.ndarray:
+    """(N,4,4) T_scene_model from matched scene pairs (q) and model pairs (p)."""
+    Fs, Fm = frames(q1, qn1, q2, qn2), frames(p1, pn1, p2, pn2)
+    R = Fs @ np.transpose(Fm, (0, 2, 1))
+    t = 0.5 * (q1 + q2) - np.einsum("nij,nj->ni", R, 0.5 * (p1 + p2))
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, t
+    return T

@@ -1,0 +1,80 @@
+"""register(): the 2 point+normal-sets global search with robust ICP, on synthetic partial views
+of the procedural bones (true pose known), whole bones and knee crops, tracking, determinism."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from kneenav_pipeline.lib.camera import make_T, rotation_error_deg
+from kneenav_pipeline.lib.errors import InputError
+from kneenav_pipeline.lib.registration import RegistrationParams, register
+from kneenav_pipeline.sim.bones import procedural_femur, procedural_tibia
+from kneenav_pipeline.sim.views import render_view
+
+
+def _err(T, G):
+    return rotation_error_deg(T, G), float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
+
+
+@pytest.fixture(scope="module")
+def femur():
+    b = procedural_femur(np.random.default_rng(1))
+    return b, trimesh.Trimesh(b.vertices, b.faces)
+
+
+def test_global_registration_of_noisy_partial_views_with_outliers(femur):
+    b, mesh = femur
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        view = render_view(b.vertices, b.faces, rng, noise_sigma_mm=1.0, outlier_fraction=0.2)
+        r = register(view.points_mm, mesh)
+        rot, trans = _err(r.T_scene_model, view.T_cam_model)
+        assert r.success and r.mode == "global" and rot < 1.0 and trans < 1.0
+        assert 0.75 < r.inlier_ratio <= 1.0 and r.rmse_mm < 2.0 and r.seconds > 0
+
+
+def test_whole_bone_model_with_only_the_knee_in_view():
+    b = procedural_femur(np.random.default_rng(2), shaft_mm=380)          # a 400+ mm femur
+    mesh = trimesh.Trimesh(b.vertices, b.faces)
+    assert np.ptp(b.vertices[:, 2]) > 400
+    knee = b.vertices[b.vertices[:, 2] < b.vertices[:, 2].min() + 70].mean(axis=0)
+    view = render_view(b.vertices, b.faces, np.random.default_rng(8), distance_mm=300, target_mm=knee,
+                       view_dir=np.array([0.2, 1.0, -0.3]), outlier_fraction=0.15)
+    r = register(view.points_mm, mesh)
+    rot, trans = _err(r.T_scene_model, view.T_cam_model)
+    assert r.success and rot < 1.5 and trans < 1.5
+
+
+def test_tibia_registers_too():
+    b = procedural_tibia(np.random.default_rng(3))
+    view = render_view(b.vertices, b.faces, np.random.default_rng(4))
+    r = register(view.points_mm, trimesh.Trimesh(b.vertices, b.faces))
+    assert r.success and max(_err(r.T_scene_model, view.T_cam_model)) < 1.0
+
+
+def test_tracking_starts_from_the_previous_pose_and_falls_back(femur):
+    b, mesh = femur
+    view = render_view(b.vertices, b.faces, np.random.default_rng(6))
+    near = view.T_cam_model @ make_T(trimesh.transformations.rotation_matrix(np.radians(3), [1, 0, 0])[:3, :3],
+                                     [2.0, -2.0, 1.0])
+    r = register(view.points_mm, mesh, init=near)
+    assert r.success and r.mode == "tracked" and max(_err(r.T_scene_model, view.T_cam_model)) < 1.0
+    far = view.T_cam_model @ make_T(trimesh.transformations.rotation_matrix(np.radians(120), [0, 0, 1])[:3, :3])
+    r = register(view.points_mm, mesh, init=far)
+    assert r.success and r.mode == "global" and max(_err(r.T_scene_model, view.T_cam_model)) < 1.0
+
+
+def test_deterministic_with_a_seed_and_clear_failures(femur, tmp_path):
+    b, mesh = femur
+    view = render_view(b.vertices, b.faces, np.random.default_rng(7))
+    a = register(view.points_mm, mesh, params=RegistrationParams(seed=3))
+    c = register(view.points_mm, mesh, params=RegistrationParams(seed=3))
+    # same hypotheses and refinement; Open3D's threaded reductions differ in the last bits only
+    np.testing.assert_allclose(a.T_scene_model, c.T_scene_model, rtol=0, atol=1e-9)
+    few = register(view.points_mm[:20], mesh)
+    assert not few.success and "fewer than" in few.reason
+    path = tmp_path / "femur.ply"
+    mesh.export(path)
+    assert register(view.points_mm, path).success
+    with pytest.raises(InputError, match="does not exist"):
+        register(view.points_mm, tmp_path / "missing.ply")
