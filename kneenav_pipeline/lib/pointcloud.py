@@ -114,3 +114,56 @@ def write_ply(path, points_mm: np.ndarray, normals: np.ndarray | None = None) ->
         with open(tmp, "wb") as f:
             f.write(header.encode("ascii"))
             f.write(data.tobytes())
+
+
+def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth: Intrinsics, color: Intrinsics,
+                        T_color_depth: np.ndarray, depth_scale_m: float, out_dir, *,
+                        depth_range_mm: tuple[float, float] = (150.0, 1000.0), min_points: int = 200,
+                        progress=None):
+    """One cleaned cloud per frame and bone (color camera frame, mm) as PLY under
+    ``out_dir/<bone>/NNNNNN.ply``; returns one row per frame and bone: frame_index, bone,
+    mask_px, points (after cleaning), path ("" when none), reason (why no cloud was kept)."""
+    from pathlib import Path
+
+    import cv2
+    import pandas as pd
+
+    from .errors import InputError
+
+    out_dir = Path(out_dir)
+    depth_of = dict(zip(frames_index["frame_index"].astype(int), frames_index["depth_path"]))
+    rows, written = [], set()
+    for r in masks_index.itertuples(index=False):
+        k = int(r.frame_index)
+        mask = cv2.imread(str(Path(masks_dir) / r.mask_path), cv2.IMREAD_UNCHANGED)
+        if mask is None:
+            raise InputError(f"bone mask {Path(masks_dir) / r.mask_path} cannot be read")
+        dpath = depth_of.get(k, "")
+        raw = cv2.imread(str(Path(frames_dir) / dpath), cv2.IMREAD_UNCHANGED) if dpath else None
+        dc = None if raw is None else depth_points_in_color(raw, depth_scale_m, depth, color, T_color_depth)
+        clouds = bone_clouds(dc, mask, depth_range_mm=depth_range_mm) if dc is not None else {}
+        for bone, label in (("femur", 1), ("tibia", 2)):
+            row = {"frame_index": k, "bone": bone, "mask_px": int((mask == label).sum()), "points": 0, "path": "",
+                   "reason": ""}
+            if dc is None:
+                row["reason"] = "no depth frame matched"
+            elif row["mask_px"] == 0:
+                row["reason"] = "bone not in the mask"
+            else:
+                pts, normals = clean_cloud(clouds[bone])
+                row["points"] = len(pts)
+                if len(pts) < min_points:
+                    row["reason"] = f"{len(pts)} points, fewer than {min_points}"
+                else:
+                    name = f"{bone}/{k:06d}.ply"
+                    (out_dir / bone).mkdir(parents=True, exist_ok=True)
+                    write_ply(out_dir / name, pts, normals)
+                    row["path"] = name
+                    written.add(name)
+            rows.append(row)
+        if progress:
+            progress(1)
+    for f in out_dir.glob("*/*.ply"):          # stale clouds of an earlier run
+        if f"{f.parent.name}/{f.name}" not in written:
+            f.unlink()
+    return pd.DataFrame(rows, columns=["frame_index", "bone", "mask_px", "points", "path", "reason"])

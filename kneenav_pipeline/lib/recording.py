@@ -397,3 +397,11 @@ def stream_intrinsics(metadata: "pd.DataFrame", kind: str) -> Intrinsics:  # noq
     r = rows.iloc[0]
     return Intrinsics(int(r["width"]), int(r["height"]), float(r["fx"]), float(r["fy"]), float(r["ppx"]),
                       float(r["ppy"]), str(r["distortion_model"]), tuple(float(c) for c in r["coeffs"]))
+
+
+def recording_geometry(metadata: "pd.DataFrame"):  # noqa: F821
+    """(depth Intrinsics, color Intrinsics, T_color_depth 4x4 mm, depth scale m) from a
+    ``recording`` asset table."""
+    row = metadata.iloc[0]
+    return (stream_intrinsics(metadata, "depth"), stream_intrinsics(metadata, "color"),
+            np.asarray(row["T_color_depth"], float).reshape(4, 4), float(row["depth_scale_m"]))

@@ -12,7 +12,7 @@ from kneenav_pipeline.sim.cohort import simulate_cohort
 from tests.sim.conftest import tiny_params
 
 SEG_ASSETS = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
-             "segmentation_model,bone_masks"
+             "segmentation_model,bone_masks,bone_point_clouds"
 
 
 @pytest.fixture(scope="module")
@@ -53,3 +53,14 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort):
     out = root / "out" / "bone_masks" / "s03"
     assert (out / "metrics.png").exists() and len(list((out / "overlays").glob("*.png"))) == 2
     assert all((out / p).exists() for p in masks["mask_path"])
+    # point clouds from the predicted masks: PLY files that Open3D reads, reasons for the others
+    import open3d as o3d
+
+    clouds = pd.read_parquet(tables / "bone_point_clouds" / "s03.parquet")
+    assert len(clouds) == 2 * len(masks) and set(clouds["bone"]) == {"femur", "tibia"}
+    kept = clouds[clouds["path"] != ""]
+    assert len(kept) >= 5                           # femur clouds in most frames (10 of 20 seen)
+    assert (clouds.loc[clouds["path"] == "", "reason"] != "").all()
+    for p in kept["path"]:
+        pc = o3d.io.read_point_cloud(str(root / "out" / "bone_point_clouds" / "s03" / p))
+        assert len(pc.points) >= 200 and pc.has_normals()
