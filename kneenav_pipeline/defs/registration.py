@@ -1,5 +1,7 @@
 """Registration stage: bone point clouds, registrations to the pre-op models, their evaluation."""
 
+from pathlib import Path
+
 import pandas as pd
 from dagster import AssetExecutionContext, MetadataValue, asset
 
@@ -41,9 +43,83 @@ def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutRes
     return table
 
 
-bone_registrations = placeholder_asset(
-    "bone_registrations", group=GROUP, deps=["bone_point_clouds"], issue=ISSUE,
-    what="T_cam_model per frame and bone: 2 point+normal-sets global search + robust ICP.")
+def _truth(layout, session: str, frames: pd.DataFrame) -> dict | None:
+    """{(frame_index, bone): T_cam_model} from the simulator's ground truth, or None."""
+    import numpy as np
+
+    path = layout.sim_ground_truth_dir(session) / "frames.parquet"
+    if not path.exists():
+        return None
+    gt = pd.read_parquet(path).set_index("frame_number")
+    out = {}
+    for r in frames.itertuples(index=False):
+        if int(r.color_frame_number) in gt.index:
+            for bone in ("femur", "tibia"):
+                out[(int(r.frame_index), bone)] = np.asarray(gt.loc[int(r.color_frame_number), f"T_cam_{bone}"]).reshape(4, 4)
+    return out
+
+
+@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+       description="T_cam_model per frame and bone: the 2 point+normal-sets global search and robust ICP, "
+                   "tracked from the previous frame's pose when it succeeded. Table: success (thesis "
+                   "criterion), inlier ratio, RMSE, pose, time, points, mode, failure reason, and the true "
+                   "error on simulated sessions; overlays of the registered models under "
+                   "out/bone_registrations/<session>/overlays.")
+def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
+                       recording: pd.DataFrame, frames: pd.DataFrame, inpainted_frames: pd.DataFrame,
+                       bone_point_clouds: pd.DataFrame) -> pd.DataFrame:
+    import cv2
+    import numpy as np
+
+    from ..lib.atomic import atomic_path
+    from ..lib.manifest import load_manifest
+    from ..lib.mesh import load_mesh_mm
+    from ..lib.recording import stream_intrinsics
+    from ..lib.registration import RegistrationParams
+    from ..lib.registration.session import overlay_model, register_session
+    from ..lib.segmentation.train import read_rgb
+
+    layout = data_layout.layout()
+    s = context.partition_key
+    p = params.stage("registration")
+    manifest = load_manifest(layout.manifest_path(s))
+    meshes = {}
+    for bone in ("femur", "tibia"):
+        spec = getattr(manifest.preop, bone)
+        path = Path(spec.path) if Path(spec.path).is_absolute() else layout.root / spec.path
+        meshes[bone] = load_mesh_mm(path, spec.units)
+    prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
+                             min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
+    table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,
+                             tracking=p.tracking, truth=_truth(layout, s, frames),
+                             progress=_progress(context, "bone_registrations", len(bone_point_clouds), every=20))
+    table.insert(0, "session", s)
+    # overlays for a few spread, successful frames per bone
+    intr = stream_intrinsics(recording, "color")
+    img_dir, out_dir = layout.asset_dir("inpainted_frames", s), layout.asset_dir("bone_registrations", s) / "overlays"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path_of = dict(zip(inpainted_frames["frame_index"].astype(int), inpainted_frames["path"]))
+    for bone, colour in (("femur", (0, 220, 0)), ("tibia", (0, 160, 255))):
+        ok = table[(table["bone"] == bone) & table["success"]]
+        for r in ok.iloc[np.unique(np.linspace(0, len(ok) - 1, min(4, len(ok))).round().astype(int))].itertuples() if len(ok) else []:
+            img = overlay_model(read_rgb(img_dir / path_of[int(r.frame_index)]), meshes[bone],
+                                np.asarray(r.T_cam_model).reshape(4, 4), intr, colour)
+            with atomic_path(out_dir / f"{bone}_{int(r.frame_index):06d}.png") as tmp:
+                cv2.imwrite(str(tmp), np.ascontiguousarray(img[..., ::-1]))
+    meta = {"registrations": int((table["mode"] != "none").sum()), "successful": int(table["success"].sum())}
+    for bone in ("femur", "tibia"):
+        b = table[(table["bone"] == bone) & (table["mode"] != "none")]
+        meta[f"{bone}_success_rate"] = float(b["success"].mean()) if len(b) else None
+        if "true_rot_err_deg" in b and b["success"].any():
+            ok = b[b["success"]]
+            meta[f"{bone}_true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
+            meta[f"{bone}_true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
+    meta["seconds_median"] = float(table.loc[table["mode"] != "none", "seconds"].median()) if meta["registrations"] else None
+    meta["overlays"] = MetadataValue.path(str(out_dir))
+    context.add_output_metadata(meta)
+    return table
+
+
 registration_evaluation = placeholder_asset(
     "registration_evaluation", group=GROUP, deps=["bone_registrations", "marker_poses"], issue=ISSUE,
     what="Registration accuracy per the thesis protocol (marker-relative) and against ground truth.")

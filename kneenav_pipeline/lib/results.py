@@ -31,19 +31,47 @@ def _frame_count(layout: DataLayout, session: str) -> int | None:
     return pq.ParquetFile(path).metadata.num_rows
 
 
-def _segmentation_scores(layout: DataLayout, session: str) -> dict[str, dict]:
-    """{bone: {seg_iou_median, seg_dice_median}} from the bone_masks table, when it exists."""
-    path = layout.table_path("bone_masks", session)
+def _table(layout: DataLayout, asset: str, session: str):
+    """An asset's Parquet table for a session, or None when it has not been materialized."""
+    path = layout.table_path(asset, session)
     if not path.exists():
-        return {}
+        return None
     import pandas as pd
 
-    table = pd.read_parquet(path)
+    return pd.read_parquet(path)
+
+
+def _segmentation_scores(layout: DataLayout, session: str) -> dict[str, dict]:
+    """{bone: {seg_iou_median, seg_dice_median}} from the bone_masks table, when it exists."""
+    table = _table(layout, "bone_masks", session)
+    if table is None:
+        return {}
     out = {}
     for bone in BONES:
         if f"iou_{bone}" in table and table[f"iou_{bone}"].notna().any():
             out[bone] = {"seg_iou_median": float(table[f"iou_{bone}"].median()),
                          "seg_dice_median": float(table[f"dice_{bone}"].median())}
+    return out
+
+
+def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
+    """{bone: reg_* fields} from the bone_registrations table, when it exists (true errors and
+    time over the successful registrations, success rate over the attempted ones)."""
+    table = _table(layout, "bone_registrations", session)
+    if table is None:
+        return {}
+    out = {}
+    for bone in BONES:
+        tried = table[(table["bone"] == bone) & (table["mode"] != "none")]
+        if tried.empty:
+            continue
+        ok = tried[tried["success"]]
+        row = {"reg_success_rate": float(tried["success"].mean()),
+               "reg_seconds_median": float(tried["seconds"].median())}
+        if "true_rot_err_deg" in ok and len(ok):
+            row["reg_true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
+            row["reg_true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
+        out[bone] = row
     return out
 
 
@@ -60,11 +88,13 @@ def build_result_table(layout: DataLayout) -> dict:
     for m in evaluated:
         frames = _frame_count(layout, m.session)
         seg = _segmentation_scores(layout, m.session)
+        reg = _registration_scores(layout, m.session)
         for bone in BONES:
             row = {"session": m.session, "subject": m.subject, "role": m.role, "bone": bone}
             row.update({f: None for f in ROW_FIELDS})
             row["frames"] = frames
             row.update(seg.get(bone, {}))
+            row.update(reg.get(bone, {}))
             row["landmarks"] = {}
             rows.append(row)
     return {"rows": rows}

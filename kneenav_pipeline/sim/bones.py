@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..lib.errors import InputError
+from ..lib.mesh import load_mesh_mm  # noqa: F401  (re-exported: the simulator loads real bones with it)
 
 FEMUR_LANDMARKS = ("knee_centre", "whitesides_line", "medial_epicondyle", "lateral_epicondyle",
                    "anterior_cortex", "distal_medial_condyle", "distal_lateral_condyle",
@@ -222,33 +223,6 @@ def procedural_knee(seed: int, side: str, sex: str) -> tuple[BoneModel, BoneMode
 
 
 # ------------------------------------------------------------------ real meshes
-def load_mesh_mm(path: str | Path, units: str | None = None):
-    """Load PLY/STL/OBJ as a trimesh in mm. ``units``: "mm", "m" or None (detect: a bone whose
-    bounding box diagonal is under 2 is in metres)."""
-    import trimesh
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"mesh {path} does not exist")
-    try:
-        mesh = trimesh.load(path, force="mesh", process=True)
-    except Exception as e:  # trimesh raises many types on corrupt files
-        raise InputError(f"mesh {path} cannot be read: {e}") from None
-    if mesh.vertices.shape[0] < 4 or mesh.faces.shape[0] < 4:
-        raise InputError(f"mesh {path} is empty")
-    diag = float(np.linalg.norm(mesh.extents))
-    if units is None:
-        units = "m" if diag < 2.0 else "mm"
-    if units == "m":
-        mesh.apply_scale(1000.0)
-    elif units != "mm":
-        raise InputError(f"mesh {path}: unknown units {units!r} (mm or m)")
-    if not 20.0 < float(np.linalg.norm(mesh.extents)) < 1500.0:
-        raise InputError(f"mesh {path}: size {np.linalg.norm(mesh.extents):.3g} mm is not a bone "
-                         f"(declared units {units!r} wrong?)")
-    return mesh
-
-
 VSD_KNEE_PICKS = {"MEC": "medial_epicondyle", "LEC": "lateral_epicondyle", "DMC": "distal_medial_condyle",
                   "DLC": "distal_lateral_condyle", "PMC": "posterior_medial_condyle",
                   "PLC": "posterior_lateral_condyle", "ICN": "knee_centre"}

@@ -12,7 +12,7 @@ from kneenav_pipeline.sim.cohort import simulate_cohort
 from tests.sim.conftest import tiny_params
 
 SEG_ASSETS = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
-             "segmentation_model,bone_masks,bone_point_clouds"
+             "segmentation_model,bone_masks,bone_point_clouds,bone_registrations"
 
 
 @pytest.fixture(scope="module")
@@ -64,3 +64,12 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort):
     for p in kept["path"]:
         pc = o3d.io.read_point_cloud(str(root / "out" / "bone_point_clouds" / "s03" / p))
         assert len(pc.points) >= 200 and pc.has_normals()
+    regs = pd.read_parquet(tables / "bone_registrations" / "s03.parquet")
+    assert len(regs) == len(clouds)
+    tried = regs[regs["mode"] != "none"]
+    assert len(tried) == len(kept) and set(tried["mode"]) <= {"global", "tracked"}
+    # the ci model (one epoch at 64x96) gives rough masks: this checks the wiring; accuracy is
+    # tested in tests/lib/test_registration.py and measured on the demo cohort
+    assert (tried["success"] == (tried["inlier_ratio"] >= 0.8)).all()
+    assert tried["true_rot_err_deg"].notna().all() and tried["T_cam_model"].notna().all()
+    assert (regs.loc[~regs["success"], "reason"] != "").all()

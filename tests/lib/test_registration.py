@@ -78,3 +78,31 @@ def test_deterministic_with_a_seed_and_clear_failures(femur, tmp_path):
     assert register(view.points_mm, path).success
     with pytest.raises(InputError, match="does not exist"):
         register(view.points_mm, tmp_path / "missing.ply")
+
+
+def test_session_registration_tracks_from_frame_to_frame(femur, tmp_path):
+    import pandas as pd
+
+    from kneenav_pipeline.lib.camera import Intrinsics
+    from kneenav_pipeline.lib.pointcloud import write_ply
+    from kneenav_pipeline.lib.registration.session import overlay_model, register_session
+
+    b, mesh = femur
+    rng = np.random.default_rng(11)
+    rows, truth = [], {}
+    view_dir = np.array([0.1, 1.0, 0.2])
+    for k in range(3):
+        view = render_view(b.vertices, b.faces, rng, view_dir=view_dir + 0.03 * k, outlier_fraction=0.1)
+        (tmp_path / "femur").mkdir(exist_ok=True)
+        write_ply(tmp_path / "femur" / f"{k:06d}.ply", view.points_mm)
+        rows.append({"frame_index": k, "bone": "femur", "points": len(view.points_mm),
+                     "path": f"femur/{k:06d}.ply", "reason": ""})
+        truth[(k, "femur")] = view.T_cam_model
+    rows.append({"frame_index": 3, "bone": "femur", "points": 12, "path": "", "reason": "12 points, fewer than 200"})
+    table = register_session(tmp_path, pd.DataFrame(rows), {"femur": mesh}, RegistrationParams(), truth=truth)
+    assert list(table["mode"]) == ["global", "tracked", "tracked", "none"]
+    assert table["success"].iloc[:3].all() and (table["true_rot_err_deg"].iloc[:3] < 1.0).all()
+    assert table["reason"].iloc[3].startswith("12 points")
+    intr = Intrinsics.from_hfov(320, 240, 60)
+    img = overlay_model(np.zeros((240, 320, 3), np.uint8), mesh, truth[(0, "femur")], intr)
+    assert (img[..., 1] > 0).mean() > 0.05          # the posed femur covers part of the frame

@@ -1,0 +1,36 @@
+"""Bone meshes in millimetres."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+
+def load_mesh_mm(path: str | Path, units: str | None = None):
+    """Load PLY/STL/OBJ as a trimesh in mm. ``units``: "mm", "m" or None (detect: a bone whose
+    bounding box diagonal is under 2 is in metres)."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"mesh {path} does not exist")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=True)
+    except Exception as e:  # trimesh raises many types on corrupt files
+        raise InputError(f"mesh {path} cannot be read: {e}") from None
+    if mesh.vertices.shape[0] < 4 or mesh.faces.shape[0] < 4:
+        raise InputError(f"mesh {path} is empty")
+    diag = float(np.linalg.norm(mesh.extents))
+    if units is None:
+        units = "m" if diag < 2.0 else "mm"
+    if units == "m":
+        mesh.apply_scale(1000.0)
+    elif units != "mm":
+        raise InputError(f"mesh {path}: unknown units {units!r} (mm or m)")
+    if not 20.0 < float(np.linalg.norm(mesh.extents)) < 1500.0:
+        raise InputError(f"mesh {path}: size {np.linalg.norm(mesh.extents):.3g} mm is not a bone "
+                         f"(declared units {units!r} wrong?)")
+    return mesh

@@ -1,0 +1,79 @@
+"""Register every cloud of a session, in frame order, with tracking; overlays of the result.
+
+Tracking: when the previous frame's registration of that bone succeeded, ``register`` starts from
+its pose and falls back to the global search when the refinement fails the success test.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Intrinsics, rotation_error_deg, transform_points
+from . import Registration, RegistrationParams, register
+
+
+def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """(points (N,3), normals (N,3) or None) of a PLY cloud."""
+    import open3d as o3d
+
+    pc = o3d.io.read_point_cloud(str(path))
+    return np.asarray(pc.points), (np.asarray(pc.normals) if pc.has_normals() else None)
+
+
+def register_session(clouds_dir: Path, clouds, meshes: dict, params: RegistrationParams, *, tracking: bool = True,
+                     truth: dict | None = None, progress=None):
+    """One row per cloud row (frame, bone): success, inlier_ratio, rmse_mm, T_cam_model (16 floats,
+    row-major), seconds, points, mode (global | tracked | none), reason, and, when ``truth``
+    ({(frame_index, bone): T_cam_model}) is given, the true rotation (deg) and translation (mm)
+    error."""
+    import pandas as pd
+
+    rows = []
+    previous: dict[str, np.ndarray | None] = {b: None for b in meshes}
+    for r in clouds.sort_values(["frame_index", "bone"]).itertuples(index=False):
+        row = {"frame_index": int(r.frame_index), "bone": r.bone, "success": False, "inlier_ratio": np.nan,
+               "rmse_mm": np.nan, "T_cam_model": None, "seconds": 0.0, "points": int(r.points), "mode": "none",
+               "reason": r.reason}
+        if r.path:
+            pts, normals = read_ply_points(Path(clouds_dir) / r.path)
+            init = previous[r.bone] if tracking else None
+            reg: Registration = register(pts, meshes[r.bone], scene_normals=normals, init=init, params=params)
+            row.update(success=bool(reg.success), inlier_ratio=reg.inlier_ratio, rmse_mm=reg.rmse_mm,
+                       T_cam_model=reg.T_scene_model.ravel().tolist(), seconds=reg.seconds, mode=reg.mode,
+                       reason=reg.reason)
+            previous[r.bone] = reg.T_scene_model if reg.success else None
+            key = (int(r.frame_index), r.bone)
+            if truth is not None and key in truth:
+                G = truth[key]
+                row["true_rot_err_deg"] = rotation_error_deg(reg.T_scene_model, G)
+                row["true_trans_err_mm"] = float(np.linalg.norm(reg.T_scene_model[:3, 3] - G[:3, 3]))
+        else:
+            previous[r.bone] = None
+        rows.append(row)
+        if progress:
+            progress(1)
+    return pd.DataFrame(rows)
+
+
+def overlay_model(rgb: np.ndarray, mesh, T_cam_model: np.ndarray, intr: Intrinsics, colour=(0, 255, 0),
+                  alpha: float = 0.45) -> np.ndarray:
+    """The posed model's silhouette (its projected triangles) blended onto an (H,W,3) RGB frame,
+    outlined, like the thesis's figures 3.16 / 3.17."""
+    import cv2
+
+    v = transform_points(T_cam_model, np.asarray(mesh.vertices))
+    front = v[:, 2] > 1.0
+    uv = np.zeros((len(v), 2))
+    uv[front] = intr.project(v[front])
+    faces = np.asarray(mesh.faces)
+    faces = faces[front[faces].all(axis=1)]
+    sil = np.zeros(rgb.shape[:2], np.uint8)
+    cv2.fillPoly(sil, list(np.round(uv[faces]).astype(np.int32)), 1)
+    out = rgb.copy()
+    m = sil > 0
+    out[m] = (out[m] * (1 - alpha) + np.array(colour) * alpha).astype(np.uint8)
+    contours, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(out, contours, -1, colour, 1)
+    return out
