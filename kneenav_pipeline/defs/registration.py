@@ -5,7 +5,6 @@ from pathlib import Path
 import pandas as pd
 from dagster import AssetExecutionContext, MetadataValue, asset
 
-from ._placeholder import placeholder_asset
 from .ingest import _progress
 from .partitions import sessions_partitions
 from .resources import DataLayoutResource, ParamsResource
@@ -120,9 +119,31 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     return table
 
 
-registration_evaluation = placeholder_asset(
-    "registration_evaluation", group=GROUP, deps=["bone_registrations", "marker_poses"], issue=ISSUE,
-    what="Registration accuracy per the thesis protocol (marker-relative) and against ground truth.")
+@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+       description="Registration accuracy by the thesis protocol: successful registrations in the bone "
+                   "marker's frame, T_gt = their median transform, per-frame rotation/translation error, "
+                   "medians per bone (a Table 3.8-like summary in metadata) and a distribution plot; the "
+                   "true error against the simulator's pose where it exists.")
+def registration_evaluation(context: AssetExecutionContext, data_layout: DataLayoutResource,
+                            frames: pd.DataFrame, marker_poses: pd.DataFrame,
+                            bone_registrations: pd.DataFrame) -> pd.DataFrame:
+    from ..lib.registration.evaluation import error_plot_png, marker_protocol
+
+    layout = data_layout.layout()
+    s = context.partition_key
+    table, summary = marker_protocol(bone_registrations, marker_poses, len(frames))
+    table.insert(0, "session", s)
+    out_dir = layout.asset_dir("registration_evaluation", s)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plot = error_plot_png(table, out_dir / "errors.png", f"{s}: registration errors (marker protocol)")
+    meta = {"table": MetadataValue.md(summary.to_markdown(index=False, floatfmt=".3g")),
+            "plot": MetadataValue.path(str(plot))}
+    for r in summary.itertuples(index=False):
+        meta[f"{r.bone}_rot_err_deg_median"] = None if r.rot_err_deg_median != r.rot_err_deg_median else float(r.rot_err_deg_median)
+        meta[f"{r.bone}_trans_err_mm_median"] = None if r.trans_err_mm_median != r.trans_err_mm_median else float(r.trans_err_mm_median)
+    context.add_output_metadata(meta)
+    return table
+
 
 assets = [bone_point_clouds, bone_registrations, registration_evaluation]
 asset_checks = []

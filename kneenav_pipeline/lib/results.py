@@ -72,6 +72,13 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
             row["reg_true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
             row["reg_true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
         out[bone] = row
+    evaluation = _table(layout, "registration_evaluation", session)
+    if evaluation is not None:
+        for bone in BONES:
+            sel = evaluation[evaluation["bone"] == bone]
+            if len(sel) and bone in out:
+                out[bone]["reg_rot_err_deg_median"] = float(sel["rot_err_deg"].median())
+                out[bone]["reg_trans_err_mm_median"] = float(sel["trans_err_mm"].median())
     return out
 
 

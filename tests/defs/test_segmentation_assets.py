@@ -12,7 +12,7 @@ from kneenav_pipeline.sim.cohort import simulate_cohort
 from tests.sim.conftest import tiny_params
 
 SEG_ASSETS = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
-             "segmentation_model,bone_masks,bone_point_clouds,bone_registrations"
+             "segmentation_model,bone_masks,bone_point_clouds,bone_registrations,registration_evaluation"
 
 
 @pytest.fixture(scope="module")
@@ -73,3 +73,6 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort):
     assert (tried["success"] == (tried["inlier_ratio"] >= 0.8)).all()
     assert tried["true_rot_err_deg"].notna().all() and tried["T_cam_model"].notna().all()
     assert (regs.loc[~regs["success"], "reason"] != "").all()
+    evaluation = pd.read_parquet(tables / "registration_evaluation" / "s03.parquet")
+    assert set(evaluation.columns) >= {"frame_index", "bone", "rot_err_deg", "trans_err_mm"}
+    assert (root / "out" / "registration_evaluation" / "s03" / "errors.png").exists()

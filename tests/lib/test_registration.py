@@ -106,3 +106,31 @@ def test_session_registration_tracks_from_frame_to_frame(femur, tmp_path):
     intr = Intrinsics.from_hfov(320, 240, 60)
     img = overlay_model(np.zeros((240, 320, 3), np.uint8), mesh, truth[(0, "femur")], intr)
     assert (img[..., 1] > 0).mean() > 0.05          # the posed femur covers part of the frame
+
+
+def test_marker_protocol_recovers_the_constant_marker_to_model_transform():
+    import pandas as pd
+
+    from kneenav_pipeline.lib.registration.evaluation import marker_protocol, median_transform
+
+    rng = np.random.default_rng(2)
+    T_marker_model = make_T(trimesh.transformations.rotation_matrix(0.4, [0, 1, 0])[:3, :3], [10.0, -40.0, 80.0])
+    regs, marks = [], []
+    for k in range(9):
+        T_cam_marker = make_T(trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3],
+                              rng.uniform(-50, 50, 3) + [0, 0, 400])
+        T = T_cam_marker @ T_marker_model
+        if k == 4:                                            # one outlier registration, 5 deg off
+            T = T @ make_T(trimesh.transformations.rotation_matrix(np.radians(5), [1, 0, 0])[:3, :3])
+        regs.append({"frame_index": k, "bone": "femur", "success": True, "mode": "global",
+                     "T_cam_model": T.ravel().tolist()})
+        marks.append({"frame_index": k, "bone": "femur", "marker_id": 0, "accepted": True, "reprojection_px": 0.2,
+                      "T_cam_marker": T_cam_marker.ravel().tolist()})
+    table, summary = marker_protocol(pd.DataFrame(regs), pd.DataFrame(marks), frames_total=10)
+    femur = table[table["bone"] == "femur"].set_index("frame_index")
+    assert femur.loc[4, "rot_err_deg"] == pytest.approx(5.0, abs=1e-6)
+    assert femur.drop(index=4)["rot_err_deg"].max() < 1e-6 and femur.drop(index=4)["trans_err_mm"].max() < 1e-6
+    row = summary.set_index("bone").loc["femur"]
+    assert row["successful_with_marker"] == 9 and row["images"] == 10 and row["rot_err_deg_median"] < 1e-6
+    Ts = np.stack([np.asarray(r["T_cam_model"]).reshape(4, 4) for r in regs])
+    np.testing.assert_allclose(median_transform(Ts[:1]), Ts[0])

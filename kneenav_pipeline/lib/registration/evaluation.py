@@ -1,0 +1,100 @@
+"""The thesis's registration evaluation (section 3.4.2), with the marker as the reference.
+
+The bone marker is rigid to the bone, so every successful registration expressed in the marker
+frame, T_marker_model = T_cam_marker^-1 T_cam_model, should be the same transform. T_gt is their
+median: the rotation is the medoid (the sample with the least summed geodesic distance to the
+others) and the translation the component-wise median. Per frame dT = T_i^-1 T_gt; rotation error
+arccos((tr R - 1) / 2) in degrees, translation error |t| in mm.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import invert_T, rotation_error_deg
+
+
+def median_transform(Ts: np.ndarray) -> np.ndarray:
+    """(4,4) median of (N,4,4) rigid transforms (rotation medoid, component-wise translation)."""
+    R = Ts[:, :3, :3]
+    cos = (np.einsum("aji,bji->ab", R, R) - 1.0) / 2.0          # trace(Ra^T Rb)
+    dist = np.arccos(np.clip(cos, -1.0, 1.0)).sum(axis=1)
+    T = np.eye(4)
+    T[:3, :3] = R[int(np.argmin(dist))]
+    T[:3, 3] = np.median(Ts[:, :3, 3], axis=0)
+    return T
+
+
+def marker_protocol(registrations, marker_poses, frames_total: int):
+    """(per-frame table, per-bone summary) of the thesis protocol.
+
+    ``registrations``: bone_registrations rows; ``marker_poses``: marker_poses rows (accepted
+    detections of the bone's own marker are used; with several, the lowest reprojection error).
+    """
+    import pandas as pd
+
+    markers = marker_poses[marker_poses["accepted"] & marker_poses["bone"].isin(["femur", "tibia"])]
+    markers = markers.sort_values("reprojection_px").drop_duplicates(["frame_index", "bone"])
+    m_of = {(int(r.frame_index), r.bone): (int(r.marker_id), np.asarray(r.T_cam_marker).reshape(4, 4))
+            for r in markers.itertuples(index=False)}
+    rows, summary = [], []
+    for bone in ("femur", "tibia"):
+        ok = registrations[(registrations["bone"] == bone) & registrations["success"]]
+        pairs = []
+        for r in ok.itertuples(index=False):
+            key = (int(r.frame_index), bone)
+            if key in m_of:
+                T_marker_model = invert_T(m_of[key][1]) @ np.asarray(r.T_cam_model).reshape(4, 4)
+                pairs.append((r, m_of[key][0], T_marker_model))
+        tried = registrations[(registrations["bone"] == bone) & (registrations["mode"] != "none")]
+        entry = {"bone": bone, "images": frames_total, "registered": len(tried), "successful": len(ok),
+                 "successful_with_marker": len(pairs), "rot_err_deg_median": np.nan, "trans_err_mm_median": np.nan}
+        if pairs:
+            T_gt = median_transform(np.stack([p[2] for p in pairs]))
+            for r, marker_id, T in pairs:
+                dT = invert_T(T) @ T_gt
+                row = {"frame_index": int(r.frame_index), "bone": bone, "marker_id": marker_id,
+                       "rot_err_deg": rotation_error_deg(np.eye(3), dT[:3, :3]),
+                       "trans_err_mm": float(np.linalg.norm(dT[:3, 3]))}
+                for c in ("true_rot_err_deg", "true_trans_err_mm"):
+                    if hasattr(r, c):
+                        row[c] = float(getattr(r, c))
+                rows.append(row)
+            sel = [x for x in rows if x["bone"] == bone]
+            entry["rot_err_deg_median"] = float(np.median([x["rot_err_deg"] for x in sel]))
+            entry["trans_err_mm_median"] = float(np.median([x["trans_err_mm"] for x in sel]))
+        if "true_rot_err_deg" in ok and len(ok):
+            entry["true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
+            entry["true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
+        entry["success_rate"] = float(len(ok) / len(tried)) if len(tried) else np.nan
+        summary.append(entry)
+    cols = ["frame_index", "bone", "marker_id", "rot_err_deg", "trans_err_mm", "true_rot_err_deg", "true_trans_err_mm"]
+    table = pd.DataFrame(rows)
+    table = table.reindex(columns=[c for c in cols if c in table.columns] or cols)
+    return table, pd.DataFrame(summary)
+
+
+def error_plot_png(table, path: Path, title: str) -> Path:
+    """Distributions of the rotation and translation errors per bone (like thesis figure 3.13)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..atomic import atomic_path
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, (col, unit) in zip(axes, (("rot_err_deg", "deg"), ("trans_err_mm", "mm"))):
+        data = [table.loc[table["bone"] == b, col].dropna().to_numpy() for b in ("femur", "tibia")]
+        ax.boxplot([d if len(d) else [np.nan] for d in data])
+        ax.set_xticks([1, 2], ["femur", "tibia"])
+        ax.set_title(f"{'rotation' if unit == 'deg' else 'translation'} error ({unit}), marker protocol")
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
