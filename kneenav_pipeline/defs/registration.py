@@ -119,11 +119,63 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     return table
 
 
+def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone: int = 6) -> dict:
+    """Simulated sessions only: register noise-only clouds of the true visible surface of a few
+    spread frames per bone; {bone: {floor_frames, floor_rot_err_deg_median, ...}}."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from ..config import SensorParams
+    from ..lib.camera import rotation_error_deg
+    from ..lib.manifest import load_manifest
+    from ..lib.mesh import load_mesh_mm
+    from ..lib.pointcloud import clean_cloud
+    from ..lib.registration import register
+    from ..sim.floor import sensor_floor_cloud
+    from ..sim.sensor import D435
+
+    gt_dir = layout.sim_ground_truth_dir(session)
+    if not (gt_dir / "camera.json").exists():
+        return {}
+    cam = json.loads((gt_dir / "camera.json").read_text())
+    sensor = D435.from_params(SensorParams(**cam["sensor_params"]))
+    truth = _truth(layout, session, frames)
+    manifest = load_manifest(layout.manifest_path(session))
+    rng = np.random.default_rng(0)
+    out = {}
+    for bone, label in (("femur", 1), ("tibia", 2)):
+        spec = getattr(manifest.preop, bone)
+        mesh = load_mesh_mm(layout.root / spec.path if not Path(spec.path).is_absolute() else spec.path, spec.units)
+        errs = []
+        picks = frames.iloc[np.unique(np.linspace(0, len(frames) - 1, per_bone).round().astype(int))]
+        for r in picks.itertuples(index=False):
+            mask = cv2.imread(str(gt_dir / "masks" / f"{int(r.color_frame_number):06d}.png"), cv2.IMREAD_UNCHANGED)
+            key = (int(r.frame_index), bone)
+            if mask is None or key not in truth:
+                continue
+            pts = sensor_floor_cloud(mesh.vertices, mesh.faces, truth[key], sensor, mask, label, rng)
+            if len(pts) < 200:
+                continue
+            p, n = clean_cloud(pts)
+            reg = register(p, mesh, scene_normals=n)
+            errs.append((rotation_error_deg(reg.T_scene_model, truth[key]),
+                         float(np.linalg.norm(reg.T_scene_model[:3, 3] - truth[key][:3, 3]))))
+        if errs:
+            e = np.array(errs)
+            out[bone] = {"floor_frames": len(e), "floor_rot_err_deg_median": float(np.median(e[:, 0])),
+                         "floor_trans_err_mm_median": float(np.median(e[:, 1]))}
+            context.log.info(f"{session} {bone}: sensor-only floor {out[bone]}")
+    return out
+
+
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="Registration accuracy by the thesis protocol: successful registrations in the bone "
                    "marker's frame, T_gt = their median transform, per-frame rotation/translation error, "
                    "medians per bone (a Table 3.8-like summary in metadata) and a distribution plot; the "
-                   "true error against the simulator's pose where it exists.")
+                   "true error against the simulator's pose and the sensor-only floor (noise-only clouds of "
+                   "the true visible surface) where the session is simulated.")
 def registration_evaluation(context: AssetExecutionContext, data_layout: DataLayoutResource,
                             frames: pd.DataFrame, marker_poses: pd.DataFrame,
                             bone_registrations: pd.DataFrame) -> pd.DataFrame:
@@ -132,6 +184,10 @@ def registration_evaluation(context: AssetExecutionContext, data_layout: DataLay
     layout = data_layout.layout()
     s = context.partition_key
     table, summary = marker_protocol(bone_registrations, marker_poses, len(frames))
+    floor = _sensor_floor(layout, s, frames, context)
+    if floor:
+        for key in ("floor_frames", "floor_rot_err_deg_median", "floor_trans_err_mm_median"):
+            summary[key] = summary["bone"].map(lambda b: floor.get(b, {}).get(key))
     table.insert(0, "session", s)
     out_dir = layout.asset_dir("registration_evaluation", s)
     out_dir.mkdir(parents=True, exist_ok=True)
