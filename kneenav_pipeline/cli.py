@@ -245,7 +245,7 @@ def cmd_config(args) -> int:
 
 
 BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-BUILT_BENCHES = {"ingest", "segmentation"}
+BUILT_BENCHES = {"ingest", "segmentation", "registration"}
 
 
 def _load_bench(name: str):
