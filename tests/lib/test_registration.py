@@ -134,3 +134,38 @@ def test_marker_protocol_recovers_the_constant_marker_to_model_transform():
     assert row["successful_with_marker"] == 9 and row["images"] == 10 and row["rot_err_deg_median"] < 1e-6
     Ts = np.stack([np.asarray(r["T_cam_model"]).reshape(4, 4) for r in regs])
     np.testing.assert_allclose(median_transform(Ts[:1]), Ts[0])
+
+
+def test_closed_form_pose_from_two_oriented_points_is_exact():
+    from kneenav_pipeline.lib.registration.pairs import invariants, poses_from_matches
+
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(2, 3)) * 30
+    n = rng.normal(size=(2, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    R = trimesh.transformations.random_rotation_matrix(rng.random(3))[:3, :3]
+    T = make_T(R, [5.0, -20.0, 300.0])
+    q, qn = p @ R.T + T[:3, 3], n @ R.T
+    # the invariants are rigid: the same for the moved pair
+    a = invariants(p[:1], n[:1], p[1:], n[1:])
+    b = invariants(q[:1], qn[:1], q[1:], qn[1:])
+    np.testing.assert_allclose(np.array(a[:4]).ravel(), np.array(b[:4]).ravel(), atol=1e-9)
+    est = poses_from_matches(q[:1], qn[:1], q[1:], qn[1:], p[:1], n[:1], p[1:], n[1:])[0]
+    np.testing.assert_allclose(est, T, atol=1e-9)
+
+
+def test_bad_inputs_fail_clearly_and_never_succeed_wrongly(femur):
+    b, mesh = femur
+    rng = np.random.default_rng(1)
+    plane = np.c_[rng.uniform(-30, 30, (2000, 2)), np.full(2000, 400.0) + rng.normal(0, 0.2, 2000)]
+    r = register(plane, mesh)
+    assert not r.success and r.reason.startswith("degenerate cloud")
+    view = render_view(b.vertices, b.faces, np.random.default_rng(9))
+    pts = view.points_mm.copy()
+    pts[:50] = np.nan
+    r = register(pts, mesh)
+    assert r.success and "50 non-finite points dropped" in r.reason
+    assert max(_err(r.T_scene_model, view.T_cam_model)) < 1.0
+    metres = trimesh.Trimesh(b.vertices / 1000.0, b.faces)
+    with pytest.raises(InputError, match="metres"):
+        register(view.points_mm, metres)

@@ -210,10 +210,26 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
     prm = params or RegistrationParams()
     t0 = time.perf_counter()
     pts = np.asarray(scene_points_mm, float).reshape(-1, 3)
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        # NaN/inf points (invalid depth) are dropped, and their count is recorded as the reason
+        pts, scene_normals = pts[finite], (None if scene_normals is None else np.asarray(scene_normals)[finite])
+
+    def failed(reason: str) -> Registration:
+        return Registration(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0, False, "global",
+                            len(pts), reason)
+
     if len(pts) < prm.min_points:
-        return Registration(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0, False,
-                            "global", len(pts), f"{len(pts)} points, fewer than {prm.min_points}")
-    model = prepare_model(model_mesh, prm)
+        return failed(f"{len(pts)} points, fewer than {prm.min_points}")
+    # a planar (or linear) patch constrains no full pose: ICP would slide it onto any flat region
+    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False) / np.sqrt(len(pts))
+    if sv[2] < 0.05 * sv[0] or sv[2] < 1.0:
+        return failed(f"degenerate cloud: spread {sv.round(1).tolist()} mm along its axes (planar or linear)")
+    mesh = _as_mesh(model_mesh)
+    if float(np.linalg.norm(mesh.extents)) < 2.0:
+        raise InputError(f"model mesh is {np.linalg.norm(mesh.extents):.3g} units across: metres? "
+                         f"register takes millimetres (lib.mesh.load_mesh_mm converts)")
+    model = prepare_model(mesh, prm)
     scene_pts, scene_nrm = _prepare_scene(pts, scene_normals, prm.voxel_mm)
     rng = np.random.default_rng(prm.seed)
     best = None
@@ -232,10 +248,11 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         if best is not None and best.success:
             break
     if best is None:
-        return Registration(np.eye(4), 0.0, float("inf"), False, time.perf_counter() - t0, False, "global",
-                            len(pts), "no pose hypothesis (no matching pair invariants)")
+        return failed("no pose hypothesis (no matching pair invariants)")
     best.seconds = time.perf_counter() - t0
     if not best.success:
         best.reason = (f"inlier ratio {best.inlier_ratio:.2f} below {prm.min_inlier_ratio} "
                        f"at {prm.inlier_threshold_mm} mm")
+    if not finite.all():
+        best.reason = (best.reason + "; " if best.reason else "") + f"{int((~finite).sum())} non-finite points dropped"
     return best
