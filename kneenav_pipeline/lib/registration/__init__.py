@@ -25,14 +25,14 @@ class RegistrationParams:
     voxel_mm: float = 3.0               # scene voxel size
     model_spacing_mm: float = 3.5       # model sample spacing
     band_mm: tuple[float, float] = (20.0, 60.0)
-    bases: int = 250                    # scene bases drawn
-    max_hits_per_base: int = 60
+    bases: int = 100                    # scene bases drawn
+    max_hits_per_base: int = 30
     score_points: int = 300
     inlier_threshold_mm: float = 2.0
     min_inlier_ratio: float = 0.8
     sensor_sigma_mm: float = 1.0        # Tukey scale = 2 sigma
     icp_iterations: int = 40
-    refine_top: int = 6
+    refine_top: int = 3
     min_points: int = 100
     seed: int = 0
 
