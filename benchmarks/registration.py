@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kneenav_pipeline.lib.results import write_results_section
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
 SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
@@ -151,10 +153,5 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         "and 90th percentile over successful clouds).",
         "", "### All clouds", "", overall.to_markdown(index=False, floatfmt=".3g"),
         "", "### Per bone model", "", per_bone.to_markdown(index=False, floatfmt=".3g"), ""])
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_ingest_helpers", Path(__file__).with_name("ingest.py"))
-    helpers = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(helpers)
-    helpers.write_section(Path(results), "registration", md)
+    write_results_section(results, "registration", md)
     return md

@@ -20,18 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from kneenav_pipeline.lib.results import write_results_section
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
 THESIS = {"femur": "IoU 0.794 / 0.854, Dice 0.885 / 0.921", "tibia": "IoU 0.610 / 0.689, Dice 0.758 / 0.816"}
-
-
-def _load_ingest_helpers():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_ingest_helpers", Path(__file__).with_name("ingest.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _time(fn, x, repeats: int) -> list[float]:
@@ -159,5 +152,5 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
     else:
         parts += [f"No test session with bone masks under {root}: run `kneenav demo` first."]
     md = "\n".join(parts) + "\n"
-    _load_ingest_helpers().write_section(Path(results), "segmentation", md)
+    write_results_section(results, "segmentation", md)
     return md

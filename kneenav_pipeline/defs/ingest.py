@@ -7,6 +7,7 @@ from dagster import (AssetCheckResult, AssetCheckSeverity, AssetExecutionContext
                      asset_check)
 
 from .partitions import sessions_partitions
+from .progress import progress_logger
 from .resources import DataLayoutResource, FFmpegResource, ParamsResource
 
 GROUP = "ingest"
@@ -77,14 +78,8 @@ def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, para
     p = params.stage("ingest").frames
     out_dir = layout.asset_dir("frames", context.partition_key)
     with open_recording(manifest.recording_path(layout.root)) as rec:
-        total = rec.frame_counts.get("color", 0)
-        done = {"n": 0}
-
-        def progress(n):
-            done["n"] += n
-            if done["n"] % 300 == 0:
-                context.log.info(f"frames: {done['n']}/{total} color frames piped to FFmpeg")
-
+        progress = progress_logger(context, "frames", rec.frame_counts.get("color", 0), every=300,
+                                   unit="color frames piped to FFmpeg")
         table = extract_frames(rec, out_dir, fps=p.fps, image_format=p.image_format, jpeg_quality=p.jpeg_quality,
                                ffmpeg_exe=ffmpeg.exe(), progress=progress)
         duration = rec.duration_s
@@ -110,17 +105,6 @@ def frames_count_matches_duration(context, frames: pd.DataFrame, params: ParamsR
                             metadata={"frames": len(frames), "expected": round(float(expected), 2)})
 
 
-def _progress(context, what: str, total: int, every: int = 100):
-    done = {"n": 0}
-
-    def step(n: int) -> None:
-        done["n"] += n
-        if done["n"] % every == 0 or done["n"] == total:
-            context.log.info(f"{what}: {done['n']}/{total} frames")
-
-    return step
-
-
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="ArUco markers in every 10 fps frame (cv2.aruco, sub-pixel corners) and their poses "
                    "T_cam_marker by solvePnP (IPPE square), per frame and marker: id, bone, corners, pose "
@@ -139,7 +123,7 @@ def marker_poses(context: AssetExecutionContext, data_layout: DataLayoutResource
                               stream_intrinsics(recording, "color"), dictionary=dictionary, size_mm=size_mm,
                               bone_of_id=bone_of_id, max_reprojection_px=p.max_reprojection_px,
                               corner_refinement=p.corner_refinement,
-                              progress=_progress(context, "marker_poses", len(frames)))
+                              progress=progress_logger(context, "marker_poses", len(frames)))
     table.insert(0, "session", context.partition_key)
     per_bone = {b: int(((table["bone"] == b) & table["accepted"]).sum()) for b in ("femur", "tibia", "unknown")}
     context.add_output_metadata({
@@ -167,7 +151,7 @@ def inpainted_frames(context: AssetExecutionContext, data_layout: DataLayoutReso
                            stream_intrinsics(recording, "color"), out_dir, method=p.method, radius_px=p.radius_px,
                            margin_px=p.margin_px, plate_scale=p.plate_scale, pin_search_scale=p.pin_search_scale,
                            pin_max_saturation=p.pin_max_saturation,
-                           progress=_progress(context, "inpainted_frames", len(frames)))
+                           progress=progress_logger(context, "inpainted_frames", len(frames)))
     table.insert(0, "session", context.partition_key)
     context.add_output_metadata({
         "frames": len(table), "inpainted": int((~table["passthrough"]).sum()),

@@ -5,7 +5,7 @@ from pathlib import Path
 import pandas as pd
 from dagster import AssetExecutionContext, MetadataValue, asset
 
-from .ingest import _progress
+from .progress import progress_logger
 from .partitions import sessions_partitions
 from .resources import DataLayoutResource, ParamsResource
 
@@ -30,7 +30,7 @@ def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutRes
     table = extract_bone_clouds(layout.asset_dir("frames", s), frames, layout.asset_dir("bone_masks", s), bone_masks,
                                 depth, color, T_color_depth, scale, layout.asset_dir("bone_point_clouds", s),
                                 depth_range_mm=tuple(p.depth_range_mm), min_points=p.min_points,
-                                progress=_progress(context, "bone_point_clouds", total, every=50))
+                                progress=progress_logger(context, "bone_point_clouds", total, every=50))
     table.insert(0, "session", s)
     kept = table[table["path"] != ""]
     context.add_output_metadata({
@@ -91,7 +91,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
                              min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,
                              tracking=p.tracking, truth=_truth(layout, s, frames),
-                             progress=_progress(context, "bone_registrations", len(bone_point_clouds), every=20))
+                             progress=progress_logger(context, "bone_registrations", len(bone_point_clouds), every=20))
     table.insert(0, "session", s)
     # overlays for a few spread, successful frames per bone
     intr = stream_intrinsics(recording, "color")
