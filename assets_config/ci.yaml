@@ -13,3 +13,9 @@ segmentation:
   overlays: 2
 landmarks:
   trials: 1
+  band_width_px: 5
+  disc_radius_px: 4
+  batch_size: 2
+  min_visible_frames: 2
+  search_space: {epochs: [1], input_size: [[64, 96]], decoder_filters: [16]}
+  overlays: 2

@@ -12,3 +12,7 @@ segmentation:
   propagation: {epochs: 8, min_steps: 100, input_size: [128, 160]}
 landmarks:
   trials: 1
+  band_width_px: 7
+  disc_radius_px: 6
+  batch_size: 4
+  search_space: {epochs: [6], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [2.0e-4, 5.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}

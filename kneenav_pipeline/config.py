@@ -140,11 +140,33 @@ class RegistrationParams(_Params):
 
 
 # ---------------------------------------------------------------- landmarks
+class LandmarkSearchSpace(SearchSpace):
+    """Around the thesis's pick for Whiteside's line: 32 filters, unfrozen encoder, lr ~5e-5,
+    dropout 0.63, 6 epochs."""
+    epochs: list[int] = [4, 6, 8]
+    learning_rate: list[float] = Field(default=[1e-5, 5e-4], min_length=2, max_length=2)
+    dropout: list[float] = Field(default=[0.3, 0.7], min_length=2, max_length=2)
+    freeze_encoder: list[bool] = [False, True]
+    decoder_filters: list[Literal[16, 32]] = [16, 32]
+
+
 class LandmarkParams(_Params):
-    band_width_px: int = Field(9, ge=1)
-    disc_radius_px: int = Field(8, ge=1)
+    band_width_px: int = Field(9, ge=1, description="label band width of a line landmark (px, full frame)")
+    disc_radius_px: int = Field(8, ge=1, description="label disc radius of a point landmark (px, full frame)")
+    depth_tolerance_mm: float = Field(5.0, gt=0, description="visibility: |measured - landmark depth| at most this")
+    line_step_mm: float = Field(1.0, gt=0, description="sampling of a line landmark along the surface")
+    pose: Literal["marker", "simulator", "auto"] = Field(
+        "auto", description="label pose: marker x model-to-anatomy registration; simulator; auto = marker, else "
+                            "the simulator's pose for a bone without a model-to-anatomy registration")
     seed: int = 0
     trials: int = Field(4, ge=1)
+    search_landmark: str = Field("femur/whitesides_line", description="the landmark the CV search runs on")
+    search_space: LandmarkSearchSpace = LandmarkSearchSpace()
+    batch_size: int = Field(8, ge=1)
+    augment: bool = True
+    min_visible_frames: int = Field(5, ge=1, description="a landmark seen in fewer training frames gets no model")
+    threshold: float = Field(0.5, gt=0, lt=1, description="probability threshold of the post-processing")
+    overlays: int = Field(4, ge=0, description="overlay PNGs per session")
 
 
 class ReportParams(_Params):

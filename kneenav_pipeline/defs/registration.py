@@ -72,7 +72,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
 
     from ..lib.atomic import atomic_path
     from ..lib.manifest import load_manifest
-    from ..lib.mesh import load_mesh_mm
+    from ..lib.mesh import load_preop_meshes
     from ..lib.recording import stream_intrinsics
     from ..lib.registration import RegistrationParams
     from ..lib.registration.session import overlay_model, register_session
@@ -81,12 +81,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     layout = data_layout.layout()
     s = context.partition_key
     p = params.stage("registration")
-    manifest = load_manifest(layout.manifest_path(s))
-    meshes = {}
-    for bone in ("femur", "tibia"):
-        spec = getattr(manifest.preop, bone)
-        path = Path(spec.path) if Path(spec.path).is_absolute() else layout.root / spec.path
-        meshes[bone] = load_mesh_mm(path, spec.units)
+    meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
     prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
                              min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,
@@ -130,7 +125,7 @@ def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone:
     from ..config import SensorParams
     from ..lib.camera import rotation_error_deg
     from ..lib.manifest import load_manifest
-    from ..lib.mesh import load_mesh_mm
+    from ..lib.mesh import load_preop_meshes
     from ..lib.pointcloud import clean_cloud
     from ..lib.registration import register
     from ..sim.floor import sensor_floor_cloud
@@ -142,12 +137,11 @@ def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone:
     cam = json.loads((gt_dir / "camera.json").read_text())
     sensor = D435.from_params(SensorParams(**cam["sensor_params"]))
     truth = _truth(layout, session, frames)
-    manifest = load_manifest(layout.manifest_path(session))
+    meshes = load_preop_meshes(load_manifest(layout.manifest_path(session)), layout.root)
     rng = np.random.default_rng(0)
     out = {}
     for bone, label in (("femur", 1), ("tibia", 2)):
-        spec = getattr(manifest.preop, bone)
-        mesh = load_mesh_mm(layout.root / spec.path if not Path(spec.path).is_absolute() else spec.path, spec.units)
+        mesh = meshes[bone]
         errs = []
         picks = frames.iloc[np.unique(np.linspace(0, len(frames) - 1, per_bone).round().astype(int))]
         for r in picks.itertuples(index=False):

@@ -34,3 +34,12 @@ def load_mesh_mm(path: str | Path, units: str | None = None):
         raise InputError(f"mesh {path}: size {np.linalg.norm(mesh.extents):.3g} mm is not a bone "
                          f"(declared units {units!r} wrong?)")
     return mesh
+
+
+def load_preop_meshes(manifest, root: str | Path) -> dict:
+    """{"femur": trimesh, "tibia": trimesh} of a session manifest's pre-op models, in mm."""
+    out = {}
+    for bone in ("femur", "tibia"):
+        spec = getattr(manifest.preop, bone)
+        out[bone] = load_mesh_mm(manifest.resolve(Path(root), spec.path), spec.units)
+    return out

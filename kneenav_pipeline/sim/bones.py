@@ -59,7 +59,8 @@ class BoneModel:
             p = np.asarray(p, float)
             (out["lines"] if p.ndim == 2 else out["points"])[name] = p.round(4).tolist()
         if self.landmark_raters:
-            out["raters"] = {k: np.asarray(v).round(4).tolist() for k, v in self.landmark_raters.items()}
+            out["raters"] = {k: [{"rater": int(r[0]), "xyz": np.round(r[1:], 4).tolist()} for r in np.asarray(v)]
+                             for k, v in self.landmark_raters.items()}
         return out
 
 
@@ -230,15 +231,15 @@ VSD_KNEE_PICKS = {"MEC": "medial_epicondyle", "LEC": "lateral_epicondyle", "DMC"
 
 def read_vsd_landmarks(path: str | Path, subject: str | None = None) -> tuple[dict, dict]:
     """VSD rater picks (``femur_landmarks_5raters.json``): (mean point per knee landmark,
-    all picks per landmark as (n,3)). Names are mapped to this project's ids."""
+    all picks per landmark as (n,4) rows ``rater, x, y, z``). Names are mapped to this project's ids."""
     data = json.loads(Path(path).read_text())
     subj = data[subject] if subject else next(iter(data.values()))
     means, picks = {}, {}
     for long_name, entries in subj["landmarks"].items():
         abbrev = long_name.rsplit("(", 1)[-1].rstrip(")").strip()
         if abbrev in VSD_KNEE_PICKS:
-            pts = np.array([e["xyz_mm"] for e in entries], float)
-            means[VSD_KNEE_PICKS[abbrev]] = pts.mean(axis=0)
+            pts = np.array([[e.get("rater", 0), *e["xyz_mm"]] for e in entries], float)
+            means[VSD_KNEE_PICKS[abbrev]] = pts[:, 1:].mean(axis=0)
             picks[VSD_KNEE_PICKS[abbrev]] = pts
     return means, picks
 
@@ -328,8 +329,7 @@ def _geometric_landmarks(a: np.ndarray, bone: str) -> dict:
 
 
 def write_landmarks(path: str | Path, model: BoneModel) -> Path:
-    """Landmark file: JSON ``{"bone", "side", "units": "mm", "frame": "model", "points": {id: [x,y,z]},
-    "lines": {id: [[x,y,z],[x,y,z]]}, "raters"?: {id: [[x,y,z], ...]}}``."""
+    """One bone's landmark block (the format of :mod:`kneenav_pipeline.lib.landmarks.definitions`)."""
     from ..lib.atomic import write_text_atomic
 
     return write_text_atomic(path, json.dumps(model.landmarks_json(), indent=1))

@@ -44,7 +44,8 @@ def test_subjects_differ_and_mirroring_is_exact():
 def test_real_meshes_load_in_mm_with_rater_landmarks():
     vsd = SHARED_DATA / "bones" / "vsd_z013"
     femur = load_real_bone(vsd / "Femur_L.ply", "femur", "left", landmarks_file=vsd / "femur_landmarks_5raters.json")
-    assert femur.landmark_raters["medial_epicondyle"].shape == (20, 3)   # 5 raters x 4 trials
+    assert femur.landmark_raters["medial_epicondyle"].shape == (20, 4)   # 5 raters x 4 trials: rater, x, y, z
+    assert sorted(set(femur.landmark_raters["medial_epicondyle"][:, 0])) == [1, 2, 3, 4, 5]
     assert _surface_dist(femur, femur.landmarks["medial_epicondyle"])[0] < 3.0
     R = femur.T_anat_model[:3, :3]
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0.999

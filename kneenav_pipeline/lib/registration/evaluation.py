@@ -27,6 +27,39 @@ def median_transform(Ts: np.ndarray) -> np.ndarray:
     return T
 
 
+def bone_marker_poses(marker_poses) -> dict[tuple[int, str], tuple[int, np.ndarray]]:
+    """{(frame_index, bone): (marker id, T_cam_marker)} of the accepted detections of each bone's
+    own marker (with several in a frame, the lowest reprojection error)."""
+    markers = marker_poses[marker_poses["accepted"] & marker_poses["bone"].isin(["femur", "tibia"])]
+    markers = markers.sort_values("reprojection_px").drop_duplicates(["frame_index", "bone"])
+    return {(int(r.frame_index), r.bone): (int(r.marker_id), np.asarray(r.T_cam_marker).reshape(4, 4))
+            for r in markers.itertuples(index=False)}
+
+
+def _marker_pairs(registrations, m_of: dict, bone: str) -> list:
+    """[(registration row, marker id, T_marker_model)] of a bone's successful registrations in
+    frames where its marker was detected."""
+    ok = registrations[(registrations["bone"] == bone) & registrations["success"]]
+    pairs = []
+    for r in ok.itertuples(index=False):
+        key = (int(r.frame_index), bone)
+        if key in m_of:
+            pairs.append((r, m_of[key][0], invert_T(m_of[key][1]) @ np.asarray(r.T_cam_model).reshape(4, 4)))
+    return pairs
+
+
+def marker_model_transforms(registrations, marker_poses) -> dict[str, np.ndarray]:
+    """{bone: T_marker_model}: the thesis's model-to-anatomy registration, the median of the
+    successful registrations in the bone marker's frame (bones without any are left out)."""
+    m_of = bone_marker_poses(marker_poses)
+    out = {}
+    for bone in ("femur", "tibia"):
+        pairs = _marker_pairs(registrations, m_of, bone)
+        if pairs:
+            out[bone] = median_transform(np.stack([p[2] for p in pairs]))
+    return out
+
+
 def marker_protocol(registrations, marker_poses, frames_total: int):
     """(per-frame table, per-bone summary) of the thesis protocol.
 
@@ -35,19 +68,11 @@ def marker_protocol(registrations, marker_poses, frames_total: int):
     """
     import pandas as pd
 
-    markers = marker_poses[marker_poses["accepted"] & marker_poses["bone"].isin(["femur", "tibia"])]
-    markers = markers.sort_values("reprojection_px").drop_duplicates(["frame_index", "bone"])
-    m_of = {(int(r.frame_index), r.bone): (int(r.marker_id), np.asarray(r.T_cam_marker).reshape(4, 4))
-            for r in markers.itertuples(index=False)}
+    m_of = bone_marker_poses(marker_poses)
     rows, summary = [], []
     for bone in ("femur", "tibia"):
         ok = registrations[(registrations["bone"] == bone) & registrations["success"]]
-        pairs = []
-        for r in ok.itertuples(index=False):
-            key = (int(r.frame_index), bone)
-            if key in m_of:
-                T_marker_model = invert_T(m_of[key][1]) @ np.asarray(r.T_cam_model).reshape(4, 4)
-                pairs.append((r, m_of[key][0], T_marker_model))
+        pairs = _marker_pairs(registrations, m_of, bone)
         tried = registrations[(registrations["bone"] == bone) & (registrations["mode"] != "none")]
         entry = {"bone": bone, "images": frames_total, "registered": len(tried), "successful": len(ok),
                  "successful_with_marker": len(pairs), "rot_err_deg_median": np.nan, "trans_err_mm_median": np.nan}

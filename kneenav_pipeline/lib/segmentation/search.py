@@ -30,8 +30,9 @@ def loso_folds(subject_of: dict[str, str]) -> list[tuple[str, list[str], list[st
     return folds
 
 
-def sample_configs(space, trials: int, seed: int, base: dict) -> list[TrainConfig]:
-    """``trials`` TrainConfigs from the search space (a SearchSpace model or a dict)."""
+def sample_configs(space, trials: int, seed: int, base: dict, **fixed) -> list[TrainConfig]:
+    """``trials`` TrainConfigs from the search space (a SearchSpace model or a dict); ``fixed``
+    fields (e.g. ``head="sigmoid", num_classes=1``) are set on every one."""
     sp = space.model_dump() if hasattr(space, "model_dump") else dict(space)
     rng = np.random.default_rng(seed)
     out = []
@@ -45,7 +46,7 @@ def sample_configs(space, trials: int, seed: int, base: dict) -> list[TrainConfi
             dropout=float(rng.uniform(d_lo, d_hi)),
             freeze_encoder=bool(rng.choice(sp["freeze_encoder"])),
             decoder_filters=int(rng.choice(sp["decoder_filters"])),
-            input_size=(int(size[0]), int(size[1])), **base))
+            input_size=(int(size[0]), int(size[1])), **base, **fixed))
     return out
 
 

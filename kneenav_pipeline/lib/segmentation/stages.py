@@ -23,10 +23,11 @@ from .train import Sample, TrainConfig, predict, read_rgb, train_model
 
 
 def write_mask_png(path: Path, mask: np.ndarray) -> None:
+    """Atomic PNG of a uint8 mask, or of a uint16 bit mask (landmark labels) kept as 16-bit."""
     import cv2
 
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), mask.astype(np.uint8)):
+        if not cv2.imwrite(str(tmp), mask if mask.dtype == np.uint16 else mask.astype(np.uint8)):
             raise OSError(f"cannot write {path}")
 
 

@@ -1,6 +1,7 @@
-"""Training, prediction and checkpoints of the bone segmentation network.
+"""Training, prediction and checkpoints of the bone segmentation and landmark networks.
 
-Loss CE + (1 - soft Dice) over the softmax classes (the thesis's), Adam, albumentations
+Two heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes, the
+thesis's) and "sigmoid" (one binary landmark channel; loss BCE + (1 - soft Dice)). Adam, albumentations
 augmentation, deterministic for a seed (torch, numpy and albumentations seeded; one process).
 Images are resized to the configured input size (H, W; multiples of 32) and normalised with the
 ImageNet statistics the VGG11 encoder expects; predictions are resized back to the frame.
@@ -31,8 +32,11 @@ class TrainConfig:
     seed: int = 0
     augment: bool = True
     num_classes: int = 3
+    head: str = "softmax"                        # "softmax" (bones) | "sigmoid" (a landmark, num_classes 1)
 
     def __post_init__(self):
+        if self.head not in ("softmax", "sigmoid"):
+            raise InputError(f"head must be softmax or sigmoid, got {self.head!r}")
         h, w = self.input_size
         if h % 32 or w % 32 or h <= 0 or w <= 0:
             raise InputError(f"input size {self.input_size} must be positive multiples of 32")
@@ -144,7 +148,11 @@ class _Dataset:
             label = cv2.resize(label, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
         h, w = self.cfg.input_size
         rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        label = cv2.resize(label, (w, h), interpolation=cv2.INTER_NEAREST)
+        if self.cfg.head == "sigmoid":
+            # thin landmark bands and discs survive the downscale by area coverage, not nearest pixel
+            label = (cv2.resize(label.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) >= 0.25).astype(np.uint8)
+        else:
+            label = cv2.resize(label, (w, h), interpolation=cv2.INTER_NEAREST)
         if self.aug is not None:
             out = self.aug(image=rgb, mask=label)
             rgb, label = out["image"], out["mask"]
@@ -164,11 +172,26 @@ def dice_ce_loss(logits, target, num_classes: int):
     return ce + (1 - dice.mean())
 
 
-def build_model(cfg: TrainConfig, vgg11_weights: str | None = None, head: str = "softmax"):
+def bce_dice_loss(logits, target):
+    """BCE + (1 - soft Dice) of one sigmoid channel (landmarks); ``target`` (N,H,W) in {0,1}."""
+    import torch.nn.functional as F
+
+    y = target.to(logits.dtype).unsqueeze(1)
+    bce = F.binary_cross_entropy_with_logits(logits, y)
+    prob = logits.sigmoid()
+    dice = (2 * (prob * y).sum() + 1.0) / (prob.sum() + y.sum() + 1.0)
+    return bce + (1 - dice)
+
+
+def _loss(logits, target, cfg: TrainConfig):
+    return bce_dice_loss(logits, target) if cfg.head == "sigmoid" else dice_ce_loss(logits, target, cfg.num_classes)
+
+
+def build_model(cfg: TrainConfig, vgg11_weights: str | None = None):
     from .model import UNet11, load_vgg11_weights
 
     model = UNet11(num_classes=cfg.num_classes, num_filters=cfg.decoder_filters, dropout=cfg.dropout,
-                   freeze_encoder=cfg.freeze_encoder, head=head)
+                   freeze_encoder=cfg.freeze_encoder, head=cfg.head)
     if vgg11_weights:
         try:
             load_vgg11_weights(model, vgg11_weights)
@@ -206,7 +229,7 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
         for step, (x, y) in enumerate(loader):
             x, y = x.to(dev), y.to(dev)
             opt.zero_grad(set_to_none=True)
-            loss = dice_ce_loss(model(x), y, cfg.num_classes)
+            loss = _loss(model(x), y, cfg)
             loss.backward()
             opt.step()
             losses.append(float(loss.detach()))
@@ -220,9 +243,9 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
     return result
 
 
-def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, device: str | None = None,
-            batch_size: int = 8) -> list[np.ndarray]:
-    """(H,W) uint8 class masks for RGB frames, resized back to each frame's size."""
+def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int, int], *,
+                          device: str | None = None, batch_size: int = 8) -> list[np.ndarray]:
+    """(C,H,W) float32 probabilities for RGB frames, resized back to each frame's size (bilinear)."""
     import cv2
     import torch
 
@@ -236,20 +259,35 @@ def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, dev
             prob = model.probabilities(model(x)).float().cpu().numpy()
             for im, p in zip(chunk, prob):
                 h, w = im.shape[:2]
-                # resize probabilities, then argmax: smoother borders than resizing labels
-                up = np.stack([cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR) for c in p])
-                out.append(up.argmax(0).astype(np.uint8))
+                out.append(np.stack([cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR) for c in p]))
     return out
 
 
+def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, device: str | None = None,
+            batch_size: int = 8) -> list[np.ndarray]:
+    """(H,W) uint8 class masks for RGB frames (softmax head: argmax of the resized probabilities,
+    smoother borders than resizing labels; sigmoid head: probability >= 0.5)."""
+    probs = predict_probabilities(model, images, input_size, device=device, batch_size=batch_size)
+    if getattr(model, "head", "softmax") == "sigmoid":
+        return [(p[0] >= 0.5).astype(np.uint8) for p in probs]
+    return [p.argmax(0).astype(np.uint8) for p in probs]
+
+
 def evaluate(model, samples: list[Sample], cfg: TrainConfig, device=None) -> dict:
-    """Median IoU / Dice per bone over ``samples`` (metrics convention of :mod:`.metrics`)."""
+    """Median IoU / Dice per bone over ``samples`` (metrics convention of :mod:`.metrics`); for a
+    sigmoid (landmark) model the same over the landmark channel, as ``landmark_*``."""
     import pandas as pd
 
-    from .metrics import metric_rows
+    from .metrics import iou_dice, metric_rows
 
     imgs = [read_rgb(s.image) for s in samples]
     preds = predict(model, imgs, cfg.input_size, device=device)
+    if cfg.head == "sigmoid":
+        scores = np.array([iou_dice(p, _label_array(s.label), classes=(1,))[1] for p, s in zip(preds, samples)])
+        ok = ~np.isnan(scores[:, 0]) if len(scores) else np.zeros(0, bool)
+        iou = float(np.median(scores[ok, 0])) if ok.any() else float("nan")
+        return {"landmark_iou_median": iou, "landmark_dice_median": float(np.median(scores[ok, 1])) if ok.any()
+                else float("nan"), "bone_iou_mean": iou}
     rows = pd.DataFrame(metric_rows(preds, [_label_array(s.label) for s in samples], range(len(samples))))
     out = {}
     for bone in ("femur", "tibia"):

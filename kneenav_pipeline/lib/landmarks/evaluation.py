@@ -1,0 +1,194 @@
+"""Landmark predictions of one session by three methods, and their errors (thesis 5.1.2).
+
+Methods: ``dl`` (the per-landmark U-Nets, post-processed by :mod:`.postprocess`), ``geometric``
+(the model-frame landmark projected with the frame's own successful registration), and, where the
+landmark file carries several observers' picks, ``rater<k>`` (observer k's mean pick projected with
+the reference pose: the second-observer yardstick). Reference: the simulator's projection on
+simulated sessions (``truth_*`` columns of landmark_labels), else the landmark labels themselves
+(the thesis protocol). Only frames where the reference is visible are scored; a method that gives
+nothing there is a failure (``detected`` False, reason recorded); a ``dl`` detection where the
+reference is not visible is counted as a false positive.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Intrinsics
+from .labels import geometry_error_px, reference_endpoints
+from .postprocess import fit_line, fit_point, mm_per_px, surface_point_mm
+
+
+def _ref_prefix(labels_table) -> tuple[str, str]:
+    simulated = "truth_visible" in labels_table and labels_table["truth_visible"].notna().any()
+    return ("truth_", "simulator") if simulated else ("", "labels")
+
+
+def _errors(kind: str, ref_row, prefix: str, pred: np.ndarray, depth_mm, intr: Intrinsics) -> dict:
+    ref = reference_endpoints(ref_row, prefix)
+    err, angle = geometry_error_px(kind, ref, pred)
+    if kind == "line":
+        z = np.nanmean([getattr(ref_row, f"{prefix}z0_mm"), getattr(ref_row, f"{prefix}z1_mm")])
+        err_mm = float(err * mm_per_px(z, intr))
+    else:
+        truth3d = np.array([getattr(ref_row, f"{prefix}{c}_mm") for c in "xyz"], float)
+        err_mm = float(np.linalg.norm(surface_point_mm(pred[0], depth_mm, intr) - truth3d)) if depth_mm is not None \
+            else float("nan")
+    return {"err_px": err, "angle_deg": angle, "err_mm": err_mm}
+
+
+def _project(points_model: np.ndarray, T: np.ndarray, intr: Intrinsics) -> np.ndarray | None:
+    p = points_model @ T[:3, :3].T + T[:3, 3]
+    return intr.project(p) if (p[:, 2] > 1.0).all() else None
+
+
+def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: dict, registrations,
+                    intr: Intrinsics, threshold: float = 0.5, log=print):
+    """One row per (frame, landmark, method). ``images``: {frame_index: RGB path};
+    ``depth_of(frame_index)``: aligned depth (mm) or None; ``models``: {key: (model, cfg)};
+    ``landmarks``: :class:`.definitions.Landmark` list (model-frame points and raters).
+
+    Returns (table, {frame_index: {key: {method: predicted (k,2) px}}}) for the overlays.
+    """
+    import pandas as pd
+
+    from ..segmentation.train import predict_probabilities, read_rgb
+
+    prefix, reference = _ref_prefix(labels_table)
+    lm_of = {lm.key: lm for lm in landmarks}
+    reg = registrations[registrations["success"]]
+    pose_of = {(int(r.frame_index), r.bone): np.asarray(r.T_cam_model).reshape(4, 4) for r in reg.itertuples(index=False)}
+    rows, drawn = [], {}
+    frames = sorted(set(labels_table["frame_index"].astype(int)) & set(images))
+    for n_done, i in enumerate(frames):
+        sel = labels_table[labels_table["frame_index"] == i]
+        rgb = read_rgb(images[i])
+        depth_mm = depth_of(i)
+        probs = {key: predict_probabilities(m, [rgb], cfg.input_size)[0][0] for key, (m, cfg) in models.items()}
+        for r in sel.itertuples(index=False):
+            key, kind = f"{r.bone}/{r.landmark}", r.kind
+            lm = lm_of.get(key)
+            visible = bool(getattr(r, f"{prefix}visible")) if getattr(r, f"{prefix}visible") == getattr(r, f"{prefix}visible") else False
+            preds = {}
+            if key in probs:
+                if kind == "line":
+                    fit = fit_line(probs[key], threshold)
+                    preds["dl"] = None if fit is None else fit.endpoints
+                else:
+                    c = fit_point(probs[key], threshold)
+                    preds["dl"] = None if c is None else c[None]
+            if lm is not None and (i, r.bone) in pose_of:
+                preds["geometric"] = _project(lm.points_mm, pose_of[(i, r.bone)], intr)
+            elif lm is not None:
+                preds["geometric"] = None
+            T_ref = getattr(r, f"{prefix}T_cam_model", None)
+            if lm is not None and len(lm.raters) and T_ref is not None and visible:
+                for rater in np.unique(lm.raters[:, 0]).astype(int):
+                    pick = lm.raters[lm.raters[:, 0] == rater, 1:].mean(axis=0)
+                    pts = lm.points_mm.copy()
+                    pts[0] = pick
+                    preds[f"rater{rater}"] = _project(pts, np.asarray(T_ref).reshape(4, 4), intr)
+            for method, pred in preds.items():
+                row = {"frame_index": i, "bone": r.bone, "landmark": r.landmark, "kind": kind, "method": method,
+                       "reference": reference, "reference_visible": visible, "detected": pred is not None,
+                       "err_px": np.nan, "angle_deg": np.nan, "err_mm": np.nan, "reason": ""}
+                if pred is not None:
+                    row.update({"pred_u0": pred[0, 0], "pred_v0": pred[0, 1],
+                                "pred_u1": pred[-1, 0] if kind == "line" else np.nan,
+                                "pred_v1": pred[-1, 1] if kind == "line" else np.nan})
+                if visible and pred is not None:
+                    row.update(_errors(kind, r, prefix, pred, depth_mm, intr))
+                    drawn.setdefault(i, {}).setdefault(key, {})[method] = pred
+                elif visible:
+                    row["reason"] = ("no pixel above the threshold" if method == "dl"
+                                     else "no successful registration in this frame")
+                elif pred is not None and method == "dl":
+                    row["reason"] = "false positive: the reference is not visible"
+                rows.append(row)
+            if visible:
+                drawn.setdefault(i, {}).setdefault(key, {})["reference"] = reference_endpoints(r, prefix)
+        if (n_done + 1) % 10 == 0 or n_done + 1 == len(frames):
+            log(f"{n_done + 1}/{len(frames)} frames predicted")
+    return pd.DataFrame(rows), drawn
+
+
+def summarize_predictions(table):
+    """Per landmark and method: scored frames, failures, false positives, median/p90 errors."""
+    import pandas as pd
+
+    if table.empty:
+        return pd.DataFrame()
+    scored = table[table["reference_visible"]]
+    g = scored.groupby(["bone", "landmark", "method"])
+    out = g.agg(frames=("frame_index", "count"), failures=("detected", lambda d: int((~d).sum())),
+                err_px_median=("err_px", "median"), err_px_p90=("err_px", lambda e: e.quantile(0.9)),
+                angle_deg_median=("angle_deg", "median"), err_mm_median=("err_mm", "median")).reset_index()
+    fp = table[(table["method"] == "dl") & ~table["reference_visible"] & table["detected"]]
+    fp = fp.groupby(["bone", "landmark"]).size().rename("false_positives").reset_index()
+    out = out.merge(fp.assign(method="dl"), on=["bone", "landmark", "method"], how="left")
+    out["false_positives"] = out["false_positives"].fillna(0).astype(int)
+    return out
+
+
+def error_boxplot_png(table, path: Path, title: str) -> Path | None:
+    """Pixel-error distributions per landmark, methods side by side (like thesis figure 5.4)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..atomic import atomic_path
+
+    scored = table[table["reference_visible"] & table["detected"]] if len(table) else table
+    if scored.empty:
+        return None
+    keys = sorted({(r.bone, r.landmark) for r in scored.itertuples(index=False)})
+    methods = sorted(scored["method"].unique(), key=lambda m: (m != "dl", m != "geometric", m))
+    colours = {"dl": "tab:red", "geometric": "tab:blue"}
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(keys) * max(1, len(methods)) / 2), 4.5))
+    width = 0.8 / len(methods)
+    for j, method in enumerate(methods):
+        data = [scored[(scored["bone"] == b) & (scored["landmark"] == n) & (scored["method"] == method)]["err_px"]
+                .dropna().to_numpy() for b, n in keys]
+        pos = np.arange(len(keys)) + (j - (len(methods) - 1) / 2) * width
+        bp = ax.boxplot([d if len(d) else [np.nan] for d in data], positions=pos, widths=width * 0.9,
+                        patch_artist=True, showfliers=True)
+        for patch in bp["boxes"]:
+            patch.set_facecolor(colours.get(method, "tab:gray"))
+            patch.set_alpha(0.6)
+        ax.plot([], [], color=colours.get(method, "tab:gray"), lw=6, alpha=0.6, label=method)
+    ax.set_xticks(np.arange(len(keys)), [f"{b}\n{n}" for b, n in keys], fontsize=7, rotation=30)
+    ax.set_ylabel("error (px)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def overlay_png(rgb: np.ndarray, drawn: dict, path: Path) -> Path:
+    """Reference (green), deep-learning (red) and geometric (blue) landmarks drawn on a frame
+    (like thesis figures 5.5/5.6): lines as segments, points as circles."""
+    import cv2
+
+    from ..atomic import atomic_path
+
+    img = np.ascontiguousarray(rgb[..., ::-1].copy())
+    colour = {"reference": (0, 200, 0), "dl": (0, 0, 230), "geometric": (230, 120, 0)}
+    for key, preds in drawn.items():
+        for method, g in preds.items():
+            if method not in colour or g is None:
+                continue
+            pts = np.round(np.asarray(g)).astype(int)
+            if len(pts) == 2:
+                cv2.line(img, tuple(map(int, pts[0])), tuple(map(int, pts[1])), colour[method], 2, cv2.LINE_AA)
+            else:
+                cv2.circle(img, tuple(map(int, pts[0])), 4, colour[method], 2, cv2.LINE_AA)
+    with atomic_path(path) as tmp:
+        cv2.imwrite(str(tmp), img)
+    return Path(path)

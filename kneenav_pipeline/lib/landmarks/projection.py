@@ -1,0 +1,113 @@
+"""Landmarks projected into a frame, kept where they lie on visible bone, and rasterized (thesis 5.1.1).
+
+A landmark's surface path (model frame, mm; :func:`.definitions.surface_path`) is posed with
+``T_cam_model`` and projected with the color intrinsics. A sample is *seen* when it projects inside
+the image, in front of the camera, on a pixel labelled as its bone, and the measured depth there
+(median of the valid depths in a 5x5 window, mm) agrees with the sample's depth within
+``depth_tol_mm``: a landmark behind the bone's own front surface, or behind tissue the label
+missed, fails the depth test. Labels are bands (lines) or discs (points) drawn over the seen part.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import Intrinsics
+
+
+@dataclass
+class LandmarkView:
+    """A landmark in one frame. ``uv_px`` (n,2) and ``z_mm`` (n,) for every surface sample;
+    ``seen`` (n,) which samples passed the visibility tests."""
+
+    kind: str
+    uv_px: np.ndarray
+    z_mm: np.ndarray
+    seen: np.ndarray
+
+    @property
+    def visible(self) -> bool:
+        """A point when its sample is seen; a line when at least two samples are."""
+        return int(self.seen.sum()) >= (2 if self.kind == "line" else 1)
+
+    @property
+    def endpoints_px(self) -> np.ndarray:
+        """(2,2) for a line: the first and last seen samples (the visible segment); (1,2) for a
+        point; NaN when not visible."""
+        if not self.visible:
+            return np.full((2 if self.kind == "line" else 1, 2), np.nan)
+        uv = self.uv_px[self.seen]
+        return uv[[0, -1]] if self.kind == "line" else uv[:1]
+
+    @property
+    def endpoints_z_mm(self) -> np.ndarray:
+        if not self.visible:
+            return np.full(2 if self.kind == "line" else 1, np.nan)
+        z = self.z_mm[self.seen]
+        return z[[0, -1]] if self.kind == "line" else z[:1]
+
+
+def depth_at(depth_mm: np.ndarray, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
+    """(n,) median of the valid (> 0) depths in a ``window`` x ``window`` neighbourhood of each
+    pixel (mm); NaN where none is valid or the pixel is outside the image."""
+    H, W = depth_mm.shape
+    r = window // 2
+    u = np.round(uv_px[:, 0]).astype(int)
+    v = np.round(uv_px[:, 1]).astype(int)
+    du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+    uu = np.clip(u[:, None] + du.ravel()[None], 0, W - 1)
+    vv = np.clip(v[:, None] + dv.ravel()[None], 0, H - 1)
+    vals = depth_mm[vv, uu].astype(float)
+    vals[vals <= 0] = np.nan
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    out = np.full(len(u), np.nan)
+    ok = inside & np.isfinite(vals).any(axis=1)
+    out[ok] = np.nanmedian(vals[ok], axis=1)
+    return out
+
+
+def project_landmark(path_model_mm: np.ndarray, kind: str, T_cam_model: np.ndarray, intr: Intrinsics,
+                     bone_mask: np.ndarray | None, depth_mm: np.ndarray | None,
+                     depth_tol_mm: float = 5.0) -> LandmarkView:
+    """Pose and project a landmark's surface samples and test each for visibility.
+
+    ``bone_mask``: (H,W) bool of the landmark's bone, or None to skip the label test;
+    ``depth_mm``: (H,W) depth aligned to the color image (0 = none), or None to skip the depth test.
+    """
+    p = np.asarray(path_model_mm, float) @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
+    z = p[:, 2]
+    front = z > 1.0
+    uv = np.full((len(p), 2), np.nan)
+    uv[front] = intr.project(p[front])
+    u = np.round(np.nan_to_num(uv[:, 0], nan=-1)).astype(int)
+    v = np.round(np.nan_to_num(uv[:, 1], nan=-1)).astype(int)
+    seen = front & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    if bone_mask is not None:
+        seen[seen] = bone_mask[v[seen], u[seen]]
+    if depth_mm is not None and seen.any():
+        measured = depth_at(depth_mm, uv[seen])
+        seen[seen] = np.abs(measured - z[seen]) <= depth_tol_mm        # NaN (no depth) fails
+    return LandmarkView(kind, uv, z, seen)
+
+
+def rasterize(view: LandmarkView, shape: tuple[int, int], *, band_width_px: int, disc_radius_px: int,
+              clip_mask: np.ndarray | None = None) -> np.ndarray:
+    """(H,W) bool label: a band ``band_width_px`` wide along consecutive seen samples of a line, or
+    a disc of ``disc_radius_px`` around a seen point; limited to ``clip_mask`` (the bone) when given."""
+    import cv2
+
+    out = np.zeros(shape, np.uint8)
+    if not view.visible:
+        return out.astype(bool)
+    if view.kind == "point":
+        u, v = np.round(view.uv_px[view.seen][0]).astype(int)
+        cv2.circle(out, (int(u), int(v)), int(disc_radius_px), 1, thickness=-1)
+    else:
+        # draw only between neighbouring seen samples: an occluded stretch leaves a gap
+        pts = np.round(view.uv_px).astype(np.int32)
+        for i in np.flatnonzero(view.seen[:-1] & view.seen[1:]):
+            cv2.line(out, tuple(map(int, pts[i])), tuple(map(int, pts[i + 1])), 1, thickness=int(band_width_px))
+    mask = out.astype(bool)
+    return mask & clip_mask if clip_mask is not None else mask

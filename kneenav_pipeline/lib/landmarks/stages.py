@@ -1,0 +1,179 @@
+"""Session-level landmark work on the data layout: labels, training samples, predictions.
+
+Plain functions over the asset tables (pandas in, pandas out) and the files the assets wrote; the
+Dagster assets in ``defs/landmarks.py`` only wire them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..layout import DataLayout
+from .definitions import Landmark, load_landmarks
+from .labels import LabelParams, _geometry_columns, geometry_error_px, label_frame, landmark_paths, posed_point
+
+
+def session_landmarks(layout: DataLayout, session: str):
+    """(manifest, landmarks, meshes) of a session; InputError when its manifest names no landmark file."""
+    from ..manifest import load_manifest
+    from ..mesh import load_preop_meshes
+
+    manifest = load_manifest(layout.manifest_path(session))
+    if not manifest.landmarks:
+        raise InputError(f"session {session}: its manifest names no landmark file (field 'landmarks')")
+    meshes = load_preop_meshes(manifest, layout.root)
+    extent = {b: float(np.linalg.norm(m.extents)) for b, m in meshes.items()}
+    return manifest, load_landmarks(manifest.resolve(layout.root, manifest.landmarks), extent), meshes
+
+
+def aligned_depth(frames_dir: Path, depth_path: str, recording) -> np.ndarray | None:
+    """(H,W) float32 depth in mm on the color grid for one frame, or None without a depth frame."""
+    import cv2
+
+    from ..pointcloud import align_depth_to_color
+    from ..recording import recording_geometry
+
+    if not depth_path:
+        return None
+    raw = cv2.imread(str(Path(frames_dir) / depth_path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        return None
+    depth, color, T_color_depth, scale = recording_geometry(recording)
+    return align_depth_to_color(raw, scale, depth, color, T_color_depth)
+
+
+def simulator_truth(layout: DataLayout, session: str) -> dict | None:
+    """{color frame number: ({bone: T_cam_model}, mask path)} of a simulated session, or None."""
+    import pandas as pd
+
+    gt = layout.sim_ground_truth_dir(session)
+    if not (gt / "frames.parquet").exists():
+        return None
+    out = {}
+    for r in pd.read_parquet(gt / "frames.parquet").itertuples(index=False):
+        poses = {b: np.asarray(getattr(r, f"T_cam_{b}")).reshape(4, 4) for b in ("femur", "tibia")}
+        out[int(r.frame_number)] = (poses, gt / "masks" / f"{int(r.frame_number):06d}.png")
+    return out
+
+
+def label_session(layout: DataLayout, session: str, *, recording, frames, propagated_labels, marker_poses,
+                  bone_registrations, params: LabelParams, progress=None):
+    """Landmark labels of every frame; returns (table, summary). See :mod:`.labels`."""
+    import cv2
+    import pandas as pd
+
+    from ..recording import stream_intrinsics
+    from ..registration.evaluation import bone_marker_poses, marker_model_transforms
+    from ..segmentation.labels import read_mask_png
+    from ..segmentation.stages import write_mask_png
+
+    _, landmarks, meshes = session_landmarks(layout, session)
+    paths = landmark_paths(landmarks, meshes, params.line_step_mm)
+    intr = stream_intrinsics(recording, "color")
+    T_marker_model = marker_model_transforms(bone_registrations, marker_poses)
+    markers = bone_marker_poses(marker_poses)
+    truth = simulator_truth(layout, session)
+    label_of = dict(zip(propagated_labels["frame_index"].astype(int), propagated_labels["label_path"]))
+    frames_dir, lab_dir = layout.asset_dir("frames", session), layout.asset_dir("propagated_labels", session)
+    out_dir = layout.asset_dir("landmark_labels", session)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for r in frames.itertuples(index=False):
+        i, n = int(r.frame_index), int(r.color_frame_number)
+        depth_mm = aligned_depth(frames_dir, r.depth_path, recording)
+        labels = read_mask_png(lab_dir / label_of[i]) if i in label_of else None
+        poses, source = {}, {}
+        for b in ("femur", "tibia"):
+            if params.pose != "simulator" and b in T_marker_model and (i, b) in markers:
+                poses[b], source[b] = markers[(i, b)][1] @ T_marker_model[b], "marker"
+            elif (params.pose == "simulator" or (params.pose == "auto" and b not in T_marker_model)) \
+                    and truth is not None and n in truth:
+                poses[b], source[b] = truth[n][0][b], "simulator"
+        bits, views = label_frame(landmarks, paths, poses, labels, depth_mm, intr, params)
+        name = f"{i:06d}.png"
+        write_mask_png(out_dir / name, bits)
+        truth_views = {}
+        if truth is not None and n in truth:
+            t_poses, t_mask = truth[n]
+            t_labels = cv2.imread(str(t_mask), cv2.IMREAD_UNCHANGED)
+            _, tv = label_frame(landmarks, paths, t_poses, t_labels, depth_mm, intr, params)
+            truth_views = {lm.key: (v, t_poses[lm.bone]) for lm, v in tv}
+        for k, (lm, view) in enumerate(views):
+            row = {"frame_index": i, "color_frame_number": n, "bone": lm.bone, "landmark": lm.name,
+                   "kind": lm.kind, "bit": k, "mask_path": name, "depth": depth_mm is not None,
+                   "pose": source.get(lm.bone, "none"),
+                   "reason": "" if view is not None else (
+                       f"no {lm.bone} marker tracked in this frame" if lm.bone in T_marker_model
+                       else f"no successful {lm.bone} registration with its marker (no T_marker_model)"),
+                   "label_px": int(((bits >> k) & 1).sum())}
+            if view is not None:
+                row["T_cam_model"] = poses[lm.bone].ravel().tolist()
+                row.update(_geometry_columns(view))
+                row.update(zip(("x_mm", "y_mm", "z_mm"), posed_point(lm, poses[lm.bone])))
+            else:
+                row["visible"] = False
+            if lm.key in truth_views:
+                tv, T = truth_views[lm.key]
+                row["truth_T_cam_model"] = T.ravel().tolist()
+                row.update(_geometry_columns(tv, "truth_"))
+                row.update(zip(("truth_x_mm", "truth_y_mm", "truth_z_mm"), posed_point(lm, T)))
+                if row["visible"] and tv.visible:
+                    row["label_err_px"], _ = geometry_error_px(lm.kind, tv.endpoints_px, view.endpoints_px)
+            rows.append(row)
+        if progress:
+            progress(1)
+    keep = {f"{int(i):06d}.png" for i in frames["frame_index"]}
+    for f in out_dir.glob("*.png"):
+        if f.name not in keep:
+            f.unlink()
+    table = pd.DataFrame(rows)
+    summary = {"frames": len(frames), "landmarks": len(landmarks),
+               "poses": {f"{b}/{src}": int(c) for (b, src), c in
+                         table.drop_duplicates(["frame_index", "bone"]).groupby(["bone", "pose"]).size().items()},
+               "visible_frames": table[table["visible"]].groupby("landmark")["frame_index"].nunique().to_dict()}
+    if "label_err_px" in table and table["label_err_px"].notna().any():
+        summary["label_err_px_median"] = float(table["label_err_px"].median())
+    return table, summary
+
+
+def landmark_bits(table) -> dict[str, int]:
+    """{"bone/landmark": bit} of a landmark_labels table."""
+    first = table.drop_duplicates(["bone", "landmark"])
+    return {f"{r.bone}/{r.landmark}": int(r.bit) for r in first.itertuples(index=False)}
+
+
+def training_samples(layout: DataLayout, session: str, labels_table, inpainted, key: str,
+                     propagated_labels) -> list:
+    """Samples of one landmark (``"bone/name"``) in one session: every frame where its bone is
+    labelled, with the landmark's binary mask (empty where it is not visible: the model learns
+    to stay silent there)."""
+    import cv2
+
+    from ..segmentation.train import Sample
+    from .labels import bit_mask
+
+    bone, name = key.split("/")
+    bit = landmark_bits(labels_table)[key]
+    px_col = f"{bone}_px"
+    has_bone = set(propagated_labels.loc[propagated_labels[px_col] > 0, "frame_index"].astype(int))
+    img_dir, lab_dir = layout.asset_dir("inpainted_frames", session), layout.asset_dir("landmark_labels", session)
+    path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
+    sel = labels_table[(labels_table["bone"] == bone) & (labels_table["landmark"] == name)]
+    out = []
+    for r in sel.itertuples(index=False):
+        i = int(r.frame_index)
+        if i not in has_bone or i not in path_of or r.pose == "none":
+            continue
+        bits = cv2.imread(str(lab_dir / r.mask_path), cv2.IMREAD_UNCHANGED)
+        out.append(Sample(img_dir / path_of[i], bit_mask(bits, bit), f"{session}/{i}"))
+    return out
+
+
+def landmark_list(labels_table) -> list[Landmark]:
+    """Landmark identities (bone, name, kind) in bit order, from a landmark_labels table."""
+    first = labels_table.drop_duplicates(["bone", "landmark"]).sort_values("bit")
+    return [Landmark(r.bone, r.landmark, r.kind, np.zeros((1 if r.kind == "point" else 2, 3)))
+            for r in first.itertuples(index=False)]
