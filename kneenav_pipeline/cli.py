@@ -6,6 +6,7 @@ Bad input prints one line (``kneenav: error: ...``) and exits 2; ``--debug`` sho
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import signal
@@ -18,7 +19,7 @@ from .lib.errors import KneeNavError
 from .lib.layout import resolve_data_root
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
-BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6}
+BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7}
 
 
 def _common() -> argparse.ArgumentParser:
@@ -245,7 +246,7 @@ def cmd_config(args) -> int:
 
 
 BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-BUILT_BENCHES = {"ingest", "segmentation", "registration"}
+BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks"}
 
 
 def _load_bench(name: str):
@@ -270,6 +271,8 @@ def cmd_bench(args) -> int:
         kwargs["seconds"] = args.seconds
     if args.results:
         kwargs["results"] = Path(args.results)
+    if getattr(args, "data", None) and "data" in inspect.signature(bench.run).parameters:
+        kwargs["data"] = args.data      # benches that read a materialized data root
     md = bench.run(**kwargs, progress=lambda m: print(f"bench {args.what}: {m}", flush=True))
     print(md)
     return 0

@@ -7,6 +7,7 @@ assets wrote (manifests and Parquet tables), so it can be rebuilt at any time (`
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 
 from .atomic import write_text_atomic
@@ -82,6 +83,28 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
     return out
 
 
+def _landmark_scores(layout: DataLayout, session: str) -> dict[str, dict]:
+    """{bone: {landmark: {dl_/geo_ err_px_median, err_mm_median, failures, frames}}} from the
+    landmark_predictions table, when it exists (frames where the reference sees the landmark)."""
+    table = _table(layout, "landmark_predictions", session)
+    if table is None or table.empty:
+        return {}
+    out: dict[str, dict] = {}
+    scored = table[table["reference_visible"]]
+    for (bone, name), g in scored.groupby(["bone", "landmark"]):
+        entry = {"frames": int(g["frame_index"].nunique())}
+        for method, short in (("dl", "dl"), ("geometric", "geo")):
+            m = g[g["method"] == method]
+            if m.empty:
+                continue
+            ok = m[m["detected"]]
+            entry[f"{short}_err_px_median"] = float(ok["err_px"].median()) if len(ok) else None
+            entry[f"{short}_err_mm_median"] = float(ok["err_mm"].median()) if ok["err_mm"].notna().any() else None
+            entry[f"{short}_failures"] = int((~m["detected"]).sum())
+        out.setdefault(bone, {})[name] = entry
+    return out
+
+
 def build_result_table(layout: DataLayout) -> dict:
     """Rows for test sessions (all sessions when none has role test), per bone."""
     manifests = []
@@ -96,13 +119,14 @@ def build_result_table(layout: DataLayout) -> dict:
         frames = _frame_count(layout, m.session)
         seg = _segmentation_scores(layout, m.session)
         reg = _registration_scores(layout, m.session)
+        lms = _landmark_scores(layout, m.session)
         for bone in BONES:
             row = {"session": m.session, "subject": m.subject, "role": m.role, "bone": bone}
             row.update({f: None for f in ROW_FIELDS})
             row["frames"] = frames
             row.update(seg.get(bone, {}))
             row.update(reg.get(bone, {}))
-            row["landmarks"] = {}
+            row["landmarks"] = lms.get(bone, {})
             rows.append(row)
     return {"rows": rows}
 
@@ -114,13 +138,19 @@ def write_result_json(table: dict, path: str | Path) -> Path:
 def format_result_table(table: dict) -> str:
     """A fixed-width text rendering of the rows for the terminal."""
     cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 8),
-            ("reg_success_rate", 8), ("reg_true_rot_err_deg_median", 9), ("reg_true_trans_err_mm_median", 9)]
-    heads = ["session", "bone", "role", "frames", "IoU", "reg ok", "rot deg", "trans mm"]
+            ("reg_success_rate", 8), ("reg_true_rot_err_deg_median", 9), ("reg_true_trans_err_mm_median", 9),
+            ("lm_dl", 9), ("lm_geo", 9)]
+    heads = ["session", "bone", "role", "frames", "IoU", "reg ok", "rot deg", "trans mm", "lm DL px", "lm geo px"]
     lines = ["  ".join(h.ljust(w) for h, (_, w) in zip(heads, cols))]
     for row in table["rows"]:
         cells = []
         for key, w in cols:
-            v = row.get(key)
+            if key.startswith("lm_"):   # median over the bone's landmarks of their median errors
+                errs = [e.get(f"{key[3:]}_err_px_median") for e in row.get("landmarks", {}).values()]
+                errs = [e for e in errs if e is not None]
+                v = float(statistics.median(errs)) if errs else None
+            else:
+                v = row.get(key)
             text = "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
             cells.append(text.ljust(w))
         lines.append("  ".join(cells))

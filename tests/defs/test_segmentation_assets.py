@@ -1,4 +1,5 @@
-"""The segmentation stage end to end on a tiny ci cohort, through `kneenav materialize`."""
+"""The segmentation, registration and landmark stages end to end on a tiny ci cohort, through
+`kneenav materialize`."""
 
 import os
 import subprocess
@@ -12,7 +13,8 @@ from kneenav_pipeline.sim.cohort import simulate_cohort
 from tests.sim.conftest import tiny_params
 
 SEG_ASSETS = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
-             "segmentation_model,bone_masks,bone_point_clouds,bone_registrations,registration_evaluation"
+             "segmentation_model,bone_masks,bone_point_clouds,bone_registrations,registration_evaluation," \
+    "landmark_labels,landmark_model,landmark_predictions"
 
 
 @pytest.fixture(scope="module")
@@ -76,3 +78,29 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort):
     evaluation = pd.read_parquet(tables / "registration_evaluation" / "s03.parquet")
     assert set(evaluation.columns) >= {"frame_index", "bone", "rot_err_deg", "trans_err_mm"}
     assert (root / "out" / "registration_evaluation" / "s03" / "errors.png").exists()
+    # landmarks: labels for every frame and landmark, 16-bit bit masks, a model per landmark seen
+    # often enough, predictions by both methods scored against the simulator
+    from kneenav_pipeline.lib.landmarks.definitions import FEMUR, TIBIA
+
+    labels = pd.read_parquet(tables / "landmark_labels" / "s01.parquet")
+    n_frames = len(pd.read_parquet(tables / "frames" / "s01.parquet"))
+    assert len(labels) == n_frames * (len(FEMUR) + len(TIBIA))
+    assert labels["visible"].any() and labels["truth_visible"].any()
+    assert set(labels["pose"]) <= {"marker", "simulator", "none"}
+    vis = labels[labels["visible"]]
+    assert (vis["label_px"] > 0).all() and (labels.loc[~labels["visible"], "label_px"] == 0).all()
+    bits = cv2.imread(str(root / "out" / "landmark_labels" / "s01" / vis["mask_path"].iloc[0]), cv2.IMREAD_UNCHANGED)
+    assert bits.dtype == "uint16" and (bits >> int(vis["bit"].iloc[0]) & 1).sum() == vis["label_px"].iloc[0]
+    lm_model = pd.read_parquet(tables / "landmark_model" / "all.parquet")
+    assert len(lm_model) == len(FEMUR) + len(TIBIA) and lm_model["trained"].any()
+    assert (lm_model.loc[~lm_model["trained"], "reason"].str.contains("training frames")).all()
+    version_dir = root / "models" / "landmarks" / lm_model["version"].iloc[0]
+    assert (version_dir / "index.json").exists()
+    assert (root / "out" / "tables" / "landmark_model" / "search_per_fold.parquet").exists()
+    preds = pd.read_parquet(tables / "landmark_predictions" / "s03.parquet")
+    assert set(preds["method"]) >= {"dl", "geometric"} and (preds["reference"] == "simulator").all()
+    scored = preds[preds["reference_visible"] & preds["detected"]]
+    assert scored["err_px"].notna().all() and (scored["err_px"] >= 0).all()
+    assert (preds.loc[preds["reference_visible"] & ~preds["detected"], "reason"] != "").all()
+    out = root / "out" / "landmark_predictions" / "s03"
+    assert (out / "errors.png").exists() or scored.empty

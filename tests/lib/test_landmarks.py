@@ -1,0 +1,224 @@
+"""Landmark definitions, projection and visibility, rasterization, post-processing and errors."""
+
+import json
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from kneenav_pipeline.lib.camera import Intrinsics
+from kneenav_pipeline.lib.errors import InputError
+from kneenav_pipeline.lib.landmarks.definitions import Landmark, load_landmarks, surface_path
+from kneenav_pipeline.lib.landmarks.labels import LabelParams, bit_mask, label_frame, landmark_paths
+from kneenav_pipeline.lib.landmarks.postprocess import LineFit, fit_line, fit_point, line_errors, surface_point_mm
+from kneenav_pipeline.lib.landmarks.projection import LandmarkView, project_landmark, rasterize
+from tests.sim.conftest import sim_bag  # noqa: F401  (fixture: a tiny simulated session)
+
+
+def _band(shape, a, b, width):
+    m = np.zeros(shape, np.uint8)
+    cv2.line(m, a, b, 1, thickness=width)
+    return m.astype(float)
+
+
+# ------------------------------------------------------------------ post-processing, known answers
+def test_line_fit_recovers_a_drawn_band_and_ignores_a_smaller_blob():
+    prob = _band((120, 160), (20, 30), (140, 90), 5)
+    cv2.circle(prob, (20, 100), 4, 1.0, -1)            # a separate blob: not the largest component
+    fit = fit_line(prob)
+    truth = np.array([140 - 20, 90 - 30], float) / np.hypot(120, 60)
+    assert abs(abs(fit.direction @ truth) - 1) < 1e-4
+    err, angle = line_errors(np.array([[20.0, 30.0], [140.0, 90.0]]), fit)
+    assert err < 0.3 and angle < 0.1
+    ends = fit.endpoints[np.argsort(fit.endpoints[:, 0])]                 # the direction's sign is arbitrary
+    assert np.linalg.norm(ends - [[20, 30], [140, 90]], axis=1).max() < 4    # within the band's round caps
+
+
+def test_line_errors_known_answers():
+    fit = LineFit.through(np.array([0.0, 10.0]), np.array([100.0, 10.0]))      # y = 10
+    err, angle = line_errors(np.array([[0.0, 13.0], [10.0, 7.0]]), fit)
+    assert err == pytest.approx(3.0) and angle == pytest.approx(np.degrees(np.arctan2(6, 10)))
+    err, angle = line_errors(np.array([[5.0, 14.0], [50.0, 14.0]]), fit)       # parallel, 4 px off
+    assert err == pytest.approx(4.0) and angle == pytest.approx(0.0, abs=1e-9)
+    # a fit from the two endpoints of a rotated reference: 10 degrees
+    c = np.array([50.0, 50.0])
+    d = np.array([np.cos(np.radians(10)), np.sin(np.radians(10))])
+    _, angle = line_errors(np.stack([c - 30 * d, c + 30 * d]), LineFit.through(c - [30, 0], c + [30, 0]))
+    assert angle == pytest.approx(10.0)
+
+
+def test_point_centroid_is_probability_weighted_and_misses_are_none():
+    prob = np.zeros((80, 80))
+    prob[40, 30], prob[40, 32] = 0.6, 1.0                # weighted centroid: u = (0.6*30 + 32) / 1.6
+    prob[41, 31] = 0.8
+    c = fit_point(prob, threshold=0.5)
+    assert c == pytest.approx([(0.6 * 30 + 32 + 0.8 * 31) / 2.4, (0.6 * 40 + 40 + 0.8 * 41) / 2.4])
+    assert fit_point(np.full((10, 10), 0.2)) is None and fit_line(np.zeros((10, 10))) is None
+
+
+def test_surface_point_back_projects_with_the_measured_depth():
+    intr = Intrinsics(160, 120, 100.0, 100.0, 80.0, 60.0)
+    depth = np.full((120, 160), 400.0, np.float32)
+    p = surface_point_mm(np.array([100.0, 60.0]), depth, intr)
+    assert p == pytest.approx([20.0 * 400 / 100, 0.0, 400.0])
+    assert np.isnan(surface_point_mm(np.array([100.0, 60.0]), np.zeros_like(depth), intr)).all()
+
+
+# ------------------------------------------------------------------ projection, visibility, raster
+def _plane_scene():
+    """A 100x100 mm square plate (two triangles) 400 mm in front of the camera, facing it."""
+    import trimesh
+
+    v = np.array([[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]], float)
+    mesh = trimesh.Trimesh(v, [[0, 1, 2], [0, 2, 3]], process=False)
+    T = np.eye(4)
+    T[2, 3] = 400.0
+    intr = Intrinsics(160, 120, 100.0, 100.0, 79.5, 59.5)
+    return mesh, T, intr
+
+
+def test_projection_visibility_needs_bone_label_and_matching_depth():
+    mesh, T, intr = _plane_scene()
+    line = Landmark("femur", "whitesides_line", "line", np.array([[-30.0, 0, 0], [30.0, 0, 0]]))
+    path = surface_path(line, mesh, step_mm=1.0)
+    assert len(path) == 61 and np.abs(path[:, 2]).max() < 1e-4        # on the surface
+    depth = np.full((120, 160), 400.0, np.float32)
+    bone = np.ones((120, 160), bool)
+    view = project_landmark(path, "line", T, intr, bone, depth)
+    assert view.visible and view.seen.all()
+    np.testing.assert_allclose(view.endpoints_px, [[79.5 - 7.5, 59.5], [79.5 + 7.5, 59.5]])
+    # tissue 30 mm in front of the middle third: the depth test hides that stretch
+    depth[:, 75:85] = 370.0
+    view = project_landmark(path, "line", T, intr, bone, depth)
+    assert 0 < view.seen.sum() < len(path) and not view.seen[30]
+    band = rasterize(view, (120, 160), band_width_px=3, disc_radius_px=2)
+    assert band[59, 73] and not band[59, 80]                             # the occluded stretch is a gap
+    # not labelled as bone: not visible at all
+    assert not project_landmark(path, "line", T, intr, np.zeros_like(bone), None).visible
+    # behind the camera or outside the image: not visible
+    T_back = T.copy()
+    T_back[2, 3] = -400.0
+    assert not project_landmark(path, "line", T_back, intr, None, None).visible
+
+
+def test_label_frame_bits_round_trip_through_a_16_bit_png(tmp_path):
+    from PIL import Image
+
+    from kneenav_pipeline.lib.segmentation.stages import write_mask_png
+
+    mesh, T, intr = _plane_scene()
+    lms = [Landmark("femur", "knee_centre", "point", np.array([[0.0, 0.0, 0.0]])),
+           Landmark("femur", "whitesides_line", "line", np.array([[-30.0, 24, 0], [30.0, 24, 0]])),
+           Landmark("tibia", "knee_centre", "point", np.array([[20.0, -20.0, 0.0]]))]
+    paths = landmark_paths(lms, {"femur": mesh, "tibia": mesh}, 1.0)
+    labels = np.ones((120, 160), np.uint8)             # all femur: the tibia landmark is not on its bone
+    bits, views = label_frame(lms, paths, {"femur": T, "tibia": T}, labels, None, intr,
+                              LabelParams(band_width_px=3, disc_radius_px=2))
+    write_mask_png(tmp_path / "bits.png", bits)
+    back = np.asarray(Image.open(tmp_path / "bits.png"))
+    assert back.dtype == np.uint16 and (back == bits).all()
+    assert bit_mask(back, 0)[60, 80] == 1 and bit_mask(back, 0).sum() == 13         # disc of radius 2
+    assert bit_mask(back, 1)[65, 80] == 1 and bit_mask(back, 1)[60, 80] == 0      # v = 59.5 + 6 px
+    assert bit_mask(back, 2).sum() == 0 and not views[2][1].visible
+
+
+def test_landmark_file_errors_name_the_field(tmp_path):
+    good = {"format": "kneenav-landmarks/1", "units": "mm",
+            "femur": {"points": {"knee_centre": [0, 0, 0]}, "lines": {"whitesides_line": [[0, 0, 0], [0, 30, 5]]}}}
+    (tmp_path / "ok.json").write_text(json.dumps(good))
+    lms = load_landmarks(tmp_path / "ok.json")
+    assert [(lm.key, lm.kind) for lm in lms] == [("femur/knee_centre", "point"), ("femur/whitesides_line", "line")]
+    cases = [({**good, "units": "m"}, "field 'units'"),
+             ({**good, "format": "x"}, "field 'format'"),
+             ({**good, "femur": {"points": {"knee_centre": [0, 0]}}}, "femur.points.knee_centre"),
+             ({**good, "femur": {"lines": {"whitesides_line": [[0, 0, 0], [0, 0, 0.5]]}}}, "under 1 mm"),
+             ({**good, "femur": {"points": {"knee_centre": [0.01, 0.02, float("nan")]}}}, "finite"),
+             ({"format": "kneenav-landmarks/1", "units": "mm"}, "defines no")]
+    for k, (data, expected) in enumerate(cases):
+        (tmp_path / f"bad{k}.json").write_text(json.dumps(data))
+        with pytest.raises(InputError, match=expected):
+            load_landmarks(tmp_path / f"bad{k}.json")
+    (tmp_path / "far.json").write_text(json.dumps({**good, "femur": {"points": {"knee_centre": [900, 0, 0]}}}))
+    with pytest.raises(InputError, match="wrong units or frame"):
+        load_landmarks(tmp_path / "far.json", {"femur": 120.0})
+    with pytest.raises(InputError, match="does not exist"):
+        load_landmarks(tmp_path / "missing.json")
+
+
+# ------------------------------------------------------------------ against the simulator
+def test_projection_and_visibility_agree_with_the_simulator(sim_bag):
+    """The simulator's own landmark table (true pose, renderer's visibility) against our
+    projection with the true pose, the true bone mask and the recording's measured depth."""
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.landmarks.stages import session_landmarks, simulator_truth
+    from kneenav_pipeline.lib.pointcloud import align_depth_to_color
+    from kneenav_pipeline.lib.recording import open_recording
+
+    root, row = sim_bag
+    layout = DataLayout(root)
+    _, landmarks, meshes = session_landmarks(layout, row["session"])
+    paths = landmark_paths(landmarks, meshes, 1.0)
+    truth = simulator_truth(layout, row["session"])
+    sim = pd.read_parquet(layout.sim_ground_truth_dir(row["session"]) / "landmarks.parquet")
+    agree, total, checked = 0, 0, 0
+    with open_recording(row["recording"]) as rec:
+        for frame in rec.iter_depth():
+            depth = align_depth_to_color(frame.pixels, rec.depth_scale_m, rec.depth, rec.color, rec.T_color_depth)
+            poses, mask_path = truth[frame.frame_number]
+            mask = cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)
+            _, views = label_frame(landmarks, paths, poses, mask, depth, rec.color, LabelParams())
+            for lm, view in views:
+                if lm.kind != "point":
+                    continue
+                s = sim[(sim["frame_number"] == frame.frame_number) & (sim["bone"] == lm.bone)
+                        & (sim["landmark"] == lm.name)].iloc[0]
+                assert view.uv_px[0] == pytest.approx([s.u_px, s.v_px], abs=0.02)     # same projection
+                agree += int(view.visible == bool(s.visible))
+                total += 1
+                checked += int(bool(s.visible))
+    assert total > 50 and checked > 5
+    assert agree / total >= 0.9, f"visibility agrees on {agree}/{total}"
+
+
+def test_geometric_method_with_the_true_pose_has_zero_error(sim_bag):
+    """predict_session's geometric alternative with registrations equal to the truth: every
+    visible landmark is found with (sub-pixel) zero error; no models: only geometric rows."""
+    from kneenav_pipeline.lib.landmarks.evaluation import predict_session, summarize_predictions
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.landmarks.stages import session_landmarks, simulator_truth
+
+    root, row = sim_bag
+    layout = DataLayout(root)
+    _, landmarks, meshes = session_landmarks(layout, row["session"])
+    truth = simulator_truth(layout, row["session"])
+    paths = landmark_paths(landmarks, meshes, 1.0)
+    intr = Intrinsics(**json.loads((layout.sim_ground_truth_dir(row["session"]) / "camera.json").read_text())["color"])
+    rows, regs, images = [], [], {}
+    rgb_path = root / "frame.png"
+    cv2.imwrite(str(rgb_path), np.zeros((intr.height, intr.width, 3), np.uint8))
+    for n, (poses, mask_path) in sorted(truth.items())[:6]:
+        mask = cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)
+        _, views = label_frame(landmarks, paths, poses, mask, None, intr, LabelParams())
+        for lm, v in views:
+            e, z = v.endpoints_px, v.endpoints_z_mm
+            rows.append({"frame_index": n, "bone": lm.bone, "landmark": lm.name, "kind": lm.kind,
+                         "truth_visible": v.visible, "truth_u0": e[0, 0], "truth_v0": e[0, 1],
+                         "truth_u1": e[-1, 0], "truth_v1": e[-1, 1], "truth_z0_mm": z[0], "truth_z1_mm": z[-1],
+                         "truth_x_mm": np.nan, "truth_y_mm": np.nan, "truth_z_mm": np.nan,
+                         "truth_T_cam_model": poses[lm.bone].ravel().tolist()})
+        for b in ("femur", "tibia"):
+            regs.append({"frame_index": n, "bone": b, "success": True, "T_cam_model": poses[b].ravel().tolist()})
+        images[n] = rgb_path
+    table, _ = predict_session(labels_table=pd.DataFrame(rows), landmarks=landmarks, images=images,
+                               depth_of=lambda i: None, models={}, registrations=pd.DataFrame(regs), intr=intr)
+    assert set(table["method"]) == {"geometric"}
+    scored = table[table["reference_visible"]]
+    assert len(scored) >= 6 and scored["detected"].all()
+    points = scored[scored["kind"] == "point"]
+    assert points["err_px"].max() < 1e-6
+    # a line's visible part lies on its full projected line only up to the surface curve's bend
+    lines = scored[scored["kind"] == "line"]
+    assert len(lines) == 0 or lines["err_px"].max() < 3.0
+    summary = summarize_predictions(table)
+    assert (summary["failures"] == 0).all()
