@@ -13,6 +13,7 @@ from kneenav_pipeline.lib.landmarks.definitions import Landmark, load_landmarks,
 from kneenav_pipeline.lib.landmarks.labels import LabelParams, bit_mask, label_frame, landmark_paths
 from kneenav_pipeline.lib.landmarks.postprocess import LineFit, fit_line, fit_point, line_errors, surface_point_mm
 from kneenav_pipeline.lib.landmarks.projection import LandmarkView, project_landmark, rasterize
+from tests.conftest import SHARED_DATA
 from tests.sim.conftest import sim_bag  # noqa: F401  (fixture: a tiny simulated session)
 
 
@@ -222,3 +223,48 @@ def test_geometric_method_with_the_true_pose_has_zero_error(sim_bag):
     assert len(lines) == 0 or lines["err_px"].max() < 3.0
     summary = summarize_predictions(table)
     assert (summary["failures"] == 0).all()
+
+
+@pytest.mark.skipif(not (SHARED_DATA / "bones").is_dir(), reason="../shared/data/bones is absent")
+def test_second_observer_rows_from_a_multi_rater_landmark_file(tmp_path):
+    """The VSD femur's 5 raters: one rater<k> row per rater and visible point landmark, its 3D
+    error the distance of that rater's mean pick to the consensus (a few mm, as the data says)."""
+    from kneenav_pipeline.lib.landmarks.evaluation import predict_session, summarize_predictions
+    from kneenav_pipeline.sim.bones import load_real_bone
+
+    vsd = SHARED_DATA / "bones" / "vsd_z013"
+    femur = load_real_bone(vsd / "Femur_L.ply", "femur", "left", landmarks_file=vsd / "femur_landmarks_5raters.json")
+    (tmp_path / "lm.json").write_text(json.dumps({"format": "kneenav-landmarks/1", "units": "mm",
+                                                  "femur": femur.landmarks_json()}))
+    landmarks = load_landmarks(tmp_path / "lm.json")
+    assert sum(len(lm.raters) > 0 for lm in landmarks) == 7
+    # an anterior view: anatomical +y (anterior) toward the camera, superior up, 400 mm away
+    R_cam_anat = np.array([[-1.0, 0, 0], [0, 0, -1.0], [0, -1.0, 0]])
+    T_cam_anat = np.eye(4)
+    T_cam_anat[:3, :3], T_cam_anat[2, 3] = R_cam_anat, 400.0
+    T = T_cam_anat @ femur.T_anat_model
+    intr = Intrinsics(640, 480, 600.0, 600.0, 319.5, 239.5)
+    paths = landmark_paths(landmarks, {"femur": femur.trimesh()}, 1.0)
+    _, views = label_frame(landmarks, paths, {"femur": T}, None, None, intr, LabelParams())
+    rows = []
+    for lm, v in views:
+        e = v.endpoints_px
+        p3 = T[:3, :3] @ lm.points_mm[0] + T[:3, 3]
+        rows.append({"frame_index": 0, "bone": "femur", "landmark": lm.name, "kind": lm.kind, "truth_visible": v.visible,
+                     "truth_u0": e[0, 0], "truth_v0": e[0, 1], "truth_u1": e[-1, 0], "truth_v1": e[-1, 1],
+                     "truth_z0_mm": p3[2], "truth_z1_mm": p3[2], "truth_x_mm": p3[0], "truth_y_mm": p3[1],
+                     "truth_z_mm": p3[2], "truth_T_cam_model": T.ravel().tolist()})
+    cv2.imwrite(str(tmp_path / "f.png"), np.zeros((480, 640, 3), np.uint8))
+    regs = pd.DataFrame(columns=["frame_index", "bone", "success", "T_cam_model"]).astype({"success": bool})
+    table, _ = predict_session(labels_table=pd.DataFrame(rows), landmarks=landmarks, images={0: tmp_path / "f.png"},
+                               depth_of=lambda i: None, models={}, registrations=regs, intr=intr)
+    raters = table[table["method"].str.startswith("rater")]
+    assert set(raters["method"]) == {f"rater{k}" for k in range(1, 6)}
+    assert len(raters) == 7 * 5 and raters["detected"].all()
+    spread = raters.groupby("landmark")["err_mm"].median()
+    assert (spread > 0.2).all() and (spread < 15).all()          # a few mm between observers
+    # err_px is the projected distance at 400 mm: about err_mm * 600 / 400 for a frontal offset
+    assert (raters["err_px"] <= raters["err_mm"] * 600 / 380 + 1e-6).all()
+    geo = table[table["method"] == "geometric"]
+    assert not geo["detected"].any() and (geo["reason"] == "no successful registration in this frame").all()
+    assert (summarize_predictions(table).query("method == 'geometric'")["failures"] > 0).all()

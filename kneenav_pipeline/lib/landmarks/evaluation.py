@@ -5,7 +5,10 @@ Methods: ``dl`` (the per-landmark U-Nets, post-processed by :mod:`.postprocess`)
 landmark file carries several observers' picks, ``rater<k>`` (observer k's mean pick projected with
 the reference pose: the second-observer yardstick). Reference: the simulator's projection on
 simulated sessions (``truth_*`` columns of landmark_labels), else the landmark labels themselves
-(the thesis protocol). Only frames where the reference is visible are scored; a method that gives
+(the thesis protocol). Errors in mm: for points the 3D distance to the reference point (the DL
+prediction's 3D point is the surface its pixel sees in the depth image; the geometric and rater
+ones are posed landmarks); for lines the pixel error at the reference's depth. Only frames where the
+reference is visible are scored; a method that gives
 nothing there is a failure (``detected`` False, reason recorded); a ``dl`` detection where the
 reference is not visible is counted as a false positive.
 """
@@ -26,7 +29,11 @@ def _ref_prefix(labels_table) -> tuple[str, str]:
     return ("truth_", "simulator") if simulated else ("", "labels")
 
 
-def _errors(kind: str, ref_row, prefix: str, pred: np.ndarray, depth_mm, intr: Intrinsics) -> dict:
+def _errors(kind: str, ref_row, prefix: str, pred: np.ndarray, depth_mm, intr: Intrinsics,
+            pred_3d: np.ndarray | None = None) -> dict:
+    """Pixel error (and angle) of a prediction, and its error in mm: lines by the pixel error at the
+    reference's depth; points by the 3D distance to the reference point, the prediction in 3D being
+    ``pred_3d`` (a posed landmark) or else the surface point its pixel sees in the depth image."""
     ref = reference_endpoints(ref_row, prefix)
     err, angle = geometry_error_px(kind, ref, pred)
     if kind == "line":
@@ -34,14 +41,16 @@ def _errors(kind: str, ref_row, prefix: str, pred: np.ndarray, depth_mm, intr: I
         err_mm = float(err * mm_per_px(z, intr))
     else:
         truth3d = np.array([getattr(ref_row, f"{prefix}{c}_mm") for c in "xyz"], float)
-        err_mm = float(np.linalg.norm(surface_point_mm(pred[0], depth_mm, intr) - truth3d)) if depth_mm is not None \
-            else float("nan")
+        if pred_3d is None and depth_mm is not None:
+            pred_3d = surface_point_mm(pred[0], depth_mm, intr)
+        err_mm = float(np.linalg.norm(pred_3d - truth3d)) if pred_3d is not None else float("nan")
     return {"err_px": err, "angle_deg": angle, "err_mm": err_mm}
 
 
-def _project(points_model: np.ndarray, T: np.ndarray, intr: Intrinsics) -> np.ndarray | None:
+def _project(points_model: np.ndarray, T: np.ndarray, intr: Intrinsics):
+    """((k,2) pixels, (3,) camera-frame first point) of posed model points, or (None, None) behind."""
     p = points_model @ T[:3, :3].T + T[:3, 3]
-    return intr.project(p) if (p[:, 2] > 1.0).all() else None
+    return (intr.project(p), p[0]) if (p[:, 2] > 1.0).all() else (None, None)
 
 
 def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: dict, registrations,
@@ -71,7 +80,7 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: 
             key, kind = f"{r.bone}/{r.landmark}", r.kind
             lm = lm_of.get(key)
             visible = bool(getattr(r, f"{prefix}visible")) if getattr(r, f"{prefix}visible") == getattr(r, f"{prefix}visible") else False
-            preds = {}
+            preds, pred_3d = {}, {}
             if key in probs:
                 if kind == "line":
                     fit = fit_line(probs[key], threshold)
@@ -80,16 +89,16 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: 
                     c = fit_point(probs[key], threshold)
                     preds["dl"] = None if c is None else c[None]
             if lm is not None and (i, r.bone) in pose_of:
-                preds["geometric"] = _project(lm.points_mm, pose_of[(i, r.bone)], intr)
+                preds["geometric"], pred_3d["geometric"] = _project(lm.points_mm, pose_of[(i, r.bone)], intr)
             elif lm is not None:
                 preds["geometric"] = None
             T_ref = getattr(r, f"{prefix}T_cam_model", None)
             if lm is not None and len(lm.raters) and T_ref is not None and visible:
                 for rater in np.unique(lm.raters[:, 0]).astype(int):
-                    pick = lm.raters[lm.raters[:, 0] == rater, 1:].mean(axis=0)
                     pts = lm.points_mm.copy()
-                    pts[0] = pick
-                    preds[f"rater{rater}"] = _project(pts, np.asarray(T_ref).reshape(4, 4), intr)
+                    pts[0] = lm.raters[lm.raters[:, 0] == rater, 1:].mean(axis=0)   # this observer's mean pick
+                    m = f"rater{rater}"
+                    preds[m], pred_3d[m] = _project(pts, np.asarray(T_ref).reshape(4, 4), intr)
             for method, pred in preds.items():
                 row = {"frame_index": i, "bone": r.bone, "landmark": r.landmark, "kind": kind, "method": method,
                        "reference": reference, "reference_visible": visible, "detected": pred is not None,
@@ -99,7 +108,7 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: 
                                 "pred_u1": pred[-1, 0] if kind == "line" else np.nan,
                                 "pred_v1": pred[-1, 1] if kind == "line" else np.nan})
                 if visible and pred is not None:
-                    row.update(_errors(kind, r, prefix, pred, depth_mm, intr))
+                    row.update(_errors(kind, r, prefix, pred, depth_mm, intr, pred_3d.get(method)))
                     drawn.setdefault(i, {}).setdefault(key, {})[method] = pred
                 elif visible:
                     row["reason"] = ("no pixel above the threshold" if method == "dl"
