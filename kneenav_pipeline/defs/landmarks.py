@@ -1,7 +1,7 @@
 """Landmark stage: labels, per-landmark U-Nets, predictions and the geometric alternative."""
 
 import pandas as pd
-from dagster import AssetExecutionContext, MetadataValue, asset
+from dagster import AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, MetadataValue, asset, asset_check
 
 from .partitions import sessions_partitions
 from .progress import progress_logger
@@ -174,5 +174,18 @@ def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayout
     return table
 
 
+@asset_check(asset=landmark_labels, partitions_def=sessions_partitions,
+             description="Every frame has a row per landmark, some landmark is labelled in at least one frame, and "
+                         "on simulated sessions the labels lie within 5 px (median) of the simulator's projection.")
+def landmark_labels_are_usable(landmark_labels: pd.DataFrame) -> AssetCheckResult:
+    per_frame = landmark_labels.groupby("frame_index").size()
+    visible = int(landmark_labels["visible"].sum())
+    err = landmark_labels["label_err_px"].median() if "label_err_px" in landmark_labels else None
+    ok = bool(per_frame.nunique() == 1 and visible > 0 and (err is None or err != err or err <= 5.0))
+    return AssetCheckResult(passed=ok, severity=AssetCheckSeverity.WARN,
+                            metadata={"frames": int(len(per_frame)), "visible_labels": visible,
+                                      "label_err_px_median": None if err is None or err != err else float(err)})
+
+
 assets = [landmark_labels, landmark_model, landmark_predictions]
-asset_checks = []
+asset_checks = [landmark_labels_are_usable]
