@@ -15,4 +15,4 @@ landmarks:
   band_width_px: 7
   disc_radius_px: 6
   batch_size: 4
-  search_space: {epochs: [6], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [2.0e-4, 5.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
+  search_space: {epochs: [8], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}

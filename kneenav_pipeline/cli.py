@@ -19,7 +19,7 @@ from .lib.errors import KneeNavError
 from .lib.layout import resolve_data_root
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
-BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7}
+BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11}
 
 
 def _common() -> argparse.ArgumentParser:
@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", parents=[common], help="benchmarks against the named baselines")
     p.add_argument("what", choices=sorted(BENCH_ISSUES))
     p.add_argument("--seconds", type=float, default=None, help="length of the simulated input (ingest: 3)")
-    p.add_argument("--repeats", type=int, default=5, help="timed repeats of each side (default 5)")
+    p.add_argument("--repeats", type=int, default=5, help="timed repeats of each side (default 5; confidence: views per cell)")
     p.add_argument("--results", default=None, help="RESULTS.md to update (default benchmarks/RESULTS.md)")
 
     p = sub.add_parser("results", parents=[common], help="the result table of a data root")
@@ -246,7 +246,7 @@ def cmd_config(args) -> int:
 
 
 BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks"}
+BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence"}
 
 
 def _load_bench(name: str):

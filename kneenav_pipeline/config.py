@@ -129,6 +129,18 @@ class SegmentationParams(_Params):
 
 
 # ---------------------------------------------------------------- registration
+class SuccessTestParams(_Params):
+    """The registration success test (lib/registration/confidence.py), calibrated by
+    `kneenav bench confidence`."""
+    min_support: float = Field(0.5, gt=0, le=1, description="scene points within the inlier threshold")
+    max_violation_ratio: float = Field(0.02, ge=0, le=1, description="posed-model pixels the sensor sees through")
+    min_consistent_ratio: float = Field(0.5, ge=0, le=1, description="posed-model pixels the depth image confirms")
+    min_tested_pixels: int = Field(50, ge=1)
+    tol_mm: float = Field(1.5, gt=0)
+    silhouette_margin_px: int = Field(2, ge=0)
+    max_incidence_deg: float = Field(70.0, gt=0, le=90)
+
+
 class RegistrationParams(_Params):
     voxel_mm: float = Field(2.0, gt=0)
     inlier_threshold_mm: float = Field(2.0, gt=0)
@@ -137,6 +149,7 @@ class RegistrationParams(_Params):
     depth_range_mm: list[float] = Field(default=[150.0, 1000.0], min_length=2, max_length=2)
     tracking: bool = True
     seed: int = 0
+    success_test: SuccessTestParams = SuccessTestParams()
 
 
 # ---------------------------------------------------------------- landmarks

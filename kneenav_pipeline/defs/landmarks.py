@@ -129,7 +129,8 @@ def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayout
     from ..lib.discovery import latest_model_version
     from ..lib.errors import InputError
     from ..lib.landmarks.evaluation import error_boxplot_png, overlay_png, predict_session, summarize_predictions
-    from ..lib.landmarks.stages import aligned_depth, session_landmarks
+    from ..lib.landmarks.stages import session_landmarks
+    from ..lib.pointcloud import aligned_depth
     from ..lib.landmarks.training import load_landmark_models
     from ..lib.recording import stream_intrinsics
     from ..lib.segmentation.train import read_rgb

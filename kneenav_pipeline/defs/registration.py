@@ -60,8 +60,9 @@ def _truth(layout, session: str, frames: pd.DataFrame) -> dict | None:
 
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="T_cam_model per frame and bone: the 2 point+normal-sets global search and robust ICP, "
-                   "tracked from the previous frame's pose when it succeeded. Table: success (thesis "
-                   "criterion), inlier ratio, RMSE, pose, time, points, mode, failure reason, and the true "
+                   "tracked from the previous frame's pose when it succeeded. Table: success (the free-space "
+                   "test against the frame's depth image), thesis_success (>= 80 % within 2 mm), the evidence, "
+                   "inlier ratio, RMSE, pose, time, points, mode, failure reason, and the true "
                    "error on simulated sessions; overlays of the registered models under "
                    "out/bone_registrations/<session>/overlays.")
 def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
@@ -74,7 +75,9 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     from ..lib.manifest import load_manifest
     from ..lib.mesh import load_preop_meshes
     from ..lib.recording import stream_intrinsics
+    from ..lib.pointcloud import aligned_depth
     from ..lib.registration import RegistrationParams
+    from ..lib.registration.confidence import ConfidenceParams
     from ..lib.registration.session import overlay_model, register_session
     from ..lib.segmentation.train import read_rgb
 
@@ -84,8 +87,17 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
     prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
                              min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
+    st = p.success_test
+    conf = ConfidenceParams(min_support=st.min_support, max_violation_ratio=st.max_violation_ratio,
+                            min_consistent_ratio=st.min_consistent_ratio, min_tested_pixels=st.min_tested_pixels,
+                            tol_mm=st.tol_mm, silhouette_margin_px=st.silhouette_margin_px,
+                            max_incidence_deg=st.max_incidence_deg, inlier_threshold_mm=p.inlier_threshold_mm)
+    depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
+    frames_dir = layout.asset_dir("frames", s)
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,
                              tracking=p.tracking, truth=_truth(layout, s, frames),
+                             depth_of=lambda k: aligned_depth(frames_dir, depth_path.get(k, ""), recording),
+                             intrinsics=stream_intrinsics(recording, "color"), confidence=conf,
                              progress=progress_logger(context, "bone_registrations", len(bone_point_clouds), every=20))
     table.insert(0, "session", s)
     # overlays for a few spread, successful frames per bone
@@ -100,10 +112,12 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
                                 np.asarray(r.T_cam_model).reshape(4, 4), intr, colour)
             with atomic_path(out_dir / f"{bone}_{int(r.frame_index):06d}.png") as tmp:
                 cv2.imwrite(str(tmp), np.ascontiguousarray(img[..., ::-1]))
-    meta = {"registrations": int((table["mode"] != "none").sum()), "successful": int(table["success"].sum())}
+    meta = {"registrations": int((table["mode"] != "none").sum()), "successful": int(table["success"].sum()),
+            "thesis_successful": int(table["thesis_success"].sum())}
     for bone in ("femur", "tibia"):
         b = table[(table["bone"] == bone) & (table["mode"] != "none")]
         meta[f"{bone}_success_rate"] = float(b["success"].mean()) if len(b) else None
+        meta[f"{bone}_thesis_success_rate"] = float(b["thesis_success"].mean()) if len(b) else None
         if "true_rot_err_deg" in b and b["success"].any():
             ok = b[b["success"]]
             meta[f"{bone}_true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())

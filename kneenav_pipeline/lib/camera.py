@@ -124,6 +124,14 @@ def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def translation_error_mm(T_est: np.ndarray, T_true: np.ndarray, at_cam: np.ndarray) -> float:
+    """Displacement (mm) of the object point that ``T_true`` puts at camera-frame point ``at_cam``
+    when posed with ``T_est`` instead: the translation error where the object is seen (a CT
+    mesh's origin can lie half a metre from the bone, where a rotation error swings it far)."""
+    p_model = np.linalg.solve(T_true, np.append(np.asarray(at_cam, float), 1.0))
+    return float(np.linalg.norm((T_est @ p_model)[:3] - np.asarray(at_cam, float)))
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, world_up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """``T_world_cam`` for a camera at ``eye`` looking at ``target`` (+z forward, image y along
     -``world_up``)."""

@@ -167,3 +167,21 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
         if f"{f.parent.name}/{f.name}" not in written:
             f.unlink()
     return pd.DataFrame(rows, columns=["frame_index", "bone", "mask_px", "points", "path", "reason"])
+
+
+def aligned_depth(frames_dir, depth_path: str, recording) -> np.ndarray | None:
+    """(H,W) float32 depth in mm on the color grid of one frame of the frames asset (``depth_path``
+    relative to ``frames_dir``; ``recording``: the recording asset table), or None without one."""
+    from pathlib import Path
+
+    import cv2
+
+    from .recording import recording_geometry
+
+    if not depth_path:
+        return None
+    raw = cv2.imread(str(Path(frames_dir) / depth_path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        return None
+    depth, color, T_color_depth, scale = recording_geometry(recording)
+    return align_depth_to_color(raw, scale, depth, color, T_color_depth)

@@ -17,7 +17,8 @@ from .manifest import load_manifest
 
 BONES = ("femur", "tibia")
 ROW_FIELDS = (
-    "frames", "seg_iou_median", "seg_dice_median", "reg_success_rate", "reg_rot_err_deg_median",
+    "frames", "seg_iou_median", "seg_dice_median", "reg_success_rate", "reg_thesis_success_rate",
+    "reg_rot_err_deg_median",
     "reg_trans_err_mm_median", "reg_true_rot_err_deg_median", "reg_true_trans_err_mm_median",
     "reg_seconds_median",
 )
@@ -69,6 +70,8 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
         ok = tried[tried["success"]]
         row = {"reg_success_rate": float(tried["success"].mean()),
                "reg_seconds_median": float(tried["seconds"].median())}
+        if "thesis_success" in tried:
+            row["reg_thesis_success_rate"] = float(tried["thesis_success"].mean())
         if "true_rot_err_deg" in ok and len(ok):
             row["reg_true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
             row["reg_true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
@@ -138,9 +141,11 @@ def write_result_json(table: dict, path: str | Path) -> Path:
 def format_result_table(table: dict) -> str:
     """A fixed-width text rendering of the rows for the terminal."""
     cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 8),
-            ("reg_success_rate", 8), ("reg_true_rot_err_deg_median", 9), ("reg_true_trans_err_mm_median", 9),
+            ("reg_success_rate", 8), ("reg_thesis_success_rate", 9), ("reg_true_rot_err_deg_median", 9),
+            ("reg_true_trans_err_mm_median", 9),
             ("lm_dl", 9), ("lm_geo", 9)]
-    heads = ["session", "bone", "role", "frames", "IoU", "reg ok", "rot deg", "trans mm", "lm DL px", "lm geo px"]
+    heads = ["session", "bone", "role", "frames", "IoU", "reg ok", "thesis ok", "rot deg", "trans mm", "lm DL px",
+             "lm geo px"]
     lines = ["  ".join(h.ljust(w) for h, (_, w) in zip(heads, cols))]
     for row in table["rows"]:
         cells = []

@@ -57,3 +57,102 @@ def render_view(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generato
         pts = np.concatenate([pts, rays * zz[:, None]])
     area_frac = float(ok.sum()) / max(1, ok.size)
     return BoneView(pts, T_cam_model, area_frac, outlier_fraction)
+
+
+@dataclass
+class DepthView:
+    """A segmented bone cloud with the full depth image it came from (camera frame, mm)."""
+
+    points_mm: np.ndarray     # (N,3) segmented points: bone patch + leaks
+    depth_mm: np.ndarray      # (H,W) float32 depth image, 0 = no return
+    intr: Intrinsics
+    T_cam_model: np.ndarray   # ground truth
+    leak_fraction: float
+    patch_radius_mm: float    # radius of the segmented bone patch (inf: all visible bone)
+
+
+def render_depth_view(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, *,
+                      distance_mm: float = 400.0, intr: Intrinsics | None = None, leak_fraction: float = 0.2,
+                      patch_radius_mm: float = np.inf, view_dir: np.ndarray | None = None,
+                      target_mm: np.ndarray | None = None, subpixel: float = 0.08, baseline_mm: float = 50.0,
+                      max_occluded: float = 0.4) -> DepthView:
+    """A surgical-like depth frame around a posed bone, and its segmented cloud.
+
+    Depth image: the bone ray-cast with D435-like noise (sigma = z^2 subpixel / (f baseline)); a
+    collar of soft tissue 4-20 px wide around the bone's silhouette at the silhouette's depth -15 to
+    +10 mm; behind that, the rest of the leg and the drapes 60-150 mm farther than the bone; a blob of
+    tissue over up to ``max_occluded`` of the bone, 5-30 mm in front of it. The
+    segmentation: the visible bone within ``patch_radius_mm`` of a random visible bone point (a
+    partial mask) plus ``leak_fraction`` of points taken from the tissue collar's pixels.
+    """
+    import cv2
+    import open3d as o3d
+
+    intr = intr or Intrinsics.from_hfov(424, 240, 87)
+    centre = vertices.mean(axis=0) if target_mm is None else np.asarray(target_mm, float)
+    if view_dir is None:
+        v = rng.normal(size=3)
+        v[1] = abs(v[1]) + 0.5
+        view_dir = v
+    view_dir = np.asarray(view_dir, float) / np.linalg.norm(view_dir)
+    T_model_cam = look_at(centre + view_dir * distance_mm, centre, np.array([0.0, 0.0, 1.0]))
+    T_cam_model = invert_T(T_model_cam)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    rays = intr.pixel_rays()
+    d = rays @ T_model_cam[:3, :3].T
+    o = np.broadcast_to(T_model_cam[:3, 3], d.shape)
+    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))["t_hit"].numpy()
+    bone = np.isfinite(hit)
+    z_true = np.where(bone, hit, 0.0)
+    sigma = lambda z: z ** 2 * subpixel / (intr.fx * baseline_mm)  # noqa: E731
+    depth = np.zeros(bone.shape, np.float64)
+    depth[bone] = z_true[bone] + rng.normal(0, 1, bone.sum()) * sigma(z_true[bone])
+    # tissue collar: dilation rings of the silhouette, at the depth of the nearest bone pixel
+    width = int(rng.integers(4, 21))
+    ring = cv2.dilate(bone.astype(np.uint8), np.ones((2 * width + 1, 2 * width + 1), np.uint8)).astype(bool) & ~bone
+    ys, xs = np.nonzero(bone)
+    from scipy.spatial import cKDTree
+
+    _, nn = cKDTree(np.stack([ys, xs], 1)).query(np.stack(np.nonzero(ring), 1))
+    z_edge = z_true[ys[nn], xs[nn]]
+    offset = rng.uniform(-15, 10) + rng.normal(0, 3, len(nn))
+    depth[ring] = z_edge + offset
+    back = ~bone & ~ring
+    z_back = float(np.median(z_true[bone])) + rng.uniform(60, 150) if bone.any() else distance_mm + 100
+    depth[back] = z_back + rng.normal(0, 5, back.sum())
+    # tissue over the bone (flaps, fat, a retractor's shadowless edge): a blob covering up to
+    # ``max_occluded`` of the bone's pixels, 5-30 mm in front of it; the segmentation excludes it
+    covered = np.zeros_like(bone)
+    if bone.any() and max_occluded > 0:
+        by, bx = np.nonzero(bone)
+        k = int(rng.integers(len(by)))
+        dist = np.hypot(by - by[k], bx - bx[k])
+        target = rng.uniform(0, max_occluded) * len(by)
+        near = dist <= np.quantile(dist, min(1.0, target / len(by)))
+        covered[by[near], bx[near]] = target >= 1
+        depth[covered] = z_true[covered] - rng.uniform(5, 30)
+    # a few missing returns, as a real sensor has
+    depth[rng.random(depth.shape) < 0.03] = 0.0
+    pts_img = rays * depth[..., None]
+    # segmentation: a patch of the visible bone plus leaks from the collar
+    seg = bone & ~covered & (depth > 0)
+    if np.isfinite(patch_radius_mm) and seg.any():
+        sy, sx = np.nonzero(seg)
+        k = int(rng.integers(len(sy)))
+        c = pts_img[sy[k], sx[k]]
+        seg &= np.linalg.norm(pts_img - c, axis=-1) <= patch_radius_mm
+    bone_pts = pts_img[seg]
+    n_leak = int(round(leak_fraction / max(1e-9, 1 - leak_fraction) * len(bone_pts)))
+    ring_valid = ring & (depth > 0)
+    if n_leak and ring_valid.any():
+        # leaks sit at the mask border: the collar pixels nearest the segmented patch
+        ry, rx = np.nonzero(ring_valid)
+        sy, sx = np.nonzero(seg) if seg.any() else np.nonzero(bone)
+        dist, _ = cKDTree(np.stack([sy, sx], 1)).query(np.stack([ry, rx], 1))
+        order = np.argsort(dist)[: min(len(ry), n_leak)]
+        leaks = pts_img[ry[order], rx[order]]
+        points = np.concatenate([bone_pts, leaks])
+    else:
+        points = bone_pts
+    return DepthView(points, depth.astype(np.float32), intr, T_cam_model, leak_fraction, float(patch_radius_mm))

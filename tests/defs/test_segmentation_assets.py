@@ -72,7 +72,10 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort):
     assert len(tried) == len(kept) and set(tried["mode"]) <= {"global", "tracked"}
     # the ci model (one epoch at 64x96) gives rough masks: this checks the wiring; accuracy is
     # tested in tests/lib/test_registration.py and measured on the demo cohort
-    assert (tried["success"] == (tried["inlier_ratio"] >= 0.8)).all()
+    assert (tried["thesis_success"] == (tried["inlier_ratio"] >= 0.8)).all()
+    # the success test had the frame's depth image: free-space evidence on the refined poses
+    assert (tried["tested_pixels"] > 0).any() and tried["violation_ratio"].notna().any()
+    assert (~tried["success"] | (tried["violation_ratio"] <= 0.02)).all()
     assert tried["true_rot_err_deg"].notna().all() and tried["T_cam_model"].notna().all()
     assert (regs.loc[~regs["success"], "reason"] != "").all()
     evaluation = pd.read_parquet(tables / "registration_evaluation" / "s03.parquet")

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..layout import DataLayout
+from ..pointcloud import aligned_depth
 from .definitions import Landmark, load_landmarks
 from .labels import LabelParams, _geometry_columns, geometry_error_px, label_frame, landmark_paths, posed_point
 
@@ -27,22 +28,6 @@ def session_landmarks(layout: DataLayout, session: str):
     meshes = load_preop_meshes(manifest, layout.root)
     extent = {b: float(np.linalg.norm(m.extents)) for b, m in meshes.items()}
     return manifest, load_landmarks(manifest.resolve(layout.root, manifest.landmarks), extent), meshes
-
-
-def aligned_depth(frames_dir: Path, depth_path: str, recording) -> np.ndarray | None:
-    """(H,W) float32 depth in mm on the color grid for one frame, or None without a depth frame."""
-    import cv2
-
-    from ..pointcloud import align_depth_to_color
-    from ..recording import recording_geometry
-
-    if not depth_path:
-        return None
-    raw = cv2.imread(str(Path(frames_dir) / depth_path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        return None
-    depth, color, T_color_depth, scale = recording_geometry(recording)
-    return align_depth_to_color(raw, scale, depth, color, T_color_depth)
 
 
 def simulator_truth(layout: DataLayout, session: str) -> dict | None:

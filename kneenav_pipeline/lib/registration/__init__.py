@@ -3,9 +3,11 @@
 Global: the 2 point+normal-sets method (hashed oriented-pair invariants of the model, scene bases
 drawn in the same length band, a closed-form pose per match, hypotheses scored on a fixed random
 subset of scene points). Refinement: robust point-to-plane ICP (Open3D, Tukey loss with its scale
-tied to the sensor noise). Success is the thesis criterion: at least ``min_inlier_ratio`` of the
-scene points within ``inlier_threshold_mm`` of the posed model surface after refinement.
-Scene points are in the camera frame (camera at the origin, looking down +z), mm.
+tied to the sensor noise). Success is decided by :mod:`.confidence` (free-space evidence from the
+frame's depth image, support with a floor that tolerates leaks); the thesis criterion (at least
+``min_inlier_ratio`` of the scene points within ``inlier_threshold_mm`` of the posed model) is
+kept as ``thesis_success``. Scene points are in the camera frame (camera at the origin, looking
+down +z), mm.
 """
 
 from __future__ import annotations
@@ -39,6 +41,9 @@ class RegistrationParams:
 
 @dataclass
 class Registration:
+    """``success``: the pose passed the confidence test (:mod:`.confidence`); ``thesis_success``:
+    the thesis criterion (inlier_ratio >= min_inlier_ratio); ``evidence``: the test's numbers."""
+
     T_scene_model: np.ndarray
     inlier_ratio: float
     rmse_mm: float
@@ -48,6 +53,8 @@ class Registration:
     mode: str = "global"
     points_used: int = 0
     reason: str = ""
+    thesis_success: bool = False
+    evidence: object = None
 
 
 @dataclass
@@ -57,6 +64,8 @@ class _Model:
     table: P.PairTable
     dense_tree: object
     mesh: object
+    raycaster: object = None
+    bbox: np.ndarray | None = None
 
 
 def _as_mesh(model_mesh):
@@ -103,7 +112,11 @@ def prepare_model(model_mesh, params: RegistrationParams = RegistrationParams())
         dense, _ = _sample_model(mesh, 1.0, params.seed + 1)
         if len(_MODEL_CACHE) >= 8:
             _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
-        _MODEL_CACHE[key] = _Model(pts, nrm, table, cKDTree(dense), mesh)
+        from .confidence import mesh_raycaster
+
+        corners = np.array([[x, y, z] for x in mesh.bounds[:, 0] for y in mesh.bounds[:, 1] for z in mesh.bounds[:, 2]])
+        _MODEL_CACHE[key] = _Model(pts, nrm, table, cKDTree(dense), mesh,
+                                   mesh_raycaster(mesh.vertices, mesh.faces), corners)
     return _MODEL_CACHE[key]
 
 
@@ -201,13 +214,20 @@ def _icp(scene_pts, model: _Model, T0, prm: RegistrationParams):
 
 
 def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
-             params: RegistrationParams | None = None) -> Registration:
+             params: RegistrationParams | None = None, depth_mm: np.ndarray | None = None,
+             intrinsics=None, confidence=None) -> Registration:
     """Register a bone cloud (camera frame, mm) to its pre-operative model mesh (mm).
 
     ``init``: a 4x4 T_scene_model to refine first (tracking); the global search runs when there
-    is none or its refinement fails the success test.
+    is none or its refinement fails the success test. ``depth_mm`` + ``intrinsics``: the frame's
+    depth image aligned to the camera of the scene points, the evidence of the success test
+    (without it the test rasterizes the scene points, which sees only the segmented footprint);
+    ``confidence``: :class:`.confidence.ConfidenceParams`.
     """
+    from .confidence import ConfidenceParams, pose_evidence
+
     prm = params or RegistrationParams()
+    conf = confidence or ConfidenceParams(inlier_threshold_mm=prm.inlier_threshold_mm)
     t0 = time.perf_counter()
     pts = np.asarray(scene_points_mm, float).reshape(-1, 3)
     finite = np.isfinite(pts).all(axis=1)
@@ -241,8 +261,12 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         for mode, T in candidates:
             T = _icp(scene_pts, model, T, prm)
             ratio, rmse = _inlier_stats(T, pts, model.dense_tree, prm.inlier_threshold_mm)
-            r = Registration(T, ratio, rmse, ratio >= prm.min_inlier_ratio, 0.0, True, mode, len(pts))
-            if best is None or r.inlier_ratio > best.inlier_ratio:
+            ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm,
+                               intr=intrinsics, params=conf)
+            r = Registration(T, ratio, rmse, ev.accepted, 0.0, True, mode, len(pts),
+                             thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)
+            # an accepted pose beats any refused one; among equals, the better supported
+            if best is None or (r.success, r.inlier_ratio) > (best.success, best.inlier_ratio):
                 best = r
         candidates = []
         if best is not None and best.success:
@@ -251,8 +275,7 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         return failed("no pose hypothesis (no matching pair invariants)")
     best.seconds = time.perf_counter() - t0
     if not best.success:
-        best.reason = (f"inlier ratio {best.inlier_ratio:.2f} below {prm.min_inlier_ratio} "
-                       f"at {prm.inlier_threshold_mm} mm")
+        best.reason = best.evidence.reason
     if not finite.all():
         best.reason = (best.reason + "; " if best.reason else "") + f"{int((~finite).sum())} non-finite points dropped"
     return best

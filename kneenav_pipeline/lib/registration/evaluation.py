@@ -94,6 +94,8 @@ def marker_protocol(registrations, marker_poses, frames_total: int):
             entry["true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
             entry["true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
         entry["success_rate"] = float(len(ok) / len(tried)) if len(tried) else np.nan
+        if "thesis_success" in tried:
+            entry["thesis_success_rate"] = float(tried["thesis_success"].mean()) if len(tried) else np.nan
         summary.append(entry)
     cols = ["frame_index", "bone", "marker_id", "rot_err_deg", "trans_err_mm", "true_rot_err_deg", "true_trans_err_mm"]
     table = pd.DataFrame(rows)

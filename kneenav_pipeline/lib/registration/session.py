@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Intrinsics, rotation_error_deg, transform_points
+from ..camera import Intrinsics, rotation_error_deg, transform_points, translation_error_mm
 from . import Registration, RegistrationParams, register
 
 
@@ -23,32 +23,49 @@ def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def register_session(clouds_dir: Path, clouds, meshes: dict, params: RegistrationParams, *, tracking: bool = True,
-                     truth: dict | None = None, progress=None):
-    """One row per cloud row (frame, bone): success, inlier_ratio, rmse_mm, T_cam_model (16 floats,
-    row-major), seconds, points, mode (global | tracked | none), reason, and, when ``truth``
-    ({(frame_index, bone): T_cam_model}) is given, the true rotation (deg) and translation (mm)
-    error."""
+                     truth: dict | None = None, depth_of=None, intrinsics: Intrinsics | None = None,
+                     confidence=None, progress=None):
+    """One row per cloud row (frame, bone): success (the confidence test), thesis_success,
+    inlier_ratio, the evidence (violation_ratio, consistent_ratio, tested_pixels), rmse_mm,
+    T_cam_model (16 floats, row-major), seconds, points, mode (global | tracked | none), reason,
+    and, when ``truth`` ({(frame_index, bone): T_cam_model}) is given, the true rotation (deg) and
+    translation (mm, at the cloud's centroid) error. ``depth_of(frame_index)``: the frame's depth (mm) aligned to
+    ``intrinsics`` (the color camera), the free-space evidence of the test."""
     import pandas as pd
 
     rows = []
     previous: dict[str, np.ndarray | None] = {b: None for b in meshes}
+    depth_cache: dict[int, np.ndarray | None] = {}
     for r in clouds.sort_values(["frame_index", "bone"]).itertuples(index=False):
-        row = {"frame_index": int(r.frame_index), "bone": r.bone, "success": False, "inlier_ratio": np.nan,
+        row = {"frame_index": int(r.frame_index), "bone": r.bone, "success": False, "thesis_success": False,
+               "inlier_ratio": np.nan, "violation_ratio": np.nan, "consistent_ratio": np.nan, "tested_pixels": 0,
                "rmse_mm": np.nan, "T_cam_model": None, "seconds": 0.0, "points": int(r.points), "mode": "none",
                "reason": r.reason}
         if r.path:
             pts, normals = read_ply_points(Path(clouds_dir) / r.path)
             init = previous[r.bone] if tracking else None
-            reg: Registration = register(pts, meshes[r.bone], scene_normals=normals, init=init, params=params)
-            row.update(success=bool(reg.success), inlier_ratio=reg.inlier_ratio, rmse_mm=reg.rmse_mm,
+            k = int(r.frame_index)
+            if depth_of is not None and k not in depth_cache:
+                depth_cache.clear()                  # frames come in order: keep only the current one
+                depth_cache[k] = depth_of(k)
+            depth = depth_cache.get(k)
+            reg: Registration = register(pts, meshes[r.bone], scene_normals=normals, init=init, params=params,
+                                         depth_mm=depth, intrinsics=intrinsics if depth is not None else None,
+                                         confidence=confidence)
+            ev = reg.evidence
+            row.update(success=bool(reg.success), thesis_success=bool(reg.thesis_success),
+                       inlier_ratio=reg.inlier_ratio, rmse_mm=reg.rmse_mm,
                        T_cam_model=reg.T_scene_model.ravel().tolist(), seconds=reg.seconds, mode=reg.mode,
                        reason=reg.reason)
+            if ev is not None:
+                row.update(violation_ratio=ev.violation_ratio, consistent_ratio=ev.consistent_ratio,
+                           tested_pixels=ev.tested_pixels)
             previous[r.bone] = reg.T_scene_model if reg.success else None
             key = (int(r.frame_index), r.bone)
             if truth is not None and key in truth:
                 G = truth[key]
                 row["true_rot_err_deg"] = rotation_error_deg(reg.T_scene_model, G)
-                row["true_trans_err_mm"] = float(np.linalg.norm(reg.T_scene_model[:3, 3] - G[:3, 3]))
+                row["true_trans_err_mm"] = translation_error_mm(reg.T_scene_model, G, pts.mean(axis=0))
         else:
             previous[r.bone] = None
         rows.append(row)

@@ -172,12 +172,19 @@ def dice_ce_loss(logits, target, num_classes: int):
     return ce + (1 - dice.mean())
 
 
-def bce_dice_loss(logits, target):
-    """BCE + (1 - soft Dice) of one sigmoid channel (landmarks); ``target`` (N,H,W) in {0,1}."""
+def bce_dice_loss(logits, target, max_pos_weight: float = 50.0):
+    """BCE + (1 - soft Dice) of one sigmoid channel (landmarks); ``target`` (N,H,W) in {0,1}.
+
+    A landmark covers well under 1 % of a frame: plain BCE drives the output to all-background
+    within a few epochs, so the positives are weighted by the batch's negative/positive ratio
+    (at most ``max_pos_weight``)."""
+    import torch
     import torch.nn.functional as F
 
     y = target.to(logits.dtype).unsqueeze(1)
-    bce = F.binary_cross_entropy_with_logits(logits, y)
+    pos = y.sum()
+    w = torch.clamp((y.numel() - pos) / torch.clamp(pos, min=1.0), 1.0, max_pos_weight)
+    bce = F.binary_cross_entropy_with_logits(logits, y, pos_weight=w.detach())
     prob = logits.sigmoid()
     dice = (2 * (prob * y).sum() + 1.0) / (prob.sum() + y.sum() + 1.0)
     return bce + (1 - dice)

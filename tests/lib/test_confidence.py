@@ -1,0 +1,88 @@
+"""The registration success test: correct poses under leaks accepted, wrong ones refused."""
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+from kneenav_pipeline.lib.registration import RegistrationParams, _icp, _prepare_scene, prepare_model, register
+from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, pose_evidence, rasterize_depth, virtual_camera
+from kneenav_pipeline.sim.bones import procedural_femur
+from kneenav_pipeline.sim.views import render_depth_view
+
+
+@pytest.fixture(scope="module")
+def femur():
+    b = procedural_femur(np.random.default_rng(4))
+    mesh = trimesh.Trimesh(b.vertices, b.faces)
+    V = np.asarray(mesh.vertices)
+    knee = V[V[:, 2] < V[:, 2].min() + 80].mean(axis=0)
+    return mesh, knee, prepare_model(mesh, RegistrationParams())
+
+
+def _about(T, R, c):
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, c - R @ c
+    return M @ T
+
+
+def _evidence(T, view, model):
+    return pose_evidence(T, view.points_mm, model.raycaster, model.bbox, model.dense_tree, depth_mm=view.depth_mm,
+                         intr=view.intr, params=ConfidenceParams())
+
+
+def test_correct_pose_with_30_percent_leaks_is_accepted_where_the_thesis_rule_refuses(femur):
+    mesh, knee, model = femur
+    view = render_depth_view(mesh.vertices, mesh.faces, np.random.default_rng(11), leak_fraction=0.3,
+                             target_mm=knee, view_dir=np.array([0.2, 1.0, -0.3]))
+    reg = register(view.points_mm, mesh, depth_mm=view.depth_mm, intrinsics=view.intr)
+    rot = rotation_error_deg(reg.T_scene_model, view.T_cam_model)
+    trans = translation_error_mm(reg.T_scene_model, view.T_cam_model, view.points_mm.mean(axis=0))
+    assert rot < 1.0 and trans < 1.0
+    assert reg.success and not reg.thesis_success and reg.inlier_ratio < 0.8
+    assert reg.evidence.violation_ratio < 0.01 and reg.evidence.consistent_ratio > 0.5
+
+
+def test_ten_degrees_off_on_a_smooth_patch_with_a_high_inlier_ratio_is_refused(femur):
+    mesh, knee, model = femur
+    view = render_depth_view(mesh.vertices, mesh.faces, np.random.default_rng(12), leak_fraction=0.0,
+                             patch_radius_mm=20.0, target_mm=knee, view_dir=np.array([0.0, 1.0, -0.6]))
+    c = view.points_mm.mean(axis=0)
+    # spin the pose 10 deg about the patch's own normal: the smooth patch still lies on the surface
+    _, _, vt = np.linalg.svd(view.points_mm - c)
+    T = _about(view.T_cam_model, Rotation.from_rotvec(vt[2] * np.radians(10)).as_matrix(), c)
+    assert rotation_error_deg(T, view.T_cam_model) == pytest.approx(10.0, abs=1e-6)
+    ev = _evidence(T, view, model)
+    assert ev.support >= 0.8                      # the thesis rule would accept this pose
+    assert not ev.accepted and ("sees through" in ev.reason or "confirms" in ev.reason), ev
+    assert _evidence(view.T_cam_model, view, model).accepted      # the true pose on the same patch is
+
+
+def test_flipped_symmetric_pose_is_refused(femur):
+    mesh, knee, model = femur
+    view = render_depth_view(mesh.vertices, mesh.faces, np.random.default_rng(13), leak_fraction=0.1,
+                             target_mm=knee, view_dir=np.array([0.1, 1.0, -0.2]))
+    prm = RegistrationParams()
+    c = view.points_mm.mean(axis=0)
+    scene_pts, _ = _prepare_scene(view.points_mm, None, prm.voxel_mm)
+    flipped = _icp(scene_pts, model, _about(view.T_cam_model, Rotation.from_rotvec(c / np.linalg.norm(c) * np.pi)
+                                            .as_matrix(), c), prm)
+    assert rotation_error_deg(flipped, view.T_cam_model) > 90
+    ev = _evidence(flipped, view, model)
+    assert not ev.accepted and ev.violation_ratio > 0.05
+
+
+def test_cloud_only_evidence_and_the_bad_input_guards():
+    pts = np.random.default_rng(0).normal([0, 0, 400], [20, 20, 2], (500, 3))
+    intr = virtual_camera(pts)
+    depth = rasterize_depth(pts, intr)
+    assert depth.shape == (intr.height, intr.width) and (depth > 0).sum() > 100
+    assert np.abs(depth[depth > 0] - 400).max() < 10
+    # a pose that puts the model behind the camera tests no pixel: refused with the reason
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=30.0)
+    model = prepare_model(mesh, RegistrationParams())
+    T = np.eye(4)
+    T[2, 3] = -500.0
+    ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree)
+    assert not ev.accepted and "fewer than" in ev.reason
