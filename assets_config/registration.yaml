@@ -7,9 +7,9 @@ depth_range_mm: [150.0, 1000.0]
 tracking: true
 seed: 0
 success_test:                    # Registration.success (the thesis rule stays as thesis_success); kneenav bench confidence
-  min_support: 0.5               # scene points within inlier_threshold_mm of the posed model (leaks tolerated)
-  max_violation_ratio: 0.02      # posed-model pixels where the depth image sees through the model
-  min_consistent_ratio: 0.5      # posed-model pixels whose measured depth agrees with the model
+  min_support: 0.4               # scene points within inlier_threshold_mm of the posed model (leaks tolerated)
+  max_violation_ratio: 0.005     # posed-model pixels where the depth image sees through the model
+  min_consistent_ratio: 0.2      # posed-model pixels whose measured depth agrees with the model
   min_tested_pixels: 50
   tol_mm: 1.5                    # + 2 sigma(z) of the 5x5-median depth
   silhouette_margin_px: 2

@@ -6,11 +6,14 @@ noise, a soft-tissue collar, the leg and drapes behind; segmented clouds that ar
 bone or a 20-30 mm patch of it, with 0-40 % leaks from the collar at the mask border. Pose
 hypotheses per view: the output of ``register`` itself, robust ICP from the true pose perturbed by
 5-30 deg and up to 15 mm (local minima: wrong poses with high inlier ratios), and ICP from the true
-pose flipped 180 deg about the viewing axis. A hypothesis is correct within 3 deg and 3 mm.
+pose flipped 180 deg about the viewing axis; each refined with the depth image as ``register``
+does (``refine_with_depth``). A hypothesis is correct within 3 deg and 3 mm (translation at the
+cloud's centroid).
 
-The views are split in two: the thresholds of the new test (support floor and free-space violation
-limit) are chosen on the calibration half (highest recall with precision >= 99 % over all leak
-rates), and every number in the table is measured on the other half.
+The views are split in two: the thresholds of the new test (support floor, free-space violation
+limit, depth-confirmed surface floor) are chosen on the calibration half (highest recall with
+precision >= 98 % over all leak rates), and every number in the tables is measured on the other
+half. The plot (benchmarks/confidence_roc.png) sweeps each rule's threshold on the evaluation half.
 """
 
 from __future__ import annotations
@@ -78,7 +81,8 @@ def _about(T_cam_model: np.ndarray, R: np.ndarray, centre_cam: np.ndarray, t=np.
 def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
     """Evidence rows for every hypothesis of every simulated view."""
     from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
-    from kneenav_pipeline.lib.registration import RegistrationParams, _icp, _prepare_scene, prepare_model, register
+    from kneenav_pipeline.lib.registration import (RegistrationParams, _icp, _prepare_scene, prepare_model,
+                                                   refine_with_depth, register)
     from kneenav_pipeline.lib.registration.confidence import mesh_raycaster, pose_evidence
     from kneenav_pipeline.sim.views import render_depth_view
 
@@ -103,13 +107,18 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
                         continue
                     centre = v.points_mm.mean(axis=0)
                     scene_pts, _ = _prepare_scene(v.points_mm, None, prm.voxel_mm)
-                    cands = [("register", register(v.points_mm, mesh, params=prm).T_scene_model)]
+                    cands = [("register", register(v.points_mm, mesh, params=prm, depth_mm=v.depth_mm,
+                                                   intrinsics=v.intr).T_scene_model)]
                     for _k in range(3):
                         R = _rot(rng.normal(size=3), rng.uniform(5, 30))
                         T0 = _about(v.T_cam_model, R, centre, rng.normal(0, 6, 3))
                         cands.append(("perturbed+ICP", _icp(scene_pts, model, T0, prm)))
                     cands.append(("flipped+ICP", _icp(scene_pts, model, _about(v.T_cam_model, _rot(centre, 180), centre),
                                                       prm)))
+                    # every hypothesis gets the depth refinement that register() applies
+                    cands = [(src, T if src == "register" else refine_with_depth(T, v.points_mm, model, v.depth_mm,
+                                                                                  v.intr, prm))
+                             for src, T in cands]
                     for source, T in cands:
                         ev = pose_evidence(T, v.points_mm, rc, bbox, model.dense_tree, depth_mm=v.depth_mm,
                                            intr=v.intr)
@@ -140,7 +149,7 @@ def accept(df, s: float, v: float, c: float, min_tested: int = 50) -> np.ndarray
             & (df["consistent_ratio"].to_numpy() >= c) & (df["tested_pixels"].to_numpy() >= min_tested))
 
 
-def calibrate(df, min_precision: float = 0.99) -> tuple[float, float, float]:
+def calibrate(df, min_precision: float = 0.98) -> tuple[float, float, float]:
     """(min_support, max_violation_ratio, min_consistent_ratio) with the highest recall at
     precision >= ``min_precision`` (ties: the strictest violation limit)."""
     best = (-1.0, 0.5, 0.02, 0.5)
@@ -163,7 +172,7 @@ def roc_png(df, s: float, c: float, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kneenav_pipeline.lib.atomic import atomic_path
+    from kneenav_pipeline.lib.atomic import write_figure_png
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
     for ax, leak in zip(axes, (0.2, 0.4)):
@@ -183,10 +192,7 @@ def roc_png(df, s: float, c: float, path: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return write_figure_png(fig, path)
 
 
 def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS, data: str | None = None,
@@ -226,7 +232,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              "segmentation = all visible bone, or a 30 or 20 mm patch of it; "
              f"{len(df)} pose hypotheses (register, ICP from perturbed and flipped truth). Correct: within 3 deg "
              "and 3 mm of the truth.", "",
-             f"Calibrated on half of the views (precision >= 99 % over all leak rates, highest recall): support "
+             f"Calibrated on half of the views (precision >= 98 % over all leak rates, highest recall): support "
              f">= {s}, free-space violations <= {v:.1%}, depth-confirmed surface >= {c:.0%}. Measured on the other "
              "half:", "",
              pd.DataFrame(table).to_markdown(index=False, floatfmt=".3f"), "",
@@ -237,5 +243,4 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              f"![precision and recall]({plot.name})", ""]
     md = "\n".join(parts) + "\n"
     write_results_section(results, "confidence", md)
-    df.to_parquet(Path(results).parent / "confidence_hypotheses.parquet") if os.environ.get("KNEENAV_KEEP") else None
     return md

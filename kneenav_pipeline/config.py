@@ -132,9 +132,9 @@ class SegmentationParams(_Params):
 class SuccessTestParams(_Params):
     """The registration success test (lib/registration/confidence.py), calibrated by
     `kneenav bench confidence`."""
-    min_support: float = Field(0.5, gt=0, le=1, description="scene points within the inlier threshold")
-    max_violation_ratio: float = Field(0.02, ge=0, le=1, description="posed-model pixels the sensor sees through")
-    min_consistent_ratio: float = Field(0.5, ge=0, le=1, description="posed-model pixels the depth image confirms")
+    min_support: float = Field(0.4, gt=0, le=1, description="scene points within the inlier threshold")
+    max_violation_ratio: float = Field(0.005, ge=0, le=1, description="posed-model pixels the sensor sees through")
+    min_consistent_ratio: float = Field(0.2, ge=0, le=1, description="posed-model pixels the depth image confirms")
     min_tested_pixels: int = Field(50, ge=1)
     tol_mm: float = Field(1.5, gt=0)
     silhouette_margin_px: int = Field(2, ge=0)

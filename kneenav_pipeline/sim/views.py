@@ -18,16 +18,12 @@ class BoneView:
     outlier_fraction: float
 
 
-def render_view(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, *, distance_mm: float = 400.0,
-                intr: Intrinsics | None = None, noise_sigma_mm: float = 1.0, outlier_fraction: float = 0.2,
-                view_dir: np.ndarray | None = None, target_mm: np.ndarray | None = None) -> BoneView:
-    """Ray-cast the mesh from a camera ``distance_mm`` from its centroid, along ``view_dir`` (model
-    frame; random in the front hemisphere by default) toward ``target_mm`` (default the centroid),
-    keep the hits, add Gaussian depth noise
-    along the rays and ``outlier_fraction`` leak points (a band of tissue around the bone)."""
+def _cast(vertices, faces, rng, intr: Intrinsics, distance_mm: float, view_dir, target_mm):
+    """(pixel rays with z = 1 (H,W,3), ray hit depth (H,W; inf = miss), T_cam_model) of a camera
+    ``distance_mm`` from ``target_mm`` (default the centroid) along ``view_dir`` (model frame;
+    random in the front hemisphere by default), looking at it."""
     import open3d as o3d
 
-    intr = intr or Intrinsics.from_hfov(320, 240, 60)
     centre = vertices.mean(axis=0) if target_mm is None else np.asarray(target_mm, float)
     if view_dir is None:
         v = rng.normal(size=3)
@@ -35,13 +31,24 @@ def render_view(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generato
         view_dir = v
     view_dir = np.asarray(view_dir, float) / np.linalg.norm(view_dir)
     T_model_cam = look_at(centre + view_dir * distance_mm, centre, np.array([0.0, 0.0, 1.0]))
-    T_cam_model = invert_T(T_model_cam)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    rays_cam = intr.pixel_rays()
-    d = rays_cam @ T_model_cam[:3, :3].T
+    rays = intr.pixel_rays()
+    d = rays @ T_model_cam[:3, :3].T
     o = np.broadcast_to(T_model_cam[:3, 3], d.shape)
     hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))["t_hit"].numpy()
+    return rays, hit, invert_T(T_model_cam)
+
+
+def render_view(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, *, distance_mm: float = 400.0,
+                intr: Intrinsics | None = None, noise_sigma_mm: float = 1.0, outlier_fraction: float = 0.2,
+                view_dir: np.ndarray | None = None, target_mm: np.ndarray | None = None) -> BoneView:
+    """Ray-cast the mesh from a camera ``distance_mm`` from its centroid, along ``view_dir`` (model
+    frame; random in the front hemisphere by default) toward ``target_mm`` (default the centroid),
+    keep the hits, add Gaussian depth noise
+    along the rays and ``outlier_fraction`` leak points (a band of tissue around the bone)."""
+    intr = intr or Intrinsics.from_hfov(320, 240, 60)
+    rays_cam, hit, T_cam_model = _cast(vertices, faces, rng, intr, distance_mm, view_dir, target_mm)
     ok = np.isfinite(hit)
     z = hit[ok].astype(np.float64) + rng.normal(0, noise_sigma_mm, ok.sum())
     pts = rays_cam[ok] * z[:, None]
@@ -86,23 +93,9 @@ def render_depth_view(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Ge
     partial mask) plus ``leak_fraction`` of points taken from the tissue collar's pixels.
     """
     import cv2
-    import open3d as o3d
 
     intr = intr or Intrinsics.from_hfov(424, 240, 87)
-    centre = vertices.mean(axis=0) if target_mm is None else np.asarray(target_mm, float)
-    if view_dir is None:
-        v = rng.normal(size=3)
-        v[1] = abs(v[1]) + 0.5
-        view_dir = v
-    view_dir = np.asarray(view_dir, float) / np.linalg.norm(view_dir)
-    T_model_cam = look_at(centre + view_dir * distance_mm, centre, np.array([0.0, 0.0, 1.0]))
-    T_cam_model = invert_T(T_model_cam)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    rays = intr.pixel_rays()
-    d = rays @ T_model_cam[:3, :3].T
-    o = np.broadcast_to(T_model_cam[:3, 3], d.shape)
-    hit = scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))["t_hit"].numpy()
+    rays, hit, T_cam_model = _cast(vertices, faces, rng, intr, distance_mm, view_dir, target_mm)
     bone = np.isfinite(hit)
     z_true = np.where(bone, hit, 0.0)
     sigma = lambda z: z ** 2 * subpixel / (intr.fx * baseline_mm)  # noqa: E731

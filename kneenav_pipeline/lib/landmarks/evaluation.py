@@ -148,7 +148,7 @@ def error_boxplot_png(table, path: Path, title: str) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..atomic import atomic_path
+    from ..atomic import write_figure_png
 
     scored = table[table["reference_visible"] & table["detected"]] if len(table) else table
     if scored.empty:
@@ -174,10 +174,7 @@ def error_boxplot_png(table, path: Path, title: str) -> Path | None:
     ax.legend(fontsize=8)
     ax.set_title(title)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return write_figure_png(fig, path)
 
 
 def overlay_png(rgb: np.ndarray, drawn: dict, path: Path) -> Path:

@@ -3,8 +3,10 @@
 Global: the 2 point+normal-sets method (hashed oriented-pair invariants of the model, scene bases
 drawn in the same length band, a closed-form pose per match, hypotheses scored on a fixed random
 subset of scene points). Refinement: robust point-to-plane ICP (Open3D, Tukey loss with its scale
-tied to the sensor noise). Success is decided by :mod:`.confidence` (free-space evidence from the
-frame's depth image, support with a floor that tolerates leaks); the thesis criterion (at least
+tied to the sensor noise); with the frame's depth image, a second robust ICP that adds the depth
+points lying on the posed model's visible surface (the bone seen beyond the mask). Success is
+decided by :mod:`.confidence` (free-space evidence from the depth image, support with a floor that
+tolerates leaks); the thesis criterion (at least
 ``min_inlier_ratio`` of the scene points within ``inlier_threshold_mm`` of the posed model) is
 kept as ``thesis_success``. Scene points are in the camera frame (camera at the origin, looking
 down +z), mm.
@@ -213,6 +215,22 @@ def _icp(scene_pts, model: _Model, T0, prm: RegistrationParams):
     return np.linalg.inv(np.asarray(res.transformation))
 
 
+def refine_with_depth(T: np.ndarray, scene_points: np.ndarray, model: _Model, depth_mm: np.ndarray, intr,
+                      prm: RegistrationParams, iterations: int = 2) -> np.ndarray:
+    """Robust ICP again, on the segmented points plus the depth-image points that lie on the posed
+    model's visible surface (:func:`.confidence.depth_support_points`): a small or leaky mask no
+    longer limits how much of the exposed bone constrains the pose."""
+    from .confidence import depth_support_points
+
+    for _ in range(iterations):
+        extra = depth_support_points(T, model.raycaster, model.bbox, depth_mm, intr)
+        if len(extra) < 50:
+            break
+        both, _ = _prepare_scene(np.concatenate([scene_points, extra]), None, prm.voxel_mm)
+        T = _icp(both, model, T, prm)
+    return T
+
+
 def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
              params: RegistrationParams | None = None, depth_mm: np.ndarray | None = None,
              intrinsics=None, confidence=None) -> Registration:
@@ -260,6 +278,8 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
             candidates = [("global", T) for T in (hyps or [])]
         for mode, T in candidates:
             T = _icp(scene_pts, model, T, prm)
+            if depth_mm is not None and intrinsics is not None:
+                T = refine_with_depth(T, pts, model, depth_mm, intrinsics, prm)
             ratio, rmse = _inlier_stats(T, pts, model.dense_tree, prm.inlier_threshold_mm)
             ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm,
                                intr=intrinsics, params=conf)

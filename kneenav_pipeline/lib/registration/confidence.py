@@ -32,8 +32,11 @@ from ..camera import Intrinsics
 
 @dataclass(frozen=True)
 class ConfidenceParams:
-    min_support: float = 0.5              # scene points within inlier_threshold_mm of the model
-    max_violation_ratio: float = 0.05     # model pixels the depth image sees through
+    """Thresholds of the test; the defaults are the ones `kneenav bench confidence` calibrated
+    (benchmarks/RESULTS.md), also in assets_config/registration.yaml."""
+
+    min_support: float = 0.4              # scene points within inlier_threshold_mm of the model
+    max_violation_ratio: float = 0.005    # model pixels the depth image sees through
     min_tested_pixels: int = 50           # fewer: not enough evidence to accept
     min_consistent_ratio: float = 0.2     # model pixels whose measured depth agrees (not all occluded)
     silhouette_margin_px: int = 2         # model pixels this close to its silhouette are not tested
@@ -180,3 +183,22 @@ def _median5(depth_mm: np.ndarray) -> np.ndarray:
 
     d = np.asarray(depth_mm, np.float32)
     return np.where(d > 0, cv2.medianBlur(d, 5), 0).astype(np.float32)
+
+
+def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndarray, depth_mm: np.ndarray,
+                         intr: Intrinsics, *, delta_mm: float = 4.0, margin_px: int = 3,
+                         max_incidence_deg: float = 70.0) -> np.ndarray:
+    """(N,3) camera-frame points of the depth image that lie on the posed model's visible surface
+    (within ``delta_mm`` of it, away from its silhouette and grazing parts): the bone the sensor
+    sees beyond the segmentation mask, for a refinement that the mask's extent does not limit."""
+    import cv2
+
+    zm = model_depth(raycaster, T_cam_model, intr, bbox_model, max_incidence_deg)
+    if margin_px:
+        k = 2 * margin_px + 1
+        zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
+    d = _median5(depth_mm)
+    ok = (zm > 0) & (d > 0) & (np.abs(d - zm) <= delta_mm)
+    v, u = np.nonzero(ok)
+    z = d[v, u].astype(float)
+    return np.stack([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z], axis=1)

@@ -110,7 +110,7 @@ def error_plot_png(table, path: Path, title: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..atomic import atomic_path
+    from ..atomic import write_figure_png
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, (col, unit) in zip(axes, (("rot_err_deg", "deg"), ("trans_err_mm", "mm"))):
@@ -121,7 +121,4 @@ def error_plot_png(table, path: Path, title: str) -> Path:
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return write_figure_png(fig, path)

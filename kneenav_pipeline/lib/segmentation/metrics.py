@@ -63,7 +63,7 @@ def boxplot_png(rows: "pd.DataFrame", path: str | Path, title: str, group: str =
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..atomic import atomic_path
+    from ..atomic import write_figure_png
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     groups = sorted(rows[group].unique()) if group in rows else ["all"]
@@ -81,11 +81,7 @@ def boxplot_png(rows: "pd.DataFrame", path: str | Path, title: str, group: str =
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return write_figure_png(fig, path)
 
 
 def overlay(rgb: np.ndarray, pred: np.ndarray, label: np.ndarray | None = None) -> np.ndarray:
