@@ -110,8 +110,11 @@ def _augmenter(cfg: TrainConfig):
 
     if not cfg.augment:
         return None
+    # a mirrored knee is the other side's knee: it swaps medial and lateral, so landmark (sigmoid)
+    # models train without horizontal flips; bone classes do not care
+    flips = [A.HorizontalFlip(p=0.5)] if cfg.head == "softmax" else []
     return A.Compose([
-        A.HorizontalFlip(p=0.5),
+        *flips,
         A.Affine(translate_percent=(-0.08, 0.08), scale=(0.85, 1.15), rotate=(-15, 15), p=0.7),
         A.RandomBrightnessContrast(brightness_limit=0.2, contrast_limit=0.2, p=0.5),
     ], seed=cfg.seed)
