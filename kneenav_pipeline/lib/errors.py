@@ -8,6 +8,3 @@ class KneeNavError(Exception):
 class InputError(KneeNavError):
     """An input file (recording, manifest, mesh, config) is missing, malformed or inconsistent."""
 
-
-class NotImplementedYet(KneeNavError):
-    """A pipeline capability that exists in the graph but whose issue has not landed yet."""

@@ -185,3 +185,22 @@ def aligned_depth(frames_dir, depth_path: str, recording) -> np.ndarray | None:
         return None
     depth, color, T_color_depth, scale = recording_geometry(recording)
     return align_depth_to_color(raw, scale, depth, color, T_color_depth)
+
+
+def depth_at(depth_mm: np.ndarray, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
+    """(n,) median of the valid (> 0) depths in a ``window`` x ``window`` neighbourhood of each
+    pixel (mm); NaN where none is valid or the pixel is outside the image."""
+    H, W = depth_mm.shape
+    r = window // 2
+    u = np.round(uv_px[:, 0]).astype(int)
+    v = np.round(uv_px[:, 1]).astype(int)
+    du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+    uu = np.clip(u[:, None] + du.ravel()[None], 0, W - 1)
+    vv = np.clip(v[:, None] + dv.ravel()[None], 0, H - 1)
+    vals = depth_mm[vv, uu].astype(float)
+    vals[vals <= 0] = np.nan
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    out = np.full(len(u), np.nan)
+    ok = inside & np.isfinite(vals).any(axis=1)
+    out[ok] = np.nanmedian(vals[ok], axis=1)
+    return out

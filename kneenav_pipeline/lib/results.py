@@ -33,7 +33,7 @@ def _frame_count(layout: DataLayout, session: str) -> int | None:
     return pq.ParquetFile(path).metadata.num_rows
 
 
-def _table(layout: DataLayout, asset: str, session: str):
+def read_asset_table(layout: DataLayout, asset: str, session: str):
     """An asset's Parquet table for a session, or None when it has not been materialized."""
     path = layout.table_path(asset, session)
     if not path.exists():
@@ -45,7 +45,7 @@ def _table(layout: DataLayout, asset: str, session: str):
 
 def _segmentation_scores(layout: DataLayout, session: str) -> dict[str, dict]:
     """{bone: {seg_iou_median, seg_dice_median}} from the bone_masks table, when it exists."""
-    table = _table(layout, "bone_masks", session)
+    table = read_asset_table(layout, "bone_masks", session)
     if table is None:
         return {}
     out = {}
@@ -59,7 +59,7 @@ def _segmentation_scores(layout: DataLayout, session: str) -> dict[str, dict]:
 def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
     """{bone: reg_* fields} from the bone_registrations table, when it exists (true errors and
     time over the successful registrations, success rate over the attempted ones)."""
-    table = _table(layout, "bone_registrations", session)
+    table = read_asset_table(layout, "bone_registrations", session)
     if table is None:
         return {}
     out = {}
@@ -76,7 +76,7 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
             row["reg_true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
             row["reg_true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
         out[bone] = row
-    evaluation = _table(layout, "registration_evaluation", session)
+    evaluation = read_asset_table(layout, "registration_evaluation", session)
     if evaluation is not None:
         for bone in BONES:
             sel = evaluation[evaluation["bone"] == bone]
@@ -89,7 +89,7 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
 def _landmark_scores(layout: DataLayout, session: str) -> dict[str, dict]:
     """{bone: {landmark: {dl_/geo_ err_px_median, err_mm_median, failures, frames}}} from the
     landmark_predictions table, when it exists (frames where the reference sees the landmark)."""
-    table = _table(layout, "landmark_predictions", session)
+    table = read_asset_table(layout, "landmark_predictions", session)
     if table is None or table.empty:
         return {}
     out: dict[str, dict] = {}

@@ -10,13 +10,10 @@ from ..lib.layout import DataLayout, resolve_data_root
 
 
 def built_asset_keys() -> list[str]:
-    """Asset keys whose stage has landed (placeholders are skipped), in topological order."""
+    """Every asset key, in topological order."""
     from ..defs.runner import toposorted_asset_keys
-    from ..definitions import ALL_ASSETS
 
-    placeholder = {k.to_user_string() for a in ALL_ASSETS for k in a.keys
-                   if a.tags_by_key[k].get("kneenav/status") == "placeholder"}
-    return [k for k in toposorted_asset_keys() if k not in placeholder]
+    return list(toposorted_asset_keys())
 
 
 def run_demo(args) -> int:

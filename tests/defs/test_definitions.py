@@ -2,10 +2,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-from dagster import AssetKey, DagsterInstance, Definitions, DynamicPartitionsDefinition, materialize
+from dagster import AssetKey, Definitions, DynamicPartitionsDefinition
 
-from kneenav_pipeline.definitions import ALL_ASSETS, build_definitions, build_resources, defs
+from kneenav_pipeline.definitions import ALL_ASSETS, build_definitions, defs
 
 DESIGN_ASSET_KEYS = [
     "recording", "frames", "marker_poses", "inpainted_frames", "propagated_labels", "segmentation_search",
@@ -39,24 +38,6 @@ def test_lineage_follows_the_design():
     parents = lambda k: {p.to_user_string() for p in graph.get(AssetKey(k)).parent_keys}  # noqa: E731
     assert parents("frames") == {"recording"}
     assert "bone_masks" in parents("bone_point_clouds") and "segmentation_model" in parents("bone_masks")
-
-
-def test_placeholder_raises_clear_error(layout, dagster_instance):
-    unbuilt = [a for a in ALL_ASSETS if a.tags_by_key[next(iter(a.keys))].get("kneenav/status") == "placeholder"]
-    if not unbuilt:
-        pytest.skip("every stage is built")
-    target = unbuilt[-1]
-    key = next(iter(target.keys)).to_user_string()
-    assert "Placeholder: not implemented yet, see issue" in target.descriptions_by_key[next(iter(target.keys))]
-    kwargs = {}
-    if target.partitions_def is not None:
-        dagster_instance.add_dynamic_partitions("sessions", ["s01"])
-        kwargs["partition_key"] = "s01"
-    result = materialize([target], instance=dagster_instance, resources=build_resources(str(layout.root)),
-                         raise_on_error=False, **kwargs)
-    assert not result.success
-    failure = next(e for e in result.all_events if e.is_step_failure)
-    assert f"asset '{key}' is not implemented yet: see issue" in str(failure.step_failure_data.error)
 
 
 def test_dagster_cli_validates_workspace():

@@ -14,7 +14,7 @@ from tests.sim.conftest import tiny_params
 
 SEG_ASSETS = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
              "segmentation_model,bone_masks,bone_point_clouds,bone_registrations,registration_evaluation," \
-    "landmark_labels,landmark_model,landmark_predictions"
+    "landmark_labels,landmark_model,landmark_predictions,session_report"
 
 
 @pytest.fixture(scope="module")
@@ -107,3 +107,12 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort):
     assert (preds.loc[preds["reference_visible"] & ~preds["detected"], "reason"] != "").all()
     out = root / "out" / "landmark_predictions" / "s03"
     assert (out / "errors.png").exists() or scored.empty
+    # the session report: one self-contained page (figures embedded) and the cohort index
+    report = root / "out" / "session_report" / "s03" / "report.html"
+    page = report.read_text()
+    for section in ("<h2>Recording</h2>", "<h2>Frames</h2>", "<h2>Segmentation</h2>", "<h2>Registration</h2>",
+                    "<h2>Landmarks</h2>", "<h2>Model versions</h2>"):
+        assert section in page
+    assert page.count("data:image/png;base64,") >= 4 and (report.parent / "contact_sheet.png").exists()
+    index = (root / "out" / "session_report" / "index.html").read_text()
+    assert all(f"{s}/report.html" in index for s in ("s01", "s02", "s03"))

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
-from .projection import depth_at
+from ..pointcloud import depth_at
 
 
 @dataclass

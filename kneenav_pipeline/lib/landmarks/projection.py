@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
+from ..pointcloud import depth_at
 
 
 @dataclass
@@ -47,25 +48,6 @@ class LandmarkView:
             return np.full(2 if self.kind == "line" else 1, np.nan)
         z = self.z_mm[self.seen]
         return z[[0, -1]] if self.kind == "line" else z[:1]
-
-
-def depth_at(depth_mm: np.ndarray, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
-    """(n,) median of the valid (> 0) depths in a ``window`` x ``window`` neighbourhood of each
-    pixel (mm); NaN where none is valid or the pixel is outside the image."""
-    H, W = depth_mm.shape
-    r = window // 2
-    u = np.round(uv_px[:, 0]).astype(int)
-    v = np.round(uv_px[:, 1]).astype(int)
-    du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
-    uu = np.clip(u[:, None] + du.ravel()[None], 0, W - 1)
-    vv = np.clip(v[:, None] + dv.ravel()[None], 0, H - 1)
-    vals = depth_mm[vv, uu].astype(float)
-    vals[vals <= 0] = np.nan
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    out = np.full(len(u), np.nan)
-    ok = inside & np.isfinite(vals).any(axis=1)
-    out[ok] = np.nanmedian(vals[ok], axis=1)
-    return out
 
 
 def project_landmark(path_model_mm: np.ndarray, kind: str, T_cam_model: np.ndarray, intr: Intrinsics,

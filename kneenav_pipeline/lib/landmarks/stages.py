@@ -118,7 +118,8 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
     summary = {"frames": len(frames), "landmarks": len(landmarks),
                "poses": {f"{b}/{src}": int(c) for (b, src), c in
                          table.drop_duplicates(["frame_index", "bone"]).groupby(["bone", "pose"]).size().items()},
-               "visible_frames": table[table["visible"]].groupby("landmark")["frame_index"].nunique().to_dict()}
+               "visible_frames": {f"{b}/{n}": int(c) for (b, n), c in
+                                  table[table["visible"]].groupby(["bone", "landmark"])["frame_index"].nunique().items()}}
     if "label_err_px" in table and table["label_err_px"].notna().any():
         summary["label_err_px_median"] = float(table["label_err_px"].median())
     return table, summary

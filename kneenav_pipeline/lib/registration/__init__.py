@@ -278,16 +278,24 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
             candidates = [("global", T) for T in (hyps or [])]
         for mode, T in candidates:
             T = _icp(scene_pts, model, T, prm)
+            poses = [T]
             if depth_mm is not None and intrinsics is not None:
-                T = refine_with_depth(T, pts, model, depth_mm, intrinsics, prm)
-            ratio, rmse = _inlier_stats(T, pts, model.dense_tree, prm.inlier_threshold_mm)
-            ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm,
-                               intr=intrinsics, params=conf)
-            r = Registration(T, ratio, rmse, ev.accepted, 0.0, True, mode, len(pts),
-                             thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)
-            # an accepted pose beats any refused one; among equals, the better supported
-            if best is None or (r.success, r.inlier_ratio) > (best.success, best.inlier_ratio):
-                best = r
+                # the depth points pull the pose out of a patch's local minimum; the segmented
+                # points alone then fit it again (the depth band also holds cartilage and tissue a
+                # few mm from the bone). All three are judged, the depth image deciding.
+                T_depth = refine_with_depth(T, pts, model, depth_mm, intrinsics, prm)
+                poses += [T_depth, _icp(scene_pts, model, T_depth, prm)]
+            for T in poses:
+                ratio, rmse = _inlier_stats(T, pts, model.dense_tree, prm.inlier_threshold_mm)
+                ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm,
+                                   intr=intrinsics, params=conf)
+                r = Registration(T, ratio, rmse, ev.accepted, 0.0, True, mode, len(pts),
+                                 thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)
+                # an accepted pose beats any refused one; among equals, the one the depth image
+                # confirms most, then the better supported
+                rank = (r.success, round(ev.consistent_ratio, 2), r.inlier_ratio)
+                if best is None or rank > (best.success, round(best.evidence.consistent_ratio, 2), best.inlier_ratio):
+                    best = r
         candidates = []
         if best is not None and best.success:
             break

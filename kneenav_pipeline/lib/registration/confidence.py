@@ -12,7 +12,8 @@ model, not only what the segmented points say:
 * **support**: the fraction of scene points within the inlier threshold of the posed model (the
   thesis's ratio), with a floor low enough for 40 % leaks.
 
-The comparison uses the depth image after a 5x5 median, with a tolerance at depth z of
+The comparison uses the median of the valid depths in a 5x5 window around each pixel (which also
+bridges the holes of a depth image aligned to a larger color grid), with a tolerance at depth z of
 ``tol_mm + k_sigma sigma(z) / 3`` (the D435-like per-pixel noise sigma(z) = sensor_sigma_mm
 (z / 400 mm)^2, about a third of it after the median). A correct pose must also be confirmed by the
 depth image on part of its visible surface (``consistent_ratio``), so that a pose hidden behind
@@ -28,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
+from ..pointcloud import depth_at
 
 
 @dataclass(frozen=True)
@@ -150,11 +152,11 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
 
         k = 2 * params.silhouette_margin_px + 1
         zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
-    # a 5x5 median cuts the per-pixel noise about 3x before the comparison
-    smooth = _median5(depth_mm)
-    tested = (zm > 0) & (smooth > 0)
-    z = zm[tested]
-    meas = smooth[tested].astype(float)
+    # the median of the valid depths in a 5x5 window: it cuts the per-pixel noise about 3x, and
+    # it fills the holes of a depth image aligned to a larger color grid
+    z, meas = _model_and_measured(zm, depth_mm)
+    tested = np.isfinite(meas)
+    z, meas = z[tested], meas[tested]
     tol = params.tol_mm + params.k_sigma * params.sensor_sigma_mm / 3.0 * (z / 400.0) ** 2
     n = int(tested.sum())
     viol = int((meas > z + tol).sum())
@@ -171,18 +173,17 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
         ev.reason = (f"the depth image confirms {ev.consistent_ratio:.0%} of the posed model's visible surface "
                      f"(at least {params.min_consistent_ratio:.0%} needed)")
     elif ratio > params.max_violation_ratio:
-        ev.reason = f"the sensor sees through {ratio:.1%} of the posed model (limit {params.max_violation_ratio:.0%})"
+        ev.reason = f"the sensor sees through {ratio:.1%} of the posed model (limit {params.max_violation_ratio:.1%})"
     else:
         ev.accepted = True
     return ev
 
 
-def _median5(depth_mm: np.ndarray) -> np.ndarray:
-    """5x5 median of a float depth image (0 = no return stays 0 where the pixel had none)."""
-    import cv2
-
-    d = np.asarray(depth_mm, np.float32)
-    return np.where(d > 0, cv2.medianBlur(d, 5), 0).astype(np.float32)
+def _model_and_measured(zm: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(model depth, measured depth: 5x5 median of the valid depths, NaN without any) at every
+    pixel the posed model covers."""
+    v, u = np.nonzero(zm > 0)
+    return zm[v, u].astype(float), depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
 
 
 def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndarray, depth_mm: np.ndarray,
@@ -197,8 +198,8 @@ def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndar
     if margin_px:
         k = 2 * margin_px + 1
         zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
-    d = _median5(depth_mm)
-    ok = (zm > 0) & (d > 0) & (np.abs(d - zm) <= delta_mm)
-    v, u = np.nonzero(ok)
-    z = d[v, u].astype(float)
+    v, u = np.nonzero(zm > 0)
+    z = depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
+    ok = np.isfinite(z) & (np.abs(z - zm[v, u]) <= delta_mm)
+    u, v, z = u[ok], v[ok], z[ok]
     return np.stack([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z], axis=1)
