@@ -89,6 +89,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
                              min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
     st = p.success_test
     conf = ConfidenceParams(min_support=st.min_support, max_violation_ratio=st.max_violation_ratio,
+                            max_violation_ratio_cloud_only=st.max_violation_ratio_cloud_only,
                             min_consistent_ratio=st.min_consistent_ratio, min_tested_pixels=st.min_tested_pixels,
                             tol_mm=st.tol_mm, silhouette_margin_px=st.silhouette_margin_px,
                             max_incidence_deg=st.max_incidence_deg, inlier_threshold_mm=p.inlier_threshold_mm)

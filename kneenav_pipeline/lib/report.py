@@ -203,7 +203,7 @@ def write_cohort_index(layout: DataLayout) -> Path:
     """``out/session_report/index.html``: every session with a report, with its result-table row."""
     from .results import build_result_table
 
-    base = layout.asset_dir("session_report")
+    base = layout.out_dir / "session_report"
     table = {(r["session"], r["bone"]): r for r in build_result_table(layout)["rows"]}
     items = []
     for s in layout.session_keys():

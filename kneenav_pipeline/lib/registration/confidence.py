@@ -18,7 +18,8 @@ bridges the holes of a depth image aligned to a larger color grid), with a toler
 (z / 400 mm)^2, about a third of it after the median). A correct pose must also be confirmed by the
 depth image on part of its visible surface (``consistent_ratio``), so that a pose hidden behind
 everything (all occluded, nothing violated) is not accepted. Without a depth image, the scene points themselves are rasterized into a virtual
-camera (evidence then covers only the segmented footprint). Thresholds are calibrated by
+camera (evidence then covers only the segmented footprint, and is noisier: its violation limit is
+``max_violation_ratio_cloud_only``). Thresholds are calibrated by
 ``kneenav bench confidence`` (benchmarks/RESULTS.md).
 """
 
@@ -39,6 +40,7 @@ class ConfidenceParams:
 
     min_support: float = 0.4              # scene points within inlier_threshold_mm of the model
     max_violation_ratio: float = 0.005    # model pixels the depth image sees through
+    max_violation_ratio_cloud_only: float = 0.05  # the same without a depth image (sparse, noisier evidence)
     min_tested_pixels: int = 50           # fewer: not enough evidence to accept
     min_consistent_ratio: float = 0.2     # model pixels whose measured depth agrees (not all occluded)
     silhouette_margin_px: int = 2         # model pixels this close to its silhouette are not tested
@@ -142,9 +144,11 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
     inv = np.linalg.inv(T_cam_model)
     d, _ = model_tree.query(pts @ inv[:3, :3].T + inv[:3, 3])
     support = float((d <= params.inlier_threshold_mm).mean()) if len(pts) else 0.0
+    limit = params.max_violation_ratio
     if depth_mm is None or intr is None:
         intr = virtual_camera(pts)
         depth_mm = rasterize_depth(pts, intr)
+        limit = params.max_violation_ratio_cloud_only
     zm = model_depth(raycaster, T_cam_model, intr, bbox_model, params.max_incidence_deg)
     if params.silhouette_margin_px:
         # the silhouette is where a sub-degree error or a flying pixel flips foreground to background
@@ -172,8 +176,8 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
     elif ev.consistent_ratio < params.min_consistent_ratio:
         ev.reason = (f"the depth image confirms {ev.consistent_ratio:.0%} of the posed model's visible surface "
                      f"(at least {params.min_consistent_ratio:.0%} needed)")
-    elif ratio > params.max_violation_ratio:
-        ev.reason = f"the sensor sees through {ratio:.1%} of the posed model (limit {params.max_violation_ratio:.1%})"
+    elif ratio > limit:
+        ev.reason = f"the sensor sees through {ratio:.1%} of the posed model (limit {limit:.1%})"
     else:
         ev.accepted = True
     return ev
