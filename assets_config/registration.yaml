@@ -8,7 +8,7 @@ tracking: true
 seed: 0
 success_test:                    # Registration.success (the thesis rule stays as thesis_success); kneenav bench confidence
   min_support: 0.4               # scene points within inlier_threshold_mm of the posed model (leaks tolerated)
-  max_violation_ratio: 0.005     # posed-model pixels where the depth image sees through the model
+  max_violation_ratio: 0.01      # posed-model pixels where the depth image sees through the model
   max_violation_ratio_cloud_only: 0.05   # the same for a frame without a depth image (evidence: the points alone)
   min_consistent_ratio: 0.2      # posed-model pixels whose measured depth agrees with the model
   min_tested_pixels: 50

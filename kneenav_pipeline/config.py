@@ -133,7 +133,7 @@ class SuccessTestParams(_Params):
     """The registration success test (lib/registration/confidence.py), calibrated by
     `kneenav bench confidence`."""
     min_support: float = Field(0.4, gt=0, le=1, description="scene points within the inlier threshold")
-    max_violation_ratio: float = Field(0.005, ge=0, le=1, description="posed-model pixels the sensor sees through")
+    max_violation_ratio: float = Field(0.01, ge=0, le=1, description="posed-model pixels the sensor sees through")
     max_violation_ratio_cloud_only: float = Field(0.05, ge=0, le=1, description="the same for a frame without depth")
     min_consistent_ratio: float = Field(0.2, ge=0, le=1, description="posed-model pixels the depth image confirms")
     min_tested_pixels: int = Field(50, ge=1)

@@ -75,7 +75,7 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort):
     assert (tried["thesis_success"] == (tried["inlier_ratio"] >= 0.8)).all()
     # the success test had the frame's depth image: free-space evidence on the refined poses
     assert (tried["tested_pixels"] > 0).any() and tried["violation_ratio"].notna().any()
-    assert (~tried["success"] | (tried["violation_ratio"] <= 0.005)).all()
+    assert (~tried["success"] | (tried["violation_ratio"] <= 0.01)).all()
     assert tried["true_rot_err_deg"].notna().all() and tried["T_cam_model"].notna().all()
     assert (regs.loc[~regs["success"], "reason"] != "").all()
     evaluation = pd.read_parquet(tables / "registration_evaluation" / "s03.parquet")

@@ -40,9 +40,15 @@ def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_v
                           extra: dict | None = None) -> dict:
     """Train one model per landmark key on its samples; write the checkpoints and ``index.json``
     under ``out_dir`` (a version folder) atomically per model; returns the index."""
+    import shutil
+
     from ..segmentation.train import fingerprint, save_checkpoint, train_model
 
-    out_dir = Path(out_dir)
+    final = Path(out_dir)
+    # built under a hidden name and renamed when complete: a killed run never leaves a version
+    # folder that the newest-version lookup would pick up half-written
+    out_dir = final.parent / f".{final.name}.partial"
+    shutil.rmtree(out_dir, ignore_errors=True)
     index = {"models": {}, "skipped": {}, "config": cfg.to_dict(), **(extra or {})}
     for key, train in samples.items():
         positives = sum(int(np.asarray(s.label).any()) for s in train)
@@ -61,6 +67,9 @@ def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_v
                                 "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
                                 "data_fingerprint": fp}
     write_text_atomic(out_dir / "index.json", json.dumps(index, indent=2, default=float) + "\n")
+    if final.exists():
+        shutil.rmtree(final)
+    out_dir.rename(final)
     return index
 
 

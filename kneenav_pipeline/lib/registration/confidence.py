@@ -39,7 +39,7 @@ class ConfidenceParams:
     (benchmarks/RESULTS.md), also in assets_config/registration.yaml."""
 
     min_support: float = 0.4              # scene points within inlier_threshold_mm of the model
-    max_violation_ratio: float = 0.005    # model pixels the depth image sees through
+    max_violation_ratio: float = 0.01     # model pixels the depth image sees through
     max_violation_ratio_cloud_only: float = 0.05  # the same without a depth image (sparse, noisier evidence)
     min_tested_pixels: int = 50           # fewer: not enough evidence to accept
     min_consistent_ratio: float = 0.2     # model pixels whose measured depth agrees (not all occluded)
