@@ -39,23 +39,17 @@ def landmark_labels(context: AssetExecutionContext, data_layout: DataLayoutResou
     return table
 
 
-def _training_sessions(layout) -> dict:
-    from ..lib.manifest import load_manifest
-
-    out = {}
-    for s in layout.session_keys():
-        m = load_manifest(layout.manifest_path(s))
-        if m.role == "train" and layout.table_path("landmark_labels", s).exists():
-            out[s] = m.subject
-    return out
+def _session_tables(layout, sessions) -> dict:
+    """{session: (landmark_labels, inpainted_frames, propagated_labels)}, read once per asset run."""
+    t = lambda a, s: pd.read_parquet(layout.table_path(a, s))  # noqa: E731
+    return {s: (t("landmark_labels", s), t("inpainted_frames", s), t("propagated_labels", s)) for s in sessions}
 
 
-def _samples(layout, sessions, key: str) -> dict:
+def _samples(layout, tables: dict, key: str) -> dict:
     from ..lib.landmarks.stages import training_samples
 
-    t = lambda a, s: pd.read_parquet(layout.table_path(a, s))  # noqa: E731
-    return {s: training_samples(layout, s, t("landmark_labels", s), t("inpainted_frames", s), key,
-                                t("propagated_labels", s)) for s in sessions}
+    return {s: training_samples(layout, s, labels, inpainted, key, propagated)
+            for s, (labels, inpainted, propagated) in tables.items()}
 
 
 @asset(group_name=GROUP, code_version="1", deps=[landmark_labels],
@@ -71,28 +65,30 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
     from ..lib.errors import InputError
     from ..lib.landmarks.stages import landmark_list
     from ..lib.landmarks.training import landmark_config, summarize_landmark_search, train_landmark_models
+    from ..lib.manifest import training_sessions
     from ..lib.segmentation.search import best_config, run_search, sample_configs
     from ..lib.segmentation.train import fingerprint
 
     layout = data_layout.layout()
     p = params.stage("landmarks")
     vgg = params.stage("segmentation").vgg11_weights
-    subject_of = _training_sessions(layout)
+    subject_of = training_sessions(layout, "landmark_labels")
     if not subject_of:
         raise InputError("no train-role session has landmark_labels: materialize landmark_labels first")
     base = {"batch_size": p.batch_size, "seed": p.seed, "augment": p.augment}
-    keys = [lm.key for lm in landmark_list(pd.read_parquet(layout.table_path("landmark_labels", next(iter(subject_of)))))]
+    tables = _session_tables(layout, subject_of)
+    keys = [lm.key for lm in landmark_list(next(iter(tables.values()))[0])]
     if p.search_landmark not in keys:
         raise InputError(f"search landmark {p.search_landmark!r} is not among the landmarks {keys}")
     configs = sample_configs(p.search_space, p.trials, p.seed, base, head="sigmoid", num_classes=1)
-    per_fold = run_search(_samples(layout, subject_of, p.search_landmark), subject_of, configs, vgg11_weights=vgg,
+    per_fold = run_search(_samples(layout, tables, p.search_landmark), subject_of, configs, vgg11_weights=vgg,
                           device=compute.torch_device(), log=context.log.info)
     write_parquet_atomic(per_fold, layout.tables_dir / "landmark_model" / "search_per_fold.parquet")
     summary = summarize_landmark_search(per_fold)
     cfg = landmark_config(best_config(summary, base))
     samples = {}
     for key in keys:
-        per_session = _samples(layout, subject_of, key)
+        per_session = _samples(layout, tables, key)
         samples[key] = [x for s in sorted(per_session) for x in per_session[s]]
     fp = fingerprint([x for v in samples.values() for x in v[:1]])[:8]
     version = f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{fp}"

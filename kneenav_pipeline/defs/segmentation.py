@@ -15,15 +15,9 @@ def _base(p) -> dict:
 
 
 def _training_sessions(layout):
-    """{session: subject} of the train-role sessions whose propagated labels exist."""
-    from ..lib.manifest import load_manifest
+    from ..lib.manifest import training_sessions
 
-    out = {}
-    for s in layout.session_keys():
-        m = load_manifest(layout.manifest_path(s))
-        if m.role == "train" and layout.table_path("propagated_labels", s).exists():
-            out[s] = m.subject
-    return out
+    return training_sessions(layout, "propagated_labels")
 
 
 def _samples(layout, sessions):

@@ -128,3 +128,13 @@ def write_manifest(path: str | Path, manifest: SessionManifest) -> Path:
     check_session_key(manifest.session)
     text = yaml.safe_dump(manifest.model_dump(mode="json", exclude_none=True), sort_keys=False)
     return write_text_atomic(path, text)
+
+
+def training_sessions(layout, with_table: str) -> dict[str, str]:
+    """{session: subject} of the train-role sessions whose ``with_table`` asset table exists."""
+    out = {}
+    for s in layout.session_keys():
+        m = load_manifest(layout.manifest_path(s))
+        if m.role == "train" and layout.table_path(with_table, s).exists():
+            out[s] = m.subject
+    return out

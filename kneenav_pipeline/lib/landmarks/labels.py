@@ -37,7 +37,7 @@ class LabelParams:
     pose: str = "auto"         # "marker" | "simulator" | "auto" (marker, else the simulator's pose)
 
 
-def _geometry_columns(view: LandmarkView, prefix: str = "") -> dict:
+def geometry_columns(view: LandmarkView, prefix: str = "") -> dict:
     """u0, v0, u1, v1 (px), z0_mm, z1_mm and the 3D point (camera frame, mm) of a view."""
     e, z = view.endpoints_px, view.endpoints_z_mm
     row = {f"{prefix}visible": view.visible, f"{prefix}seen_samples": int(view.seen.sum()),

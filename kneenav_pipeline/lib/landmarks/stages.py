@@ -14,7 +14,7 @@ from ..errors import InputError
 from ..layout import DataLayout
 from ..pointcloud import aligned_depth
 from .definitions import Landmark, load_landmarks
-from .labels import LabelParams, _geometry_columns, geometry_error_px, label_frame, landmark_paths, posed_point
+from .labels import LabelParams, geometry_columns, geometry_error_px, label_frame, landmark_paths, posed_point
 
 
 def session_landmarks(layout: DataLayout, session: str):
@@ -96,14 +96,14 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
                    "label_px": int(((bits >> k) & 1).sum())}
             if view is not None:
                 row["T_cam_model"] = poses[lm.bone].ravel().tolist()
-                row.update(_geometry_columns(view))
+                row.update(geometry_columns(view))
                 row.update(zip(("x_mm", "y_mm", "z_mm"), posed_point(lm, poses[lm.bone])))
             else:
                 row["visible"] = False
             if lm.key in truth_views:
                 tv, T = truth_views[lm.key]
                 row["truth_T_cam_model"] = T.ravel().tolist()
-                row.update(_geometry_columns(tv, "truth_"))
+                row.update(geometry_columns(tv, "truth_"))
                 row.update(zip(("truth_x_mm", "truth_y_mm", "truth_z_mm"), posed_point(lm, T)))
                 if row["visible"] and tv.visible:
                     row["label_err_px"], _ = geometry_error_px(lm.kind, tv.endpoints_px, view.endpoints_px)
