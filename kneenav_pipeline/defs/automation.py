@@ -1,11 +1,15 @@
-"""Jobs, the ``new_recordings`` sensor and the ``reprocess_sessions`` schedule."""
+"""Jobs, the ``new_recordings`` sensor and the ``reprocess_sessions`` schedule.
 
+``KNEENAV_REPROCESS_CRON`` sets the schedule's cron (default nightly at 02:00).
+"""
+
+import os
 
 from dagster import (AssetSelection, DefaultScheduleStatus, DefaultSensorStatus, RunRequest,
                      ScheduleEvaluationContext, SensorEvaluationContext, SensorResult, SkipReason,
                      define_asset_job, schedule, sensor)
 
-from ..lib.discovery import ScanState, latest_model_version, scan_recordings
+from ..lib.discovery import ScanState, latest_model_version, scan_recordings, stale_sessions
 from .partitions import sessions_partitions
 from .resources import DataLayoutResource
 
@@ -55,22 +59,30 @@ def new_recordings(context: SensorEvaluationContext, data_layout: DataLayoutReso
                         cursor=result.state.to_json())
 
 
-@schedule(job=inference_job, cron_schedule="0 2 * * *", default_status=DefaultScheduleStatus.STOPPED,
-          description="Nightly: re-run inference, registration, landmarks and reports for every session "
-                      "when a new segmentation or landmark model version exists (one run per version).")
+REPROCESS_CRON = os.environ.get("KNEENAV_REPROCESS_CRON", "0 2 * * *")
+
+
+@schedule(job=inference_job, cron_schedule=REPROCESS_CRON, default_status=DefaultScheduleStatus.RUNNING,
+          description="Re-runs inference, registration, landmarks and reports for every session whose masks or "
+                      "landmark predictions came from an older model version than the newest one "
+                      "(one run per session and version; cron from $KNEENAV_REPROCESS_CRON, default nightly).")
 def reprocess_sessions(context: ScheduleEvaluationContext, data_layout: DataLayoutResource):
     layout = data_layout.layout()
     seg = latest_model_version(layout, "segmentation")
     if seg is None:
         return SkipReason(f"no segmentation model version under {layout.model_dir('segmentation')} yet")
-    lm = latest_model_version(layout, "landmarks") or "none"
+    lm = latest_model_version(layout, "landmarks")
     keys = sorted(context.instance.get_dynamic_partitions(sessions_partitions.name))
     if not keys:
         return SkipReason("no sessions registered")
+    stale = stale_sessions(layout, keys, seg, lm)
+    if not stale:
+        return SkipReason(f"all {len(keys)} sessions are up to date (segmentation {seg}, landmarks {lm or 'none'})")
     # The run key names the model versions: the schedule runs each session once per new version.
-    return [RunRequest(partition_key=k, run_key=f"{k}@seg={seg},lm={lm}",
-                       tags={"kneenav/segmentation_model": seg, "kneenav/landmark_model": lm})
-            for k in keys]
+    return [RunRequest(partition_key=k, run_key=f"{k}@seg={seg},lm={lm or 'none'}",
+                       tags={"kneenav/segmentation_model": seg, "kneenav/landmark_model": lm or "none",
+                             "kneenav/reason": why})
+            for k, why in stale.items()]
 
 
 jobs = [session_job, ingest_job, inference_job, training_job]

@@ -28,14 +28,18 @@ def _manifest(data_layout: DataLayoutResource, session: str):
                    "encoding, intrinsics with distortion, depth-to-color extrinsics, depth scale, frame "
                    "counts, dropped frames, duration, device).")
 def recording(context: AssetExecutionContext, data_layout: DataLayoutResource) -> pd.DataFrame:
+    from ..lib.discovery import recording_signature
     from ..lib.recording import open_recording
 
     layout, manifest = _manifest(data_layout, context.partition_key)
-    with open_recording(manifest.recording_path(layout.root)) as rec:
+    path = manifest.recording_path(layout.root)
+    signature = recording_signature(path)      # taken before reading: a file replaced meanwhile re-fires
+    with open_recording(path) as rec:
         if rec.truncated:
             context.log.warning(f"{rec.path} is truncated: ingesting the {rec.frame_counts['color']} color and "
                                 f"{rec.frame_counts['depth']} depth frames before the damage")
         table = rec.metadata_table()
+        table["source_size_bytes"], table["source_mtime_ns"] = signature
         context.add_output_metadata({
             "path": MetadataValue.path(str(rec.path)), "format": rec.format, "truncated": bool(rec.truncated),
             "duration_s": round(float(rec.duration_s), 3), "depth_scale_m": float(rec.depth_scale_m),

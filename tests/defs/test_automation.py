@@ -65,3 +65,35 @@ def test_reprocess_schedule_runs_each_session_once_per_model_version(layout, dag
     (layout.model_dir("segmentation", "v0002")).mkdir(parents=True)
     reqs2 = reprocess_sessions(build_schedule_context(instance=dagster_instance, resources=res))
     assert reqs2[0].run_key == "s01@seg=v0002,lm=none"
+    assert reqs2[0].tags["kneenav/reason"] == "segmentation model none -> v0002"
+    # s01 was reprocessed with v0002: only s02 is stale; once both are, the tick skips
+    import pandas as pd
+
+    for key in ("s01", "s02"):
+        layout.table_path("bone_masks", key).parent.mkdir(parents=True, exist_ok=True)
+        pd.DataFrame({"frame_index": [0, 1], "model_version": ["v0002"] * 2}).to_parquet(
+            layout.table_path("bone_masks", key))
+        reqs3 = reprocess_sessions(build_schedule_context(instance=dagster_instance, resources=res))
+        if key == "s01":
+            assert [r.partition_key for r in reqs3] == ["s02"]
+    assert "all 2 sessions are up to date" in reqs3.skip_message
+
+
+def test_sensor_does_not_rerun_a_recording_already_ingested(layout, write_session, dagster_instance):
+    """A root processed with the CLI, then opened in the UI (empty sensor cursor): no re-run, unless the
+    file differs from the one the recording asset ingested."""
+    import pandas as pd
+
+    from kneenav_pipeline.lib.discovery import recording_signature
+
+    write_session("s01")
+    write_session("s02")
+    for key in ("s01", "s02"):
+        size, mtime = recording_signature(layout.raw_dir / f"{key}.bag")
+        layout.table_path("recording", key).parent.mkdir(parents=True, exist_ok=True)
+        pd.DataFrame({"stream": ["color"], "source_size_bytes": [size],
+                      "source_mtime_ns": [mtime + (0 if key == "s01" else 1)]}).to_parquet(
+            layout.table_path("recording", key))
+    first = _tick(dagster_instance, layout, None)
+    second = _tick(dagster_instance, layout, first.cursor)
+    assert [r.partition_key for r in second.run_requests] == ["s02"]     # s02's file is not the ingested one
