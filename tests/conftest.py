@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -50,3 +53,37 @@ def dagster_instance(layout, monkeypatch):
     monkeypatch.setenv("KNEENAV_DATA", str(layout.root))
     with DagsterInstance.get() as instance:
         yield instance
+
+
+EVERY_ASSET = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
+    "segmentation_model,bone_masks,bone_point_clouds,bone_registrations,registration_evaluation," \
+    "landmark_labels,landmark_model,landmark_predictions,session_report"
+
+
+def kneenav_env(**extra) -> dict:
+    """The environment for a ``kneenav`` subprocess: no DAGSTER_HOME/KNEENAV_DATA leaking in."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DAGSTER_HOME", "KNEENAV_DATA")}
+    env.update(extra)
+    return env
+
+
+@pytest.fixture(scope="session")
+def ci_cohort_materialized(tmp_path_factory) -> Path:
+    """A 3-subject ci cohort (s01, s02 train; s03 test) with every asset materialized through
+    ``kneenav materialize --all`` (ci preset). Read-only for tests: copy it with ``copy_root``."""
+    from kneenav_pipeline.sim.cohort import simulate_cohort
+    from tests.sim.conftest import tiny_params
+
+    root = tmp_path_factory.mktemp("ci_cohort")
+    simulate_cohort(root, tiny_params(subjects=3, seconds=1.0), seed=31)
+    proc = subprocess.run([sys.executable, "-m", "kneenav_pipeline", "--data", str(root), "materialize", "--all",
+                           "--select", EVERY_ASSET], capture_output=True, text=True,
+                          env=kneenav_env(KNEENAV_PRESET="ci"), timeout=900)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    return root
+
+
+def copy_root(src: Path, dst: Path) -> Path:
+    """Copy a data root keeping file times (the sensor tells recordings apart by size and mtime)."""
+    shutil.copytree(src, dst, copy_function=shutil.copy2, symlinks=True)
+    return dst

@@ -27,11 +27,14 @@ session_job = define_asset_job(
     "session_job", selection=AssetSelection.assets(*PER_SESSION_ASSETS),
     description="Every per-session asset for one session (the models are read, not trained).")
 ingest_job = define_asset_job(
-    "ingest_job", selection=AssetSelection.assets(*INGEST_ASSETS))
+    "ingest_job", selection=AssetSelection.assets(*INGEST_ASSETS),
+    description="Ingest one session: recording facts, 10 fps frames, marker poses, marker-free frames.")
 inference_job = define_asset_job(
     "inference_job", selection=AssetSelection.assets(*INFERENCE_ASSETS),
     description="Re-run inference, registration, landmarks and the report for one session.")
-training_job = define_asset_job("training_job", selection=AssetSelection.assets(*TRAINING_ASSETS))
+training_job = define_asset_job(
+    "training_job", selection=AssetSelection.assets(*TRAINING_ASSETS),
+    description="Search and train the segmentation model, then the landmark models (a new version each).")
 
 
 @sensor(job=session_job, minimum_interval_seconds=30, default_status=DefaultSensorStatus.RUNNING,

@@ -70,7 +70,7 @@ def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
 
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[recording],
        description="Color frames at 10 fps (FFmpeg fps filter, configurable) written as images under "
-                   "out/frames/<session>/color, with the depth frame nearest in time (within half a depth "
+                   "out/frames/{session}/color, with the depth frame nearest in time (within half a depth "
                    "period, else marked missing) as 16-bit PNG under .../depth. Table: frame index, "
                    "timestamps, paths, color-depth offset.")
 def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
@@ -141,7 +141,7 @@ def marker_poses(context: AssetExecutionContext, data_layout: DataLayoutResource
 
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="The 10 fps frames with every detected marker plate and its pin masked (with a margin) "
-                   "and filled by cv2.inpaint, under out/inpainted_frames/<session>; frames without "
+                   "and filled by cv2.inpaint, under out/inpainted_frames/{session}; frames without "
                    "markers are copied unchanged. Table: frame index, path, markers, masked pixels.")
 def inpainted_frames(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                      recording: pd.DataFrame, frames: pd.DataFrame, marker_poses: pd.DataFrame) -> pd.DataFrame:

@@ -21,7 +21,7 @@ def _label_params(p):
        description="Model-frame landmarks (the manifest's landmark file) projected into every frame with the "
                    "tracked bone marker and the model-to-anatomy registration (median registration in the marker "
                    "frame), kept where they lie on visible bone (bone label and depth test), rasterized as bands "
-                   "(lines) or discs (points): 16-bit PNG bit masks under out/landmark_labels/<session>; table of "
+                   "(lines) or discs (points): 16-bit PNG bit masks under out/landmark_labels/{session}; table of "
                    "2D geometry and visibility per frame and landmark, and the simulator's reference where simulated.")
 def landmark_labels(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                     recording: pd.DataFrame, frames: pd.DataFrame, marker_poses: pd.DataFrame,
@@ -55,7 +55,7 @@ def _samples(layout, tables: dict, key: str) -> dict:
 @asset(group_name=GROUP, code_version="1", deps=[landmark_labels],
        description="One binary U-Net (sigmoid; TernausNet code of the segmentation stage) per landmark, trained on "
                    "the train-role sessions with the best configuration of a leave-one-subject-out search on the "
-                   "search landmark (Whiteside's line by default); checkpoints in models/landmarks/<version>/. "
+                   "search landmark (Whiteside's line by default); checkpoints in models/landmarks/{version}/. "
                    "Table: one row per landmark (trained, or the reason it was not).")
 def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                    compute: ComputeDeviceResource) -> pd.DataFrame:
@@ -115,7 +115,7 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
                    "frame's registration), plus each observer where the landmark file has several; errors against "
                    "the simulator's projection (simulated sessions) or the landmark labels: line endpoint distance "
                    "(px) and angle, point distance (px, and mm on the bone surface). Overlays and a box plot "
-                   "under out/landmark_predictions/<session>.")
+                   "under out/landmark_predictions/{session}.")
 def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                          compute: ComputeDeviceResource, recording: pd.DataFrame, frames: pd.DataFrame,
                          inpainted_frames: pd.DataFrame, landmark_labels: pd.DataFrame,

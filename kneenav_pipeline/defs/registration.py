@@ -15,8 +15,8 @@ ISSUE = 6
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="One femur and one tibia point cloud per frame (color camera frame, mm): depth aligned to "
                    "color (thesis eqs 3.5-3.7, z-buffered), masked by bone_masks, depth range, statistical "
-                   "outlier removal, normals toward the camera; PLY under out/bone_point_clouds/<session>/"
-                   "<bone>/. Table: points, mask area, reason when a cloud is too small.")
+                   "outlier removal, normals toward the camera; PLY under out/bone_point_clouds/{session}/"
+                   "{bone}/. Table: points, mask area, reason when a cloud is too small.")
 def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                       recording: pd.DataFrame, frames: pd.DataFrame, bone_masks: pd.DataFrame) -> pd.DataFrame:
     from ..lib.pointcloud import extract_bone_clouds
@@ -64,7 +64,7 @@ def _truth(layout, session: str, frames: pd.DataFrame) -> dict | None:
                    "test against the frame's depth image), thesis_success (>= 80 % within 2 mm), the evidence, "
                    "inlier ratio, RMSE, pose, time, points, mode, failure reason, and the true "
                    "error on simulated sessions; overlays of the registered models under "
-                   "out/bone_registrations/<session>/overlays.")
+                   "out/bone_registrations/{session}/overlays.")
 def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                        recording: pd.DataFrame, frames: pd.DataFrame, inpainted_frames: pd.DataFrame,
                        bone_point_clouds: pd.DataFrame) -> pd.DataFrame:

@@ -12,7 +12,7 @@ GROUP = "report"
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        deps=["recording", "frames", "inpainted_frames", "bone_masks", "bone_registrations", "registration_evaluation",
              "landmark_predictions"],
-       description="A self-contained HTML report per session (out/session_report/<session>/report.html, figures "
+       description="A self-contained HTML report per session (out/session_report/{session}/report.html, figures "
                    "embedded and kept beside it): recording facts, contact sheet, segmentation metrics and overlays, "
                    "registration table and error plots, landmark errors and overlays, model versions; and the "
                    "cohort index out/session_report/index.html. Sections of stages that have not run say so.")

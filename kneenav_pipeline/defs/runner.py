@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..lib.errors import KneeNavError
-from ..lib.layout import DataLayout
+from ..lib.layout import DataLayout, ensure_instance_config
 
 
 @dataclass
@@ -29,10 +29,7 @@ def use_data_root(root: Path) -> DataLayout:
     layout = DataLayout(root).ensure()
     os.environ["KNEENAV_DATA"] = str(layout.root)
     os.environ.setdefault("DAGSTER_HOME", str(layout.dagster_home))
-    Path(os.environ["DAGSTER_HOME"]).mkdir(parents=True, exist_ok=True)
-    dagster_yaml = Path(os.environ["DAGSTER_HOME"]) / "dagster.yaml"
-    if not dagster_yaml.exists():
-        dagster_yaml.write_text("telemetry:\n  enabled: false\n")
+    ensure_instance_config(Path(os.environ["DAGSTER_HOME"]))
     return layout
 
 

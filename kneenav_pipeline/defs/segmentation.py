@@ -34,7 +34,7 @@ def _fmt(v):
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="Bone labels for every frame, the thesis's semi-supervised way: a model fitted to up to K "
                    "manual labels of this session (spread over time; every n-th held out), predicting the "
-                   "others. PNG masks under out/propagated_labels/<session>; manual frames keep their label.")
+                   "others. PNG masks under out/propagated_labels/{session}; manual frames keep their label.")
 def propagated_labels(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                       compute: ComputeDeviceResource, frames: pd.DataFrame,
                       inpainted_frames: pd.DataFrame) -> pd.DataFrame:
@@ -49,6 +49,8 @@ def propagated_labels(context: AssetExecutionContext, data_layout: DataLayoutRes
                                       k=q.frames_per_instance, holdout_every=q.holdout_every, min_steps=q.min_steps,
                                       vgg11_weights=p.vgg11_weights, device=compute.torch_device(),
                                       log=context.log.info)
+    if "skipped" in summary:
+        context.log.warning(f"{summary['skipped']}: no labels, the session is left out of training")
     table.insert(0, "session", context.partition_key)
     context.add_output_metadata({k: (_fmt(v) if isinstance(v, float) or v is None else v) for k, v in summary.items()})
     return table
@@ -82,7 +84,7 @@ def segmentation_search(context: AssetExecutionContext, data_layout: DataLayoutR
 
 @asset(group_name=GROUP, code_version="1", deps=[propagated_labels],
        description="The best configuration of the search retrained on all train-role sessions; checkpoint "
-                   "(weights, config, metrics, code version, data fingerprint) in models/segmentation/<version>/.")
+                   "(weights, config, metrics, code version, data fingerprint) in models/segmentation/{version}/.")
 def segmentation_model(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                        compute: ComputeDeviceResource, segmentation_search: pd.DataFrame) -> pd.DataFrame:
     import time
@@ -113,7 +115,7 @@ def segmentation_model(context: AssetExecutionContext, data_layout: DataLayoutRe
 
 @asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[segmentation_model],
        description="Per-frame 3-class bone masks (0 background, 1 femur, 2 tibia) from the current segmentation "
-                   "model, PNG under out/bone_masks/<session>, with per-frame stats, IoU/Dice against the "
+                   "model, PNG under out/bone_masks/{session}, with per-frame stats, IoU/Dice against the "
                    "simulator truth or the manual labels, overlays and a box plot.")
 def bone_masks(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                compute: ComputeDeviceResource, frames: pd.DataFrame, inpainted_frames: pd.DataFrame) -> pd.DataFrame:

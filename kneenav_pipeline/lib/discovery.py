@@ -111,8 +111,9 @@ def stale_sessions(layout: DataLayout, sessions: list[str], segmentation: str | 
     """{session: why} for the sessions to reprocess with the newest model versions.
 
     A session is stale when its ``bone_masks`` (``landmark_predictions``) table was made with
-    another segmentation (landmark) model version than ``segmentation`` (``landmarks``), or is
-    missing while that model exists. A version of None means no such model yet: nothing to redo.
+    another segmentation (landmark) model version than ``segmentation`` (``landmarks``). A session
+    without that table was never processed: running it first is the sensor's job (``session_job``),
+    not reprocessing. A version of None means no such model yet: nothing to redo.
     """
     import pandas as pd
 
@@ -123,8 +124,8 @@ def stale_sessions(layout: DataLayout, sessions: list[str], segmentation: str | 
         try:
             versions = pd.read_parquet(path, columns=["model_version"])["model_version"].dropna().unique()
         except (ValueError, KeyError, OSError):
-            return None
-        return str(versions[0]) if len(versions) == 1 else None
+            return "unreadable"             # stale: a rerun rewrites it
+        return str(versions[0]) if len(versions) == 1 else "mixed"
 
     stale = {}
     for key in sessions:
@@ -134,8 +135,8 @@ def stale_sessions(layout: DataLayout, sessions: list[str], segmentation: str | 
             if newest is None:
                 continue
             have = used(asset, key)
-            if have != newest:
-                why.append(f"{what} model {have or 'none'} -> {newest}")
+            if have is not None and have != newest:
+                why.append(f"{what} model {have} -> {newest}")
         if why:
             stale[key] = "; ".join(why)
     return stale

@@ -131,10 +131,14 @@ def write_manifest(path: str | Path, manifest: SessionManifest) -> Path:
 
 
 def training_sessions(layout, with_table: str) -> dict[str, str]:
-    """{session: subject} of the train-role sessions whose ``with_table`` asset table exists."""
+    """{session: subject} of the train-role sessions whose ``with_table`` asset table exists and
+    has rows (a session without manual labels has an empty ``propagated_labels`` table)."""
+    import pyarrow.parquet as pq
+
     out = {}
     for s in layout.session_keys():
         m = load_manifest(layout.manifest_path(s))
-        if m.role == "train" and layout.table_path(with_table, s).exists():
+        path = layout.table_path(with_table, s)
+        if m.role == "train" and path.exists() and pq.ParquetFile(path).metadata.num_rows > 0:
             out[s] = m.subject
     return out

@@ -54,29 +54,33 @@ def test_sensor_waits_while_file_grows_and_refires_on_change(layout, write_sessi
 
 
 def test_reprocess_schedule_runs_each_session_once_per_model_version(layout, dagster_instance):
-    res = {"data_layout": DataLayoutResource(root=str(layout.root))}
-    dagster_instance.add_dynamic_partitions("sessions", ["s01", "s02"])
-    skip = reprocess_sessions(build_schedule_context(instance=dagster_instance, resources=res))
-    assert "no segmentation model version" in skip.skip_message
-    (layout.model_dir("segmentation", "v0001")).mkdir(parents=True)
-    reqs = reprocess_sessions(build_schedule_context(instance=dagster_instance, resources=res))
-    assert [r.partition_key for r in reqs] == ["s01", "s02"]
-    assert reqs[0].run_key == "s01@seg=v0001,lm=none"
-    (layout.model_dir("segmentation", "v0002")).mkdir(parents=True)
-    reqs2 = reprocess_sessions(build_schedule_context(instance=dagster_instance, resources=res))
-    assert reqs2[0].run_key == "s01@seg=v0002,lm=none"
-    assert reqs2[0].tags["kneenav/reason"] == "segmentation model none -> v0002"
-    # s01 was reprocessed with v0002: only s02 is stale; once both are, the tick skips
     import pandas as pd
 
-    for key in ("s01", "s02"):
+    res = {"data_layout": DataLayoutResource(root=str(layout.root))}
+
+    def tick():
+        return reprocess_sessions(build_schedule_context(instance=dagster_instance, resources=res))
+
+    def masks_made_with(key, version):
         layout.table_path("bone_masks", key).parent.mkdir(parents=True, exist_ok=True)
-        pd.DataFrame({"frame_index": [0, 1], "model_version": ["v0002"] * 2}).to_parquet(
+        pd.DataFrame({"frame_index": [0, 1], "model_version": [version] * 2}).to_parquet(
             layout.table_path("bone_masks", key))
-        reqs3 = reprocess_sessions(build_schedule_context(instance=dagster_instance, resources=res))
-        if key == "s01":
-            assert [r.partition_key for r in reqs3] == ["s02"]
-    assert "all 2 sessions are up to date" in reqs3.skip_message
+
+    dagster_instance.add_dynamic_partitions("sessions", ["s01", "s02", "s03"])
+    assert "no segmentation model version" in tick().skip_message
+    (layout.model_dir("segmentation", "v0001")).mkdir(parents=True)
+    masks_made_with("s01", "v0001")
+    masks_made_with("s02", "v0001")                  # s03 never processed: the sensor's job, not ours
+    assert "all 3 sessions are up to date" in tick().skip_message
+    (layout.model_dir("segmentation", "v0002")).mkdir(parents=True)
+    reqs = tick()
+    assert [r.partition_key for r in reqs] == ["s01", "s02"]
+    assert reqs[0].run_key == "s01@seg=v0002,lm=none"
+    assert reqs[0].tags["kneenav/reason"] == "segmentation model v0001 -> v0002"
+    masks_made_with("s01", "v0002")                  # s01 reprocessed: only s02 is left
+    assert [r.partition_key for r in tick()] == ["s02"]
+    masks_made_with("s02", "v0002")
+    assert "all 3 sessions are up to date" in tick().skip_message
 
 
 def test_sensor_does_not_rerun_a_recording_already_ingested(layout, write_session, dagster_instance):

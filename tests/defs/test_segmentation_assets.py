@@ -1,36 +1,13 @@
 """The segmentation, registration and landmark stages end to end on a tiny ci cohort, through
 `kneenav materialize`."""
 
-import os
-import subprocess
-import sys
-
 import cv2
 import pandas as pd
-import pytest
-
-from kneenav_pipeline.sim.cohort import simulate_cohort
-from tests.sim.conftest import tiny_params
-
-SEG_ASSETS = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
-             "segmentation_model,bone_masks,bone_point_clouds,bone_registrations,registration_evaluation," \
-    "landmark_labels,landmark_model,landmark_predictions,session_report"
 
 
-@pytest.fixture(scope="module")
-def ci_cohort(tmp_path_factory):
-    root = tmp_path_factory.mktemp("seg_cohort")
-    simulate_cohort(root, tiny_params(subjects=3, seconds=1.0), seed=31)
-    return root
-
-
-def test_segmentation_stage_materializes_end_to_end(ci_cohort):
-    root = ci_cohort
-    env = {k: v for k, v in os.environ.items() if k not in ("DAGSTER_HOME", "KNEENAV_DATA")}
-    env["KNEENAV_PRESET"] = "ci"
-    proc = subprocess.run([sys.executable, "-m", "kneenav_pipeline", "--data", str(root), "materialize", "--all",
-                           "--select", SEG_ASSETS], capture_output=True, text=True, env=env, timeout=900)
-    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized):
+    """Every stage on the ci cohort (tests/conftest.py materializes it once per test session)."""
+    root = ci_cohort_materialized
     tables = root / "out" / "tables"
     for s in ("s01", "s02", "s03"):
         labels = pd.read_parquet(tables / "propagated_labels" / f"{s}.parquet")

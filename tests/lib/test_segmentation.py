@@ -154,3 +154,26 @@ def test_propagation_frames_are_spread_and_held_out_frames_disjoint():
     assert len(train) == 10 and not set(train) & set(held) and len(held) == 20
     assert train[0] == 0 and train[-1] == 198                       # spread over the whole session
     assert split_for_propagation([3], 100, 5) == ([3], [])
+
+
+def test_a_session_without_manual_labels_is_skipped_not_failed(tmp_path):
+    """A new recording arrives before anyone annotated it: empty labels with the reason, and the
+    session is left out of training."""
+    import pandas as pd
+    import yaml
+
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.manifest import training_sessions
+    from kneenav_pipeline.lib.segmentation.stages import propagate_labels
+    from tests.conftest import manifest_dict
+
+    layout = DataLayout(tmp_path / "data").ensure()
+    frames = pd.DataFrame({"frame_index": [0, 1], "color_frame_number": [1, 4]})
+    inpainted = pd.DataFrame({"frame_index": [0, 1], "path": ["000000.jpg", "000001.jpg"]})
+    table, summary = propagate_labels(layout, "s09", frames, inpainted, TrainConfig(), k=4, holdout_every=3)
+    assert table.empty and {"frame_index", "label_path", "femur_px"} <= set(table.columns)
+    assert summary["manual_labels"] == 0 and "no manual labels" in summary["skipped"]
+    layout.manifest_path("s09").write_text(yaml.safe_dump(manifest_dict("s09")))
+    layout.table_path("propagated_labels", "s09").parent.mkdir(parents=True, exist_ok=True)
+    table.to_parquet(layout.table_path("propagated_labels", "s09"))
+    assert training_sessions(layout, "propagated_labels") == {}

@@ -22,6 +22,10 @@ from .search import split_for_propagation
 from .train import Sample, TrainConfig, predict, read_rgb, train_model
 
 
+LABEL_COLUMNS = {"frame_index": "int64", "color_frame_number": "int64", "label_path": "str", "source": "str",
+                 "held_out": "bool", "femur_px": "int64", "tibia_px": "int64"}
+
+
 def write_mask_png(path: Path, mask: np.ndarray) -> None:
     """Atomic PNG of a uint8 mask, or of a uint16 bit mask (landmark labels) kept as 16-bit."""
     import cv2
@@ -51,12 +55,17 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     Picks up to ``k`` manual frames spread over time (every ``holdout_every``-th manual frame held
     out), trains a model on them that deliberately fits this instance, predicts every frame.
     Manual frames keep their manual label. Returns (per-frame table, summary dict).
+
+    A session without manual labels (a new recording not annotated yet) gets an empty table and a
+    ``skipped`` reason: it is not used for training, and its inference does not need labels.
     """
     import pandas as pd
 
     manual = read_manual_labels(layout.manual_labels_dir(session))
     if not manual:
-        raise InputError(f"session {session} has no manual labels in {layout.manual_labels_dir(session)}")
+        reason = f"session {session} has no manual labels in {layout.manual_labels_dir(session)}"
+        return pd.DataFrame({c: pd.Series(dtype=t) for c, t in LABEL_COLUMNS.items()}), \
+            {"manual_labels": 0, "skipped": reason}
     number_of = dict(zip(frames["frame_index"].astype(int), frames["color_frame_number"].astype(int)))
     index_of = {n: i for i, n in number_of.items()}
     labelled = {index_of[n]: v for n, v in manual.items() if n in index_of}
