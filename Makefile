@@ -28,10 +28,13 @@ browser-deps:
 demo: setup
 	$(BIN)/kneenav demo
 
+# The browser test needs Debian's chromium: installed when root, else that test is skipped.
 test: setup
+	@bash scripts/ensure_system_deps.sh --browser || echo "kneenav setup: no chromium: the browser test will be skipped"
 	$(BIN)/python -m pytest -q -m "not slow" $(PYTEST_ARGS)
 
 test-all: setup
+	@bash scripts/ensure_system_deps.sh --browser || echo "kneenav setup: no chromium: the browser test will be skipped"
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 clean-venv:

@@ -1,4 +1,5 @@
-# Demo preset: a small cohort that runs end to end on 2 CPU cores.
+# Demo preset: a small cohort that runs end to end on 2 CPU cores in under 15 minutes. Training is
+# most of the time (a UNet11 step of 4 images takes ~0.5 s at 96x128 on 2 cores, ~0.9 s at 128x160).
 simulate:
   preset: demo
   subjects: 3
@@ -8,11 +9,11 @@ simulate:
 segmentation:
   batch_size: 4
   trials: 1
-  search_space: {epochs: [12], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
-  propagation: {epochs: 8, min_steps: 100, input_size: [128, 160]}
+  search_space: {epochs: [10], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
+  propagation: {epochs: 6, min_steps: 60, input_size: [96, 128]}
 landmarks:
   trials: 1
   band_width_px: 7
   disc_radius_px: 6
   batch_size: 4
-  search_space: {epochs: [8], input_size: [[128, 160]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
+  search_space: {epochs: [6], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}

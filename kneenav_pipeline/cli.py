@@ -84,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=3000)
     p.add_argument("--preset", choices=["ci", "demo"], default=None)
 
+    p = sub.add_parser("daemon", parents=[common],
+                       help="the Dagster daemon alone (sensor, schedule, run queue) for a headless server")
+    p.add_argument("--preset", choices=["ci", "demo"], default=None)
+
     p = sub.add_parser("bench", parents=[common], help="benchmarks against the named baselines")
     p.add_argument("what", choices=sorted(BENCH_ISSUES))
     p.add_argument("--seconds", type=float, default=None, help="length of the simulated input (ingest: 3)")
@@ -290,23 +294,23 @@ def cmd_demo(args) -> int:
     return run_demo(args)
 
 
-def cmd_ui(args) -> int:
+def _run_dagster(args, tool: str, tool_args: list[str], banner: str) -> int:
+    """Run a Dagster command-line tool on the data root until it exits or Ctrl-C/SIGTERM stops it."""
     from .defs.runner import use_data_root
 
     layout = use_data_root(resolve_data_root(getattr(args, "data", None)))
     env = dict(os.environ)
     if args.preset:
         env["KNEENAV_PRESET"] = args.preset
-    dagster_bin = Path(sys.executable).with_name("dagster")
-    cmd = [str(dagster_bin) if dagster_bin.exists() else "dagster", "dev", "-w",
-           str(PROJECT_DIR / "workspace.yaml"), "-h", "127.0.0.1", "-p", str(args.port)]
+    exe = Path(sys.executable).with_name(tool)
+    cmd = [str(exe) if exe.exists() else tool, *tool_args, "-w", str(PROJECT_DIR / "workspace.yaml")]
 
     def _default_signals():
-        # A background shell starts children with SIGINT ignored; dagster dev then never stops.
+        # A background shell starts children with SIGINT ignored; dagster would then never stop.
         signal.signal(signal.SIGINT, signal.SIG_DFL)
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
-    print(f"Dagster UI on http://127.0.0.1:{args.port} (data root {layout.root}); Ctrl-C stops it", flush=True)
+    print(f"{banner} (data root {layout.root}); Ctrl-C stops it", flush=True)
     proc = subprocess.Popen(cmd, env=env, cwd=PROJECT_DIR, preexec_fn=_default_signals, start_new_session=True)
     stopping = {"sig": None}
 
@@ -333,13 +337,23 @@ def cmd_ui(args) -> int:
                 rc = proc.wait()
                 break
     if stopping["sig"] is not None:
-        print("Dagster UI stopped", flush=True)
+        print(f"{tool} stopped", flush=True)
         return 0
     return rc
 
 
+def cmd_ui(args) -> int:
+    return _run_dagster(args, "dagster", ["dev", "-h", "127.0.0.1", "-p", str(args.port)],
+                        f"Dagster UI and daemon on http://127.0.0.1:{args.port}")
+
+
+def cmd_daemon(args) -> int:
+    return _run_dagster(args, "dagster-daemon", ["run"], "Dagster daemon: new_recordings sensor, "
+                        "reprocess_sessions schedule, run queue")
+
+
 VERBS = {"demo": cmd_demo, "simulate": cmd_simulate, "sessions": cmd_sessions, "materialize": cmd_materialize,
-         "ui": cmd_ui, "bench": cmd_bench, "results": cmd_results, "config": cmd_config}
+         "ui": cmd_ui, "daemon": cmd_daemon, "bench": cmd_bench, "results": cmd_results, "config": cmd_config}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -140,11 +140,11 @@ def write_result_json(table: dict, path: str | Path) -> Path:
 
 def format_result_table(table: dict) -> str:
     """A fixed-width text rendering of the rows for the terminal."""
-    cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 8),
-            ("reg_success_rate", 8), ("reg_thesis_success_rate", 9), ("reg_true_rot_err_deg_median", 9),
+    cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 6),
+            ("seg_dice_median", 6), ("reg_success_rate", 8), ("reg_thesis_success_rate", 9), ("reg_true_rot_err_deg_median", 9),
             ("reg_true_trans_err_mm_median", 9),
             ("lm_dl", 9), ("lm_geo", 9)]
-    heads = ["session", "bone", "role", "frames", "IoU", "reg ok", "thesis ok", "rot deg", "trans mm", "lm DL px",
+    heads = ["session", "bone", "role", "frames", "IoU", "Dice", "reg ok", "thesis ok", "rot deg", "trans mm", "lm DL px",
              "lm geo px"]
     lines = ["  ".join(h.ljust(w) for h, (_, w) in zip(heads, cols))]
     for row in table["rows"]:

@@ -46,6 +46,12 @@ def run_demo(args) -> int:
     table["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     table["stages"] = keys
     print(format_result_table(table))
+    reports = DataLayout(root).out_dir / "session_report"
+    for key in layout.session_keys():
+        if (reports / key / "report.html").is_file():
+            print(f"report {key}: {reports / key / 'report.html'}")
+    if (reports / "index.html").is_file():
+        print(f"cohort index: {reports / 'index.html'}")
     print(f"sessions: {root / 'sessions'}; contact sheets: {root / 'sim'}/<session>/contact_sheet.png")
     print(f"{table['seconds']} s, peak RSS {table['peak_rss_mb']} MB")
     if args.json:

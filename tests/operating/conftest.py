@@ -33,38 +33,54 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def _instance(root: Path):
+    from dagster import DagsterInstance
+    from dagster._core.instance.ref import InstanceRef
+
+    return DagsterInstance.from_ref(InstanceRef.from_dir(str(root / ".dagster")))
+
+
 @contextlib.contextmanager
-def kneenav_ui(root: Path, log_path: Path, preset: str = "ci", timeout_s: float = 180.0, **env):
-    """Start ``kneenav --data ROOT ui`` on a free port; yield its base URL; stop it (SIGTERM, then kill)."""
+def kneenav_dagster(root: Path, verb: str, log_path: Path, preset: str = "ci", timeout_s: float = 180.0, **env):
+    """Start ``kneenav --data ROOT ui`` (webserver + daemon, on a free port) or ``... daemon``; wait
+    until it answers (the webserver's /server_info, or the daemon's heartbeat in the instance);
+    yield (base URL or None, the root's DagsterInstance); stop it with SIGTERM (then SIGKILL)."""
     port = free_port()
+    args = ["ui", "--port", str(port)] if verb == "ui" else ["daemon"]
     log = open(log_path, "w")
-    proc = subprocess.Popen([sys.executable, "-m", "kneenav_pipeline", "--data", str(root), "ui", "--port", str(port),
+    proc = subprocess.Popen([sys.executable, "-m", "kneenav_pipeline", "--data", str(root), *args,
                              "--preset", preset], stdout=log, stderr=subprocess.STDOUT, env=kneenav_env(**env),
                             cwd=REPO, start_new_session=True)
-    base = f"http://127.0.0.1:{port}"
+    base = f"http://127.0.0.1:{port}" if verb == "ui" else None
+    instance = _instance(root)
+
+    def ready() -> bool:
+        if base is None:
+            return bool(instance.get_daemon_heartbeats())
+        try:
+            with urllib.request.urlopen(base + "/server_info", timeout=2) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
     try:
         deadline = time.monotonic() + timeout_s
-        while True:
+        while not ready():
             if proc.poll() is not None:
-                raise RuntimeError(f"kneenav ui exited with {proc.returncode}; log {log_path}")
-            try:
-                with urllib.request.urlopen(base + "/server_info", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
+                raise RuntimeError(f"kneenav {verb} exited with {proc.returncode}; log {log_path}")
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the Dagster UI did not answer within {timeout_s} s; log {log_path}")
+                raise RuntimeError(f"kneenav {verb} was not up within {timeout_s} s; log {log_path}")
             time.sleep(1)
-        yield base
+        yield base, instance
     finally:
-        proc.send_signal(signal.SIGTERM)        # kneenav ui stops dagster dev and its children
+        proc.send_signal(signal.SIGTERM)        # kneenav stops the dagster process group it started
         try:
             proc.wait(timeout=40)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
         log.close()
+        instance.dispose()
 
 
 def wait_for(predicate, timeout_s: float, what: str, every_s: float = 2.0):

@@ -13,7 +13,7 @@ import time
 import pytest
 
 from tests.conftest import copy_root
-from tests.operating.conftest import kneenav_ui, wait_for
+from tests.operating.conftest import kneenav_dagster, wait_for
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # Flags from ../shared/reference/environment.md: no sandbox as root, no GPU, no background traffic
@@ -27,13 +27,6 @@ pytestmark = [
 ]
 
 SESSION = "s03"
-
-
-def _instance(root):
-    from dagster import DagsterInstance
-    from dagster._core.instance.ref import InstanceRef
-
-    return DagsterInstance.from_ref(InstanceRef.from_dir(str(root / ".dagster")))
 
 
 def _dismiss_welcome(page):
@@ -57,7 +50,8 @@ def test_ui_shows_assets_and_sessions_and_runs_ingest_from_the_browser(ci_cohort
     shots = artifacts_dir / "browser"
     shots.mkdir(parents=True, exist_ok=True)
     asset_names = [k.to_user_string() for a in ALL_ASSETS for k in a.keys]
-    with kneenav_ui(root, shots / "kneenav_ui.log") as base, playwright.sync_playwright() as pw:
+    with kneenav_dagster(root, "ui", shots / "kneenav_ui.log") as (base, instance), \
+            playwright.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         page = browser.new_page(viewport={"width": 1600, "height": 1000})
         page.set_default_timeout(60_000)
@@ -93,7 +87,6 @@ def test_ui_shows_assets_and_sessions_and_runs_ingest_from_the_browser(ci_cohort
         page.locator("span", has_text=SESSION).first.click()
         page.keyboard.press("Escape")
         page.get_by_role("button", name="Launch 1 run").click()
-        instance = _instance(root)
 
         def launched():
             runs = instance.get_runs(RunsFilter(job_name="ingest_job", tags={"dagster/partition": SESSION}))

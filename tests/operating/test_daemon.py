@@ -1,4 +1,4 @@
-"""Automatic processing for real: ``kneenav ui`` (webserver + daemon) on a temporary instance.
+"""Automatic processing for real: ``kneenav daemon`` (the Dagster daemon) on a temporary instance.
 
 A recording dropped into ``raw/`` with its manifest makes the ``new_recordings`` sensor add the
 session and run ``session_job``; a new segmentation model version makes the ``reprocess_sessions``
@@ -19,16 +19,9 @@ import yaml
 from kneenav_pipeline.lib.discovery import latest_model_version
 from kneenav_pipeline.lib.layout import DataLayout
 from tests.conftest import copy_root, kneenav_env
-from tests.operating.conftest import kneenav_ui, run_failure, wait_for
+from tests.operating.conftest import kneenav_dagster, run_failure, wait_for
 
 NEW = "s04"
-
-
-def _instance(root):
-    from dagster import DagsterInstance
-    from dagster._core.instance.ref import InstanceRef
-
-    return DagsterInstance.from_ref(InstanceRef.from_dir(str(root / ".dagster")))
 
 
 def _drop_new_session(layout: DataLayout, like: str, key: str) -> None:
@@ -65,9 +58,8 @@ def test_daemon_runs_new_recordings_and_reprocesses_on_a_new_model(ci_cohort_mat
     root = copy_root(ci_cohort_materialized, tmp_path / "data")
     layout = DataLayout(root)
     old_version = latest_model_version(layout, "segmentation")
-    log = artifacts_dir / "daemon_kneenav_ui.log"
-    with kneenav_ui(root, log, KNEENAV_REPROCESS_CRON="* * * * *"):
-        instance = _instance(root)
+    log = artifacts_dir / "kneenav_daemon.log"
+    with kneenav_dagster(root, "daemon", log, KNEENAV_REPROCESS_CRON="* * * * *") as (_, instance):
         t_drop = time.time()
         _drop_new_session(layout, "s03", NEW)
 
