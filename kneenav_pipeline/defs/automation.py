@@ -1,6 +1,7 @@
 """Jobs, the ``new_recordings`` sensor and the ``reprocess_sessions`` schedule.
 
-``KNEENAV_REPROCESS_CRON`` sets the schedule's cron (default nightly at 02:00).
+``KNEENAV_SENSOR_INTERVAL_S`` sets how often the sensor looks at ``raw/`` (default 30 s) and
+``KNEENAV_REPROCESS_CRON`` the schedule's cron (default nightly at 02:00).
 """
 
 import os
@@ -37,7 +38,10 @@ training_job = define_asset_job(
     description="Search and train the segmentation model, then the landmark models (a new version each).")
 
 
-@sensor(job=session_job, minimum_interval_seconds=30, default_status=DefaultSensorStatus.RUNNING,
+SENSOR_INTERVAL_S = int(os.environ.get("KNEENAV_SENSOR_INTERVAL_S", "30"))
+
+
+@sensor(job=session_job, minimum_interval_seconds=SENSOR_INTERVAL_S, default_status=DefaultSensorStatus.RUNNING,
         description="Adds a `sessions` partition and requests its run for each new recording in "
                     "raw/ that has a manifest and has stopped growing.")
 def new_recordings(context: SensorEvaluationContext, data_layout: DataLayoutResource):

@@ -59,7 +59,8 @@ def test_daemon_runs_new_recordings_and_reprocesses_on_a_new_model(ci_cohort_mat
     layout = DataLayout(root)
     old_version = latest_model_version(layout, "segmentation")
     log = artifacts_dir / "kneenav_daemon.log"
-    with kneenav_dagster(root, "daemon", log, KNEENAV_REPROCESS_CRON="* * * * *") as (_, instance):
+    with kneenav_dagster(root, "daemon", log, KNEENAV_REPROCESS_CRON="* * * * *",
+                         KNEENAV_SENSOR_INTERVAL_S="5") as (_, instance):
         t_drop = time.time()
         _drop_new_session(layout, "s03", NEW)
 
