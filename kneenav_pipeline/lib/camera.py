@@ -29,7 +29,8 @@ class Intrinsics:
 
     def __post_init__(self):
         if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"invalid intrinsics {self}")
+            raise ValueError(f"invalid intrinsics {self.width}x{self.height} px, fx={float(self.fx):.4g}, "
+                             f"fy={float(self.fy):.4g} (all must be positive)")
         object.__setattr__(self, "coeffs", tuple(float(c) for c in self.coeffs))
 
     @classmethod

@@ -20,9 +20,15 @@ def load_mesh_mm(path: str | Path, units: str | None = None):
     try:
         mesh = trimesh.load(path, force="mesh", process=True)
     except Exception as e:  # trimesh raises many types on corrupt files
-        raise InputError(f"mesh {path} cannot be read: {e}") from None
+        raise InputError(f"mesh {path} cannot be read as {path.suffix[1:].upper() or 'a mesh'}: "
+                         f"{type(e).__name__} {e}") from None
     if mesh.vertices.shape[0] < 4 or mesh.faces.shape[0] < 4:
         raise InputError(f"mesh {path} is empty")
+    if not np.isfinite(mesh.vertices).all():
+        raise InputError(f"mesh {path} has non-finite (NaN or inf) vertices")
+    thickness = np.linalg.svd(mesh.vertices - mesh.vertices.mean(axis=0), compute_uv=False)
+    if thickness[2] <= 1e-6 * max(thickness[0], 1e-12) or mesh.area <= 0:
+        raise InputError(f"mesh {path} is flat or has no area: not a bone surface")
     diag = float(np.linalg.norm(mesh.extents))
     if units is None:
         units = "m" if diag < 2.0 else "mm"

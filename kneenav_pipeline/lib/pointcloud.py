@@ -138,6 +138,9 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
         mask = cv2.imread(str(Path(masks_dir) / r.mask_path), cv2.IMREAD_UNCHANGED)
         if mask is None:
             raise InputError(f"bone mask {Path(masks_dir) / r.mask_path} cannot be read")
+        if mask.shape[:2] != (color.height, color.width):
+            raise InputError(f"bone mask {Path(masks_dir) / r.mask_path} is {mask.shape[1]}x{mask.shape[0]} px; "
+                             f"the color frames are {color.width}x{color.height}")
         dpath = depth_of.get(k, "")
         raw = cv2.imread(str(Path(frames_dir) / dpath), cv2.IMREAD_UNCHANGED) if dpath else None
         dc = None if raw is None else depth_points_in_color(raw, depth_scale_m, depth, color, T_color_depth)

@@ -218,6 +218,8 @@ def _typestores():
 
 
 def _sniff(path: Path) -> str:
+    if path.is_dir():
+        raise RecordingError(f"recording {path} is a folder, not a .bag or .db3 file")
     if not path.is_file():
         raise RecordingError(f"recording {path} does not exist")
     with open(path, "rb") as f:
@@ -320,7 +322,7 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
         if not any(s.kind == kind for s in streams.values()) or kind not in image_topics:
             raise RecordingError(f"recording {path} has no {kind} stream")
 
-    def intrinsics(s: StreamInfo) -> Intrinsics:
+    def intrinsics_of(s: StreamInfo) -> Intrinsics:
         topics = [f"{s.base}/info/camera_info", f"{s.base}/camera_info", f"{s.base}/image/camera_info"]
         for topic in topics:
             msgs = values.get(topic)
@@ -336,6 +338,13 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
                                   float(kv["ppx"]), float(kv["ppy"]), kv.get("model", "None"),
                                   tuple((coeffs + [0.0] * 5)[:5]))
         raise RecordingError(f"recording {path} has no camera_info for stream {s.name}")
+
+    def intrinsics(s: StreamInfo) -> Intrinsics:
+        try:
+            return intrinsics_of(s)
+        except (ValueError, KeyError, IndexError) as e:   # zero focal length, a missing or garbled field
+            raise RecordingError(f"recording {path}: stream {s.name} has invalid intrinsics "
+                                 f"{_short(e).removeprefix('invalid intrinsics ')}") from None
 
     depth_s = next(s for s in streams.values() if s.kind == "depth")
     color_s = next(s for s in streams.values() if s.kind == "color")

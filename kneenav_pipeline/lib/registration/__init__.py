@@ -261,6 +261,9 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         return failed(f"{len(pts)} points, fewer than {prm.min_points}")
     # a planar (or linear) patch constrains no full pose: ICP would slide it onto any flat region
     sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False) / np.sqrt(len(pts))
+    if sv[0] < 2.0:     # a bone surface seen at 0.1-1 m spans centimetres: this is another unit
+        return failed(f"cloud spread {sv[0]:.3g} mm is no bone surface: wrong units (metres?); "
+                      f"register takes millimetres")
     if sv[2] < 0.05 * sv[0] or sv[2] < 1.0:
         return failed(f"degenerate cloud: spread {sv.round(1).tolist()} mm along its axes (planar or linear)")
     mesh = _as_mesh(model_mesh)

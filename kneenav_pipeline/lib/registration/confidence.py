@@ -67,6 +67,7 @@ def virtual_camera(points_mm: np.ndarray, pixel_mm: float = 1.5) -> Intrinsics:
     """A pinhole camera at the origin (looking down +z) whose pixels are about ``pixel_mm`` wide at
     the points' median depth and whose image holds all of them (for clouds without a depth image)."""
     p = np.asarray(points_mm, float)
+    p = p[p[:, 2] > 0.1 * np.median(p[:, 2])]      # points near z = 0 would need an unbounded image
     z = float(np.median(p[:, 2]))
     f = z / pixel_mm
     x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
@@ -146,6 +147,10 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
     support = float((d <= params.inlier_threshold_mm).mean()) if len(pts) else 0.0
     limit = params.max_violation_ratio
     if depth_mm is None or intr is None:
+        if not len(pts) or np.median(pts[:, 2]) <= 1.0:
+            return PoseEvidence(support, 1.0, 0.0, 0.0, 0, False,
+                                reason="the cloud is not in front of the camera (median z <= 1 mm): "
+                                       "camera-frame points are needed for free-space evidence")
         intr = virtual_camera(pts)
         depth_mm = rasterize_depth(pts, intr)
         limit = params.max_violation_ratio_cloud_only
