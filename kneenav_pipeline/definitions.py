@@ -1,7 +1,9 @@
 """The Definitions object that workspace.yaml, ``dg`` and the CLI load.
 
-The data root comes from ``$KNEENAV_DATA`` (default ``./data``; the CLI sets it from ``--data``) and
-the parameter preset from ``$KNEENAV_PRESET`` (``ci``, ``demo`` or empty for the stage defaults).
+The data root comes from ``$KNEENAV_DATA`` (default ``./data``; the CLI sets it from ``--data``),
+the parameter preset from ``$KNEENAV_PRESET`` (``ci``, ``demo`` or empty for the stage defaults),
+and where steps run from ``$KNEENAV_DEPLOYMENT``: ``local`` (the multiprocess executor) or ``k8s``
+(one Kubernetes pod per step, ``defs/deployment.py``).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from dagster import Definitions, in_process_executor, multiprocess_executor
 
 from .lib.layout import resolve_data_root
 from .defs import automation, ingest, landmarks, registration, report, segmentation
+from .defs.deployment import cluster_executor, deployment
 from .defs.io_manager import ParquetIOManager
 from .defs.resources import ComputeDeviceResource, DataLayoutResource, FFmpegResource, ParamsResource
 
@@ -38,6 +41,10 @@ ALL_ASSET_CHECKS = [c for m in STAGE_MODULES for c in m.asset_checks]
 def build_definitions(data_root: str | None = None, preset: str | None = None,
                       in_process: bool = False) -> Definitions:
     """Definitions for one data root; ``in_process`` uses the in-process executor (tests, CLI)."""
+    if in_process:
+        executor = in_process_executor
+    else:
+        executor = cluster_executor() if deployment() == "k8s" else multiprocess_executor
     return Definitions(
         assets=ALL_ASSETS,
         asset_checks=ALL_ASSET_CHECKS,
@@ -45,7 +52,7 @@ def build_definitions(data_root: str | None = None, preset: str | None = None,
         sensors=automation.sensors,
         schedules=automation.schedules,
         resources=build_resources(data_root, preset),
-        executor=in_process_executor if in_process else multiprocess_executor,
+        executor=executor,
     )
 
 

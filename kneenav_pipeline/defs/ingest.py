@@ -6,6 +6,7 @@ import pandas as pd
 from dagster import (AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, MetadataValue, asset,
                      asset_check)
 
+from .deployment import asset_kwargs
 from .partitions import sessions_partitions
 from .progress import progress_logger
 from .resources import DataLayoutResource, FFmpegResource, ParamsResource
@@ -23,7 +24,7 @@ def _manifest(data_layout: DataLayoutResource, session: str):
     return layout, load_manifest(layout.manifest_path(session))
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("recording"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="Metadata of the session's RealSense recording: one row per stream (resolution, fps, "
                    "encoding, intrinsics with distortion, depth-to-color extrinsics, depth scale, frame "
                    "counts, dropped frames, duration, device).")
@@ -68,7 +69,7 @@ def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
                             metadata={"problems": "; ".join(problems) or "none", "streams": ", ".join(sorted(kinds))})
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[recording],
+@asset(**asset_kwargs("frames"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[recording],
        description="Color frames at 10 fps (FFmpeg fps filter, configurable) written as images under "
                    "out/frames/{session}/color, with the depth frame nearest in time (within half a depth "
                    "period, else marked missing) as 16-bit PNG under .../depth. Table: frame index, "
@@ -109,7 +110,7 @@ def frames_count_matches_duration(context, frames: pd.DataFrame, params: ParamsR
                             metadata={"frames": len(frames), "expected": round(float(expected), 2)})
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("marker_poses"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="ArUco markers in every 10 fps frame (cv2.aruco, sub-pixel corners) and their poses "
                    "T_cam_marker by solvePnP (IPPE square), per frame and marker: id, bone, corners, pose "
                    "(mm, color camera), RMS reprojection error, accepted (error <= max_reprojection_px).")
@@ -139,7 +140,7 @@ def marker_poses(context: AssetExecutionContext, data_layout: DataLayoutResource
     return table
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("inpainted_frames"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="The 10 fps frames with every detected marker plate and its pin masked (with a margin) "
                    "and filled by cv2.inpaint, under out/inpainted_frames/{session}; frames without "
                    "markers are copied unchanged. Table: frame index, path, markers, masked pixels.")

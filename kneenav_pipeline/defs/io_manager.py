@@ -1,5 +1,9 @@
 """Parquet IO manager: ``out/tables/<asset>/<session>.parquet``, written atomically.
 
+The root is a local folder or an fsspec URL (``s3://bucket/kneenav``, ``memory://…``): on a local
+disk the file is written beside its final name and renamed; on object storage one PUT of the
+whole file is already atomic (readers see the old object or the new one, never a part).
+
 Unpartitioned assets are stored as ``out/tables/<asset>/all.parquet``. Outputs are pandas
 DataFrames; ``None`` outputs (assets that only write files) are not persisted.
 """
@@ -30,12 +34,27 @@ class _ParquetUPathIOManager(UPathIOManager):
         if not isinstance(obj, pd.DataFrame):
             raise TypeError(f"asset {context.asset_key.to_user_string()} must return a pandas DataFrame, "
                             f"got {type(obj).__name__}")
-        write_parquet_atomic(obj, str(path))
+        if _is_local(path):
+            write_parquet_atomic(obj, str(path))
+            return
+        import io
+
+        buf = io.BytesIO()
+        obj.to_parquet(buf, index=False)       # serialised first: a failure leaves the old object
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(buf.getvalue())
 
     def load_from_path(self, context: InputContext, path):
         import pandas as pd
 
-        return pd.read_parquet(str(path))
+        if _is_local(path):
+            return pd.read_parquet(str(path))
+        with path.open("rb") as f:
+            return pd.read_parquet(f)
+
+
+def _is_local(path) -> bool:
+    return getattr(path, "protocol", "") in ("", "file", "local")
 
 
 class ParquetIOManager(ConfigurableIOManagerFactory):
@@ -46,6 +65,9 @@ class ParquetIOManager(ConfigurableIOManagerFactory):
     def create_io_manager(self, context) -> _ParquetUPathIOManager:
         from upath import UPath
 
-        tables = DataLayout(self.root).tables_dir
-        tables.mkdir(parents=True, exist_ok=True)
-        return _ParquetUPathIOManager(base_path=UPath(str(tables)))
+        base = UPath(self.root)
+        if _is_local(base):
+            tables = DataLayout(self.root).tables_dir
+            tables.mkdir(parents=True, exist_ok=True)
+            return _ParquetUPathIOManager(base_path=UPath(str(tables)))
+        return _ParquetUPathIOManager(base_path=base / "out" / "tables")

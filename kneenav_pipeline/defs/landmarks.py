@@ -3,6 +3,7 @@
 import pandas as pd
 from dagster import AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, MetadataValue, asset, asset_check
 
+from .deployment import asset_kwargs
 from .partitions import sessions_partitions
 from .progress import progress_logger
 from .resources import ComputeDeviceResource, DataLayoutResource, ParamsResource
@@ -17,7 +18,7 @@ def _label_params(p):
                        depth_tol_mm=p.depth_tolerance_mm, line_step_mm=p.line_step_mm, pose=p.pose)
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("landmark_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="Model-frame landmarks (the manifest's landmark file) projected into every frame with the "
                    "tracked bone marker and the model-to-anatomy registration (median registration in the marker "
                    "frame), kept where they lie on visible bone (bone label and depth test), rasterized as bands "
@@ -52,7 +53,7 @@ def _samples(layout, tables: dict, key: str) -> dict:
             for s, (labels, inpainted, propagated) in tables.items()}
 
 
-@asset(group_name=GROUP, code_version="1", deps=[landmark_labels],
+@asset(**asset_kwargs("landmark_model"), group_name=GROUP, code_version="1", deps=[landmark_labels],
        description="One binary U-Net (sigmoid; TernausNet code of the segmentation stage) per landmark, trained on "
                    "the train-role sessions with the best configuration of a leave-one-subject-out search on the "
                    "search landmark (Whiteside's line by default); checkpoints in models/landmarks/{version}/. "
@@ -109,7 +110,7 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
     return pd.DataFrame(rows)
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[landmark_model],
+@asset(**asset_kwargs("landmark_predictions"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[landmark_model],
        description="Landmarks predicted per frame by the U-Nets (weighted TLS line on the largest component; "
                    "centroid for points) and by the geometric alternative (model-frame landmark projected with the "
                    "frame's registration), plus each observer where the landmark file has several; errors against "

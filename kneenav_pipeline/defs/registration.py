@@ -6,13 +6,14 @@ import pandas as pd
 from dagster import AssetExecutionContext, MetadataValue, asset
 
 from .progress import progress_logger
+from .deployment import asset_kwargs
 from .partitions import sessions_partitions
 from .resources import DataLayoutResource, ParamsResource
 
 GROUP = "registration"
 ISSUE = 6
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("bone_point_clouds"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="One femur and one tibia point cloud per frame (color camera frame, mm): depth aligned to "
                    "color (thesis eqs 3.5-3.7, z-buffered), masked by bone_masks, depth range, statistical "
                    "outlier removal, normals toward the camera; PLY under out/bone_point_clouds/{session}/"
@@ -58,7 +59,7 @@ def _truth(layout, session: str, frames: pd.DataFrame) -> dict | None:
     return out
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("bone_registrations"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="T_cam_model per frame and bone: the 2 point+normal-sets global search and robust ICP, "
                    "tracked from the previous frame's pose when it succeeded. Table: success (the free-space "
                    "test against the frame's depth image), thesis_success (>= 80 % within 2 mm), the evidence, "
@@ -179,7 +180,7 @@ def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone:
     return out
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("registration_evaluation"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="Registration accuracy by the thesis protocol: successful registrations in the bone "
                    "marker's frame, T_gt = their median transform, per-frame rotation/translation error, "
                    "medians per bone (a Table 3.8-like summary in metadata) and a distribution plot; the "

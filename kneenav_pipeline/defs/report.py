@@ -3,13 +3,14 @@
 import pandas as pd
 from dagster import AssetExecutionContext, MetadataValue, asset
 
+from .deployment import asset_kwargs
 from .partitions import sessions_partitions
 from .resources import DataLayoutResource, ParamsResource
 
 GROUP = "report"
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("session_report"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        deps=["recording", "frames", "inpainted_frames", "bone_masks", "bone_registrations", "registration_evaluation",
              "landmark_predictions"],
        description="A self-contained HTML report per session (out/session_report/{session}/report.html, figures "

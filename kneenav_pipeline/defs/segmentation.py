@@ -4,6 +4,7 @@ import pandas as pd
 from dagster import (AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, MetadataValue, asset,
                      asset_check)
 
+from .deployment import asset_kwargs
 from .partitions import sessions_partitions
 from .resources import ComputeDeviceResource, DataLayoutResource, ParamsResource
 
@@ -31,7 +32,7 @@ def _fmt(v):
     return None if v is None or v != v else round(float(v), 4)
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("propagated_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
        description="Bone labels for every frame, the thesis's semi-supervised way: a model fitted to up to K "
                    "manual labels of this session (spread over time; every n-th held out), predicting the "
                    "others. PNG masks under out/propagated_labels/{session}; manual frames keep their label.")
@@ -56,7 +57,7 @@ def propagated_labels(context: AssetExecutionContext, data_layout: DataLayoutRes
     return table
 
 
-@asset(group_name=GROUP, code_version="1", deps=[propagated_labels],
+@asset(**asset_kwargs("segmentation_search"), group_name=GROUP, code_version="1", deps=[propagated_labels],
        description="Leave-one-subject-out cross-validated random search over the TernausNet hyper-parameters "
                    "(epochs, learning rate, dropout, frozen encoder, decoder filters, input size) on the "
                    "train-role sessions: one row per trial, best first (the thesis's Table 3.5).")
@@ -82,7 +83,7 @@ def segmentation_search(context: AssetExecutionContext, data_layout: DataLayoutR
     return summary
 
 
-@asset(group_name=GROUP, code_version="1", deps=[propagated_labels],
+@asset(**asset_kwargs("segmentation_model"), group_name=GROUP, code_version="1", deps=[propagated_labels],
        description="The best configuration of the search retrained on all train-role sessions; checkpoint "
                    "(weights, config, metrics, code version, data fingerprint) in models/segmentation/{version}/.")
 def segmentation_model(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
@@ -113,7 +114,7 @@ def segmentation_model(context: AssetExecutionContext, data_layout: DataLayoutRe
                           "final_loss": res.history[-1]["loss"]}])
 
 
-@asset(partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[segmentation_model],
+@asset(**asset_kwargs("bone_masks"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[segmentation_model],
        description="Per-frame 3-class bone masks (0 background, 1 femur, 2 tibia) from the current segmentation "
                    "model, PNG under out/bone_masks/{session}, with per-frame stats, IoU/Dice against the "
                    "simulator truth or the manual labels, overlays and a box plot.")

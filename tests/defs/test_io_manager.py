@@ -39,3 +39,27 @@ def test_parquet_io_manager_layout_and_atomicity(layout, dagster_instance):
     assert materialize([unpartitioned], instance=dagster_instance, resources=io).success
     assert layout.table_path("segmentation_model").name == "all.parquet"
     assert layout.table_path("segmentation_model").exists()
+
+
+def test_parquet_io_manager_on_a_non_local_filesystem(dagster_instance):
+    """The same IO manager on an fsspec filesystem that is not the local disk (memory://, as
+    s3:// or gs:// would be in a cluster): upstream tables written there are read back downstream."""
+    import fsspec
+    from dagster import AssetIn
+
+    @asset(name="frames", partitions_def=sessions_partitions)
+    def frames_table() -> pd.DataFrame:
+        return pd.DataFrame({"frame_index": [0, 1], "t_ms": [0.0, 100.0]})
+
+    @asset(name="marker_poses", partitions_def=sessions_partitions, ins={"frames": AssetIn("frames")})
+    def downstream(frames: pd.DataFrame) -> pd.DataFrame:
+        return frames.assign(n=len(frames))
+
+    dagster_instance.add_dynamic_partitions("sessions", ["s07"])
+    io = {"io_manager": ParquetIOManager(root="memory://kneenav-remote")}
+    assert materialize([frames_table, downstream], partition_key="s07", instance=dagster_instance,
+                       resources=io).success
+    fs = fsspec.filesystem("memory")
+    assert fs.exists("/kneenav-remote/out/tables/frames/s07.parquet")
+    with fs.open("/kneenav-remote/out/tables/marker_poses/s07.parquet", "rb") as f:
+        assert pd.read_parquet(f)["n"].tolist() == [2, 2]
