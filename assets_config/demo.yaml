@@ -3,17 +3,17 @@
 simulate:
   preset: demo
   subjects: 3
-  seconds: 3.0
+  seconds: 2.0
   sensor: {color_width: 640, color_height: 360, depth_width: 424, depth_height: 240, fps: 30}
   scene: {manual_label_every: 2}
 segmentation:
   batch_size: 4
   trials: 1
-  search_space: {epochs: [10], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
-  propagation: {epochs: 6, min_steps: 60, input_size: [96, 128]}
+  search_space: {epochs: [8], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
+  propagation: {epochs: 6, min_steps: 40, input_size: [96, 128]}
 landmarks:
   trials: 1
   band_width_px: 7
   disc_radius_px: 6
   batch_size: 4
-  search_space: {epochs: [6], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
+  search_space: {epochs: [5], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}

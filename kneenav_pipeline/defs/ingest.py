@@ -71,23 +71,33 @@ def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
 
 @asset(**asset_kwargs("frames"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[recording],
        description="Color frames at 10 fps (FFmpeg fps filter, configurable) written as images under "
-                   "out/frames/{session}/color, with the depth frame nearest in time (within half a depth "
+                   "out/frames/{session}/{generation}/color, with the depth frame nearest in time (within half a depth "
                    "period, else marked missing) as 16-bit PNG under .../depth. Table: frame index, "
                    "timestamps, paths, color-depth offset.")
 def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
            ffmpeg: FFmpegResource) -> pd.DataFrame:
+    from ..lib.atomic import new_generation, prune_generations, referenced_generations
     from ..lib.frames import extract_frames
     from ..lib.recording import open_recording
+    from ..lib.results import read_asset_table
 
     layout, manifest = _manifest(data_layout, context.partition_key)
     p = params.stage("ingest").frames
     out_dir = layout.asset_dir("frames", context.partition_key)
+    previous = read_asset_table(layout, "frames", context.partition_key)
+    keep = referenced_generations(previous["color_path"]) if previous is not None else set()
+    prune_generations(out_dir, keep)                  # killed runs' and older generations
+    gen_dir, gen = new_generation(out_dir)
     with open_recording(manifest.recording_path(layout.root)) as rec:
         progress = progress_logger(context, "frames", rec.frame_counts.get("color", 0), every=300,
                                    unit="color frames piped to FFmpeg")
-        table = extract_frames(rec, out_dir, fps=p.fps, image_format=p.image_format, jpeg_quality=p.jpeg_quality,
+        table = extract_frames(rec, gen_dir, fps=p.fps, image_format=p.image_format, jpeg_quality=p.jpeg_quality,
                                ffmpeg_exe=ffmpeg.exe(), progress=progress)
         duration = rec.duration_s
+    for col in ("color_path", "depth_path"):
+        table[col] = [f"{gen}/{v}" if v else "" for v in table[col]]
+    # the pre-generation layout (out/frames/<session>/color, depth), once nothing lists it
+    prune_generations(out_dir, keep | {gen}, legacy=("color", "depth"))
     table.insert(0, "session", context.partition_key)
     context.add_output_metadata({
         "frames": len(table), "fps": float(p.fps), "duration_s": round(float(duration), 3),

@@ -70,7 +70,11 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
     from ..lib.segmentation.search import best_config, run_search, sample_configs
     from ..lib.segmentation.train import fingerprint
 
+    from ..lib.atomic import remove_partial_versions
+
     layout = data_layout.layout()
+    for name in remove_partial_versions(layout.model_dir("landmarks")):
+        context.log.info(f"removed {name}: a half-written version of a killed training")
     p = params.stage("landmarks")
     vgg = params.stage("segmentation").vgg11_weights
     subject_of = training_sessions(layout, "landmark_labels")

@@ -93,7 +93,11 @@ def segmentation_model(context: AssetExecutionContext, data_layout: DataLayoutRe
     from ..lib.segmentation.search import best_config
     from ..lib.segmentation.train import fingerprint, save_checkpoint, train_model
 
+    from ..lib.atomic import remove_partial_versions
+
     layout = data_layout.layout()
+    for name in remove_partial_versions(layout.model_dir("segmentation")):
+        context.log.info(f"removed {name}: a half-written version of a killed training")
     p = params.stage("segmentation")
     cfg = best_config(segmentation_search, _base(p))
     subject_of = _training_sessions(layout)

@@ -66,3 +66,68 @@ def write_figure_png(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
         fig.savefig(tmp, format="png", dpi=dpi)
     plt.close(fig)
     return Path(path)
+
+
+# One run's per-frame files go into a fresh generation folder ``<asset dir>/g<UTC time>-<pid>/``
+# and the asset's table names them relative to the asset dir (``g.../color/000000.jpg``). The
+# previous generation stays until a later run has committed its table: a run killed while
+# writing frames or masks leaves the files the table on disk lists untouched, and a new
+# recording's frames never mix with the old ones.
+GENERATION_PREFIX = "g"
+
+
+def new_generation(asset_dir: str | os.PathLike) -> tuple[Path, str]:
+    """(folder, name) of a new, empty generation folder under ``asset_dir``."""
+    import time
+
+    asset_dir = Path(asset_dir)
+    asset_dir.mkdir(parents=True, exist_ok=True)
+    name = f"{GENERATION_PREFIX}{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{os.getpid()}"
+    folder = asset_dir / name
+    folder.mkdir()
+    return folder, name
+
+
+def referenced_generations(paths) -> set[str]:
+    """The first path component of each relative path in ``paths`` (a table's path column)."""
+    return {str(p).split("/", 1)[0] for p in paths if isinstance(p, str) and "/" in p}
+
+
+def prune_generations(asset_dir: str | os.PathLike, keep: set[str], legacy: tuple[str, ...] = ()) -> list[str]:
+    """Remove the generation folders of ``asset_dir`` not in ``keep`` (older runs, killed runs),
+    and the ``legacy`` entries (folders or files of the layout before generations) not in ``keep``.
+    Returns the names removed."""
+    import shutil
+
+    asset_dir = Path(asset_dir)
+    removed = []
+    if not asset_dir.is_dir():
+        return removed
+    for entry in asset_dir.iterdir():
+        # a generation folder, or the hidden work folder a killed extraction left beside one
+        gen = entry.is_dir() and (entry.name.startswith(GENERATION_PREFIX) and entry.name[1:2].isdigit()
+                                  or entry.name.startswith(f".{GENERATION_PREFIX}"))
+        if entry.name in keep or not (gen or entry.name in legacy):
+            continue
+        if entry.is_dir():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+        removed.append(entry.name)
+    return sorted(removed)
+
+
+def remove_partial_versions(models_dir: str | os.PathLike) -> list[str]:
+    """Remove the hidden, half-written version folders (``.<name>...``) that killed trainings left
+    under ``models/<name>/``; the newest-version lookup ignores them, but each holds weights.
+    Call it from the one training step that owns the folder (runs are queued one at a time)."""
+    import shutil
+
+    models_dir = Path(models_dir)
+    removed = []
+    if models_dir.is_dir():
+        for entry in models_dir.iterdir():
+            if entry.name.startswith(".") and entry.is_dir():
+                shutil.rmtree(entry, ignore_errors=True)
+                removed.append(entry.name)
+    return sorted(removed)

@@ -136,9 +136,16 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
     number_of = dict(zip(frames["frame_index"].astype(int), frames["color_frame_number"].astype(int)))
     truth = truth_masks(layout, session)
     manual = {} if truth else read_manual_labels(layout.manual_labels_dir(session))
+    from ..atomic import new_generation, prune_generations, referenced_generations
+    from ..results import read_asset_table
+
     img_dir = layout.asset_dir("inpainted_frames", session)
     out_dir = layout.asset_dir("bone_masks", session)
     (out_dir / "overlays").mkdir(parents=True, exist_ok=True)
+    previous = read_asset_table(layout, "bone_masks", session)
+    keep = referenced_generations(previous["mask_path"]) if previous is not None else set()
+    prune_generations(out_dir, keep)
+    gen_dir, gen = new_generation(out_dir)
     path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
     order = sorted(path_of)
     show = set(np.unique(np.round(np.linspace(0, len(order) - 1, min(overlays, len(order)))).astype(int)).tolist()) \
@@ -149,14 +156,15 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
         imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
         for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size))):
             name = f"{i:06d}.png"
-            write_mask_png(out_dir / name, pred)
+            write_mask_png(gen_dir / name, pred)
             n = number_of.get(i, -1)
             ref, kind = None, None
             if n in truth:
                 ref, kind = read_mask_png(truth[n]), "truth"
             elif n in manual:
                 ref, kind = load_label(manual[n]), "manual"
-            row = {"frame_index": i, "color_frame_number": n, "mask_path": name, "femur_px": int((pred == 1).sum()),
+            row = {"frame_index": i, "color_frame_number": n, "mask_path": f"{gen}/{name}",
+                   "femur_px": int((pred == 1).sum()),
                    "tibia_px": int((pred == 2).sum()), "reference": kind}
             if ref is not None:
                 row.update(_bone_scores(pred, ref, ""))
@@ -166,6 +174,9 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
             rows.append(row)
         log(f"{session}: {min(start + 16, len(order))}/{len(order)} frames segmented")
     table = pd.DataFrame(rows)
+    # masks of the layout before generations (NNNNNN.png beside overlays/), once nothing lists them
+    stale = tuple(p.name for p in out_dir.glob("[0-9]*.png"))
+    prune_generations(out_dir, keep | {gen}, legacy=stale)
     if "iou_femur" in table:
         long = pd.concat([pd.DataFrame({"session": session, "bone": b, "iou": table[f"iou_{b}"],
                                         "dice": table[f"dice_{b}"]}) for b in ("femur", "tibia")])
