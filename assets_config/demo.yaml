@@ -9,11 +9,13 @@ simulate:
 segmentation:
   batch_size: 4
   trials: 1
-  search_space: {epochs: [8], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
+  search_space: {epochs: [16], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
   propagation: {epochs: 6, min_steps: 40, input_size: [96, 128]}
 landmarks:
   trials: 1
-  band_width_px: 7
-  disc_radius_px: 6
+  # at 96x128 input (a fifth of 640x360) a 6 px disc shrinks to ~1 px and the point models never
+  # rise above the threshold; 12 px keeps ~2.5 px after the downscale
+  band_width_px: 9
+  disc_radius_px: 12
   batch_size: 4
-  search_space: {epochs: [5], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
+  search_space: {epochs: [8], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}

@@ -21,6 +21,9 @@ from kneenav_pipeline.lib.layout import DataLayout
 from tests.conftest import copy_root, kneenav_env
 from tests.operating.conftest import kneenav_dagster, run_failure, wait_for
 
+# About 5 minutes on 2 cores (a session run, a training, a reprocessing run): `make test-all` runs it.
+pytestmark = pytest.mark.slow
+
 NEW = "s04"
 
 
