@@ -51,8 +51,13 @@ def dagster_instance(layout, monkeypatch):
 
     monkeypatch.setenv("DAGSTER_HOME", str(layout.dagster_home))
     monkeypatch.setenv("KNEENAV_DATA", str(layout.root))
-    with DagsterInstance.get() as instance:
+    # Not entered as a context manager: entering makes its defs-state storage the process-wide
+    # current one, and a later test that loads definitions would then find a disposed instance.
+    instance = DagsterInstance.get()
+    try:
         yield instance
+    finally:
+        instance.dispose()
 
 
 EVERY_ASSET = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
@@ -87,3 +92,17 @@ def copy_root(src: Path, dst: Path) -> Path:
     """Copy a data root keeping file times (the sensor tells recordings apart by size and mtime)."""
     shutil.copytree(src, dst, copy_function=shutil.copy2, symlinks=True)
     return dst
+
+
+@pytest.fixture(autouse=True)
+def _reset_dagster_defs_state_storage():
+    """Dagster 1.13 keeps the defs-state storage of the last instance entered (``with instance``)
+    in a context variable. A test that leaves one set after its instance is gone makes the next
+    test that loads definitions fail with "Attempted to resolve undefined DagsterInstance
+    weakref" (seen in CI once dagster-k8s and its dependencies were installed). Each test starts
+    with none set."""
+    from dagster._core.storage.defs_state.base import _current_storage
+
+    _current_storage.set(None)
+    yield
+    _current_storage.set(None)
