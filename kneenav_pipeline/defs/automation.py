@@ -6,7 +6,7 @@
 
 import os
 
-from dagster import (AssetSelection, DefaultScheduleStatus, DefaultSensorStatus, RunRequest,
+from dagster import (AssetSelection, DefaultScheduleStatus, DefaultSensorStatus, RunRequest, RunsFilter,
                      ScheduleEvaluationContext, SensorEvaluationContext, SensorResult, SkipReason,
                      define_asset_job, schedule, sensor)
 
@@ -85,11 +85,21 @@ def reprocess_sessions(context: ScheduleEvaluationContext, data_layout: DataLayo
     stale = stale_sessions(layout, keys, seg, lm)
     if not stale:
         return SkipReason(f"all {len(keys)} sessions are up to date (segmentation {seg}, landmarks {lm or 'none'})")
-    # The run key names the model versions: the schedule runs each session once per new version.
-    return [RunRequest(partition_key=k, run_key=f"{k}@seg={seg},lm={lm or 'none'}",
-                       tags={"kneenav/segmentation_model": seg, "kneenav/landmark_model": lm or "none",
-                             "kneenav/reason": why})
-            for k, why in stale.items()]
+    # The run key names the model versions: each session runs once per new version. A schedule
+    # dedupes run keys only within one tick, so the runs already requested (queued, running or
+    # done, by any earlier tick) are looked up by their run key.
+    requests = []
+    for k, why in stale.items():
+        run_key = f"{k}@seg={seg},lm={lm or 'none'}"
+        if context.instance.get_run_records(RunsFilter(tags={"dagster/run_key": run_key}), limit=1):
+            continue
+        requests.append(RunRequest(partition_key=k, run_key=run_key,
+                                   tags={"kneenav/segmentation_model": seg, "kneenav/landmark_model": lm or "none",
+                                         "kneenav/reason": why}))
+    if not requests:
+        return SkipReason(f"the {len(stale)} stale sessions already have their reprocessing runs "
+                          f"(segmentation {seg}, landmarks {lm or 'none'})")
+    return requests
 
 
 jobs = [session_job, ingest_job, inference_job, training_job]

@@ -23,11 +23,15 @@ concurrency:
 """
 
 
+# what earlier releases wrote: upgraded to INSTANCE_CONFIG, since nobody edited it
+_OLD_INSTANCE_CONFIG = "telemetry:\n  enabled: false\n"
+
+
 def ensure_instance_config(dagster_home: Path) -> Path:
     """Write the default ``dagster.yaml`` into ``dagster_home`` unless one exists (a user's is kept)."""
     dagster_home.mkdir(parents=True, exist_ok=True)
     path = dagster_home / "dagster.yaml"
-    if not path.exists():
+    if not path.exists() or path.read_text() == _OLD_INSTANCE_CONFIG:
         path.write_text(INSTANCE_CONFIG)
     return path
 

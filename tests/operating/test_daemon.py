@@ -104,4 +104,7 @@ def test_daemon_runs_new_recordings_and_reprocesses_on_a_new_model(ci_cohort_mat
         assert done.status == DagsterRunStatus.SUCCESS, f"inference_job failed: {run_failure(instance, done.run_id)}"
         key = done.tags["dagster/partition"]
         assert (pd.read_parquet(layout.table_path("bone_masks", key))["model_version"] == new_version).all()
+        # later ticks, while the other runs wait in the queue, request nothing twice
+        again = instance.get_runs(RunsFilter(job_name="inference_job", tags={"kneenav/segmentation_model": new_version}))
+        assert len(again) == 4, [r.tags["dagster/partition"] for r in again]
         print(f"schedule: {key} reprocessed with {new_version} {time.time() - t_train:.0f} s after training began")
