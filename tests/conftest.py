@@ -95,14 +95,13 @@ def copy_root(src: Path, dst: Path) -> Path:
 
 
 @pytest.fixture(autouse=True)
-def _reset_dagster_defs_state_storage():
+def _live_dagster_defs_state_storage():
     """Dagster 1.13 keeps the defs-state storage of the last instance entered (``with instance``)
-    in a context variable. A test that leaves one set after its instance is gone makes the next
-    test that loads definitions fail with "Attempted to resolve undefined DagsterInstance
-    weakref" (seen in CI once dagster-k8s and its dependencies were installed). Each test starts
-    with none set."""
-    from dagster._core.storage.defs_state.base import _current_storage
+    in a context variable, and loading definitions reads it. If a test leaves one behind whose
+    instance is then garbage-collected, a later test that loads definitions fails with "Attempted
+    to resolve undefined DagsterInstance weakref" (seen in CI, depending on GC timing). Each test
+    therefore runs inside a live ephemeral instance."""
+    from dagster import DagsterInstance
 
-    _current_storage.set(None)
-    yield
-    _current_storage.set(None)
+    with DagsterInstance.ephemeral():
+        yield

@@ -2,7 +2,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from dagster import AssetKey, Definitions, DynamicPartitionsDefinition
+from dagster import AssetKey, DagsterInstance, Definitions, DynamicPartitionsDefinition
 
 from kneenav_pipeline.definitions import ALL_ASSETS, build_definitions, defs
 
@@ -15,8 +15,9 @@ PROJECT = Path(__file__).resolve().parents[2]
 
 
 def test_definitions_load_and_hold_every_design_asset():
-    Definitions.validate_loadable(defs)
-    graph = defs.resolve_asset_graph()
+    with DagsterInstance.ephemeral():       # a live defs-state storage (tests/conftest.py explains)
+        Definitions.validate_loadable(defs)
+        graph = defs.resolve_asset_graph()
     keys = {k.to_user_string() for k in graph.get_all_asset_keys()}
     assert set(DESIGN_ASSET_KEYS) <= keys
 
@@ -34,7 +35,8 @@ def test_groups_and_partitions():
 
 
 def test_lineage_follows_the_design():
-    graph = defs.resolve_asset_graph()
+    with DagsterInstance.ephemeral():
+        graph = defs.resolve_asset_graph()
     parents = lambda k: {p.to_user_string() for p in graph.get(AssetKey(k)).parent_keys}  # noqa: E731
     assert parents("frames") == {"recording"}
     assert "bone_masks" in parents("bone_point_clouds") and "segmentation_model" in parents("bone_masks")

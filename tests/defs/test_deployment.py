@@ -12,11 +12,14 @@ from kneenav_pipeline.defs.deployment import GPU_ASSETS, GPU_POOL
 def test_definitions_load_with_the_k8s_executor(monkeypatch, tmp_path):
     from kneenav_pipeline.definitions import build_definitions
 
+    from dagster import DagsterInstance
+
     monkeypatch.setenv("KNEENAV_DEPLOYMENT", "k8s")
     defs = build_definitions(str(tmp_path / "data"))
-    job = defs.resolve_job_def("session_job")
-    assert job.executor_def.name == "kneenav_k8s_executor"
-    defs.validate_loadable(defs)
+    with DagsterInstance.ephemeral():       # a live defs-state storage (tests/conftest.py explains)
+        job = defs.resolve_job_def("session_job")
+        assert job.executor_def.name == "kneenav_k8s_executor"
+        defs.validate_loadable(defs)
     # and the same module, as the Helm chart's user-code server loads it (workspace.yaml)
     env = {"KNEENAV_DEPLOYMENT": "k8s", "KNEENAV_DATA": str(tmp_path / "data"), "PATH": "/usr/bin:/bin",
            "DAGSTER_HOME": str(tmp_path / "home")}
