@@ -79,26 +79,27 @@ def reprocess_sessions(context: ScheduleEvaluationContext, data_layout: DataLayo
     if seg is None:
         return SkipReason(f"no segmentation model version under {layout.model_dir('segmentation')} yet")
     lm = latest_model_version(layout, "landmarks")
+    lm_name = lm or "none"
     keys = sorted(context.instance.get_dynamic_partitions(sessions_partitions.name))
     if not keys:
         return SkipReason("no sessions registered")
     stale = stale_sessions(layout, keys, seg, lm)
     if not stale:
-        return SkipReason(f"all {len(keys)} sessions are up to date (segmentation {seg}, landmarks {lm or 'none'})")
+        return SkipReason(f"all {len(keys)} sessions are up to date (segmentation {seg}, landmarks {lm_name})")
     # The run key names the model versions: each session runs once per new version. A schedule
     # dedupes run keys only within one tick, so the runs already requested (queued, running or
     # done, by any earlier tick) are looked up by their run key.
     requests = []
     for k, why in stale.items():
-        run_key = f"{k}@seg={seg},lm={lm or 'none'}"
+        run_key = f"{k}@seg={seg},lm={lm_name}"
         if context.instance.get_run_records(RunsFilter(tags={"dagster/run_key": run_key}), limit=1):
             continue
         requests.append(RunRequest(partition_key=k, run_key=run_key,
-                                   tags={"kneenav/segmentation_model": seg, "kneenav/landmark_model": lm or "none",
+                                   tags={"kneenav/segmentation_model": seg, "kneenav/landmark_model": lm_name,
                                          "kneenav/reason": why}))
     if not requests:
         return SkipReason(f"the {len(stale)} stale sessions already have their reprocessing runs "
-                          f"(segmentation {seg}, landmarks {lm or 'none'})")
+                          f"(segmentation {seg}, landmarks {lm_name})")
     return requests
 
 

@@ -76,7 +76,7 @@ def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
                    "timestamps, paths, color-depth offset.")
 def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
            ffmpeg: FFmpegResource) -> pd.DataFrame:
-    from ..lib.atomic import new_generation, prune_generations, referenced_generations
+    from ..lib.atomic import prune_generations, start_generation
     from ..lib.frames import extract_frames
     from ..lib.recording import open_recording
     from ..lib.results import read_asset_table
@@ -85,9 +85,7 @@ def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, para
     p = params.stage("ingest").frames
     out_dir = layout.asset_dir("frames", context.partition_key)
     previous = read_asset_table(layout, "frames", context.partition_key)
-    keep = referenced_generations(previous["color_path"]) if previous is not None else set()
-    prune_generations(out_dir, keep)                  # killed runs' and older generations
-    gen_dir, gen = new_generation(out_dir)
+    gen_dir, gen, keep = start_generation(out_dir, None if previous is None else previous["color_path"])
     with open_recording(manifest.recording_path(layout.root)) as rec:
         progress = progress_logger(context, "frames", rec.frame_counts.get("color", 0), every=300,
                                    unit="color frames piped to FFmpeg")

@@ -62,15 +62,13 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
                    compute: ComputeDeviceResource) -> pd.DataFrame:
     import time
 
-    from ..lib.atomic import write_parquet_atomic
+    from ..lib.atomic import remove_partial_versions, write_parquet_atomic
     from ..lib.errors import InputError
     from ..lib.landmarks.stages import landmark_list
     from ..lib.landmarks.training import landmark_config, summarize_landmark_search, train_landmark_models
     from ..lib.manifest import training_sessions
     from ..lib.segmentation.search import best_config, run_search, sample_configs
     from ..lib.segmentation.train import fingerprint
-
-    from ..lib.atomic import remove_partial_versions
 
     layout = data_layout.layout()
     for name in remove_partial_versions(layout.model_dir("landmarks")):

@@ -90,10 +90,9 @@ def segmentation_model(context: AssetExecutionContext, data_layout: DataLayoutRe
                        compute: ComputeDeviceResource, segmentation_search: pd.DataFrame) -> pd.DataFrame:
     import time
 
+    from ..lib.atomic import remove_partial_versions
     from ..lib.segmentation.search import best_config
     from ..lib.segmentation.train import fingerprint, save_checkpoint, train_model
-
-    from ..lib.atomic import remove_partial_versions
 
     layout = data_layout.layout()
     for name in remove_partial_versions(layout.model_dir("segmentation")):

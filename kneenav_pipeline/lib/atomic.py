@@ -88,6 +88,17 @@ def new_generation(asset_dir: str | os.PathLike) -> tuple[Path, str]:
     return folder, name
 
 
+def start_generation(asset_dir: str | os.PathLike, previous_paths=None) -> tuple[Path, str, set[str]]:
+    """Begin a run's generation: remove the folders of older and killed runs except the ones
+    ``previous_paths`` (the path column of the table on disk, or None) still lists, then make a
+    new folder. Returns (folder, name, the kept names); after writing the run's table rows, call
+    :func:`prune_generations` with ``kept | {name}`` for the layout of earlier releases."""
+    keep = referenced_generations(previous_paths) if previous_paths is not None else set()
+    prune_generations(asset_dir, keep)
+    folder, name = new_generation(asset_dir)
+    return folder, name, keep
+
+
 def referenced_generations(paths) -> set[str]:
     """The first path component of each relative path in ``paths`` (a table's path column)."""
     return {str(p).split("/", 1)[0] for p in paths if isinstance(p, str) and "/" in p}

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_path
+from ..atomic import atomic_path, prune_generations, start_generation
 from ..errors import InputError
 from ..layout import DataLayout
 from .labels import load_label, read_manual_labels, read_mask_png
@@ -131,21 +131,17 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
     import cv2
     import pandas as pd
 
+    from ..results import read_asset_table
     from .metrics import boxplot_png, overlay
 
     number_of = dict(zip(frames["frame_index"].astype(int), frames["color_frame_number"].astype(int)))
     truth = truth_masks(layout, session)
     manual = {} if truth else read_manual_labels(layout.manual_labels_dir(session))
-    from ..atomic import new_generation, prune_generations, referenced_generations
-    from ..results import read_asset_table
-
     img_dir = layout.asset_dir("inpainted_frames", session)
     out_dir = layout.asset_dir("bone_masks", session)
     (out_dir / "overlays").mkdir(parents=True, exist_ok=True)
     previous = read_asset_table(layout, "bone_masks", session)
-    keep = referenced_generations(previous["mask_path"]) if previous is not None else set()
-    prune_generations(out_dir, keep)
-    gen_dir, gen = new_generation(out_dir)
+    gen_dir, gen, keep = start_generation(out_dir, None if previous is None else previous["mask_path"])
     path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
     order = sorted(path_of)
     show = set(np.unique(np.round(np.linspace(0, len(order) - 1, min(overlays, len(order)))).astype(int)).tolist()) \
