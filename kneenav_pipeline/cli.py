@@ -19,7 +19,7 @@ from .lib.errors import KneeNavError
 from .lib.layout import resolve_data_root
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
-BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11}
+BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11, "throughput": 9}
 
 
 def _common() -> argparse.ArgumentParser:
@@ -96,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("results", parents=[common], help="the result table of a data root")
     p.add_argument("--json", metavar="PATH", help="write JSON here ('-' for stdout)")
+
+    from .cli_bop import add_parsers as add_bop_parsers
+
+    add_bop_parsers(sub, common)
 
     p = sub.add_parser("config", parents=[common], help="validate assets_config/*.yaml")
     p.add_argument("config_verb", choices=["validate"])
@@ -250,7 +254,7 @@ def cmd_config(args) -> int:
 
 
 BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence"}
+BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence", "throughput"}
 
 
 def _load_bench(name: str):
@@ -352,7 +356,19 @@ def cmd_daemon(args) -> int:
                         "reprocess_sessions schedule, run queue")
 
 
-VERBS = {"demo": cmd_demo, "simulate": cmd_simulate, "sessions": cmd_sessions, "materialize": cmd_materialize,
+def cmd_bop(args) -> int:
+    from .cli_bop import cmd_bop as run
+
+    return run(args)
+
+
+def cmd_bop_eval(args) -> int:
+    from .cli_bop import cmd_bop_eval as run
+
+    return run(args)
+
+
+VERBS = {"bop": cmd_bop, "bop-eval": cmd_bop_eval, "demo": cmd_demo, "simulate": cmd_simulate, "sessions": cmd_sessions, "materialize": cmd_materialize,
          "ui": cmd_ui, "daemon": cmd_daemon, "bench": cmd_bench, "results": cmd_results, "config": cmd_config}
 
 

@@ -76,7 +76,7 @@ def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
                    "timestamps, paths, color-depth offset.")
 def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
            ffmpeg: FFmpegResource) -> pd.DataFrame:
-    from ..lib.atomic import prune_generations, start_generation
+    from ..lib.atomic import Generation
     from ..lib.frames import extract_frames
     from ..lib.recording import open_recording
     from ..lib.results import read_asset_table
@@ -85,17 +85,15 @@ def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, para
     p = params.stage("ingest").frames
     out_dir = layout.asset_dir("frames", context.partition_key)
     previous = read_asset_table(layout, "frames", context.partition_key)
-    gen_dir, gen, keep = start_generation(out_dir, None if previous is None else previous["color_path"])
+    gen = Generation.for_table(out_dir, previous, "color_path")
     with open_recording(manifest.recording_path(layout.root)) as rec:
         progress = progress_logger(context, "frames", rec.frame_counts.get("color", 0), every=300,
                                    unit="color frames piped to FFmpeg")
-        table = extract_frames(rec, gen_dir, fps=p.fps, image_format=p.image_format, jpeg_quality=p.jpeg_quality,
+        table = extract_frames(rec, gen.dir, fps=p.fps, image_format=p.image_format, jpeg_quality=p.jpeg_quality,
                                ffmpeg_exe=ffmpeg.exe(), progress=progress)
         duration = rec.duration_s
-    for col in ("color_path", "depth_path"):
-        table[col] = [f"{gen}/{v}" if v else "" for v in table[col]]
-    # the pre-generation layout (out/frames/<session>/color, depth), once nothing lists it
-    prune_generations(out_dir, keep | {gen}, legacy=("color", "depth"))
+    # the pre-generation layout (out/frames/<session>/color, depth) goes once nothing lists it
+    gen.commit(table, "color_path", "depth_path", legacy=("color", "depth"))
     table.insert(0, "session", context.partition_key)
     context.add_output_metadata({
         "frames": len(table), "fps": float(p.fps), "duration_s": round(float(duration), 3),
@@ -154,17 +152,21 @@ def marker_poses(context: AssetExecutionContext, data_layout: DataLayoutResource
                    "markers are copied unchanged. Table: frame index, path, markers, masked pixels.")
 def inpainted_frames(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                      recording: pd.DataFrame, frames: pd.DataFrame, marker_poses: pd.DataFrame) -> pd.DataFrame:
+    from ..lib.atomic import Generation
     from ..lib.inpaint import inpaint_frames
     from ..lib.recording import stream_intrinsics
+    from ..lib.results import read_asset_table
 
     layout = data_layout.layout()
     p = params.stage("ingest").inpainted_frames
     out_dir = layout.asset_dir("inpainted_frames", context.partition_key)
+    gen = Generation.for_table(out_dir, read_asset_table(layout, "inpainted_frames", context.partition_key), "path")
     table = inpaint_frames(layout.asset_dir("frames", context.partition_key), frames, marker_poses,
-                           stream_intrinsics(recording, "color"), out_dir, method=p.method, radius_px=p.radius_px,
+                           stream_intrinsics(recording, "color"), gen.dir, method=p.method, radius_px=p.radius_px,
                            margin_px=p.margin_px, plate_scale=p.plate_scale, pin_search_scale=p.pin_search_scale,
                            pin_max_saturation=p.pin_max_saturation,
                            progress=progress_logger(context, "inpainted_frames", len(frames)))
+    gen.commit(table, "path", legacy=tuple(f.name for f in out_dir.glob("[0-9]*.png")))
     table.insert(0, "session", context.partition_key)
     context.add_output_metadata({
         "frames": len(table), "inpainted": int((~table["passthrough"]).sum()),

@@ -31,6 +31,7 @@ class _ParquetUPathIOManager(UPathIOManager):
 
         if obj is None:
             return
+        context.add_output_metadata(step_peak_rss_mb())
         if not isinstance(obj, pd.DataFrame):
             raise TypeError(f"asset {context.asset_key.to_user_string()} must return a pandas DataFrame, "
                             f"got {type(obj).__name__}")
@@ -51,6 +52,18 @@ class _ParquetUPathIOManager(UPathIOManager):
             return pd.read_parquet(str(path))
         with path.open("rb") as f:
             return pd.read_parquet(f)
+
+
+def step_peak_rss_mb() -> dict:
+    """Peak resident memory (MB) of this process and of its largest waited-for child (FFmpeg).
+
+    Under the multiprocess executor (and one pod per step on Kubernetes) each step is its own
+    process, so this is the step's peak; under the in-process executor it is the run's so far.
+    """
+    import resource
+
+    return {"process_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "children_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1)}
 
 
 def _is_local(path) -> bool:

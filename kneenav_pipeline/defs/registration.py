@@ -20,18 +20,24 @@ ISSUE = 6
                    "{bone}/. Table: points, mask area, reason when a cloud is too small.")
 def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                       recording: pd.DataFrame, frames: pd.DataFrame, bone_masks: pd.DataFrame) -> pd.DataFrame:
+    from ..lib.atomic import Generation
     from ..lib.pointcloud import extract_bone_clouds
     from ..lib.recording import recording_geometry
+    from ..lib.results import read_asset_table
 
     layout = data_layout.layout()
     s = context.partition_key
     p = params.stage("registration")
     depth, color, T_color_depth, scale = recording_geometry(recording)
     total = len(bone_masks)
+    out_dir = layout.asset_dir("bone_point_clouds", s)
+    gen = Generation.for_table(out_dir, read_asset_table(layout, "bone_point_clouds", s), "path")
     table = extract_bone_clouds(layout.asset_dir("frames", s), frames, layout.asset_dir("bone_masks", s), bone_masks,
-                                depth, color, T_color_depth, scale, layout.asset_dir("bone_point_clouds", s),
+                                depth, color, T_color_depth, scale, gen.dir,
                                 depth_range_mm=tuple(p.depth_range_mm), min_points=p.min_points,
                                 progress=progress_logger(context, "bone_point_clouds", total, every=50))
+    # the femur/ and tibia/ folders of the layout before generations go once nothing lists them
+    gen.commit(table, "path", legacy=("femur", "tibia"))
     table.insert(0, "session", s)
     kept = table[table["path"] != ""]
     context.add_output_metadata({

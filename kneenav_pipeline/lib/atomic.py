@@ -88,15 +88,35 @@ def new_generation(asset_dir: str | os.PathLike) -> tuple[Path, str]:
     return folder, name
 
 
-def start_generation(asset_dir: str | os.PathLike, previous_paths=None) -> tuple[Path, str, set[str]]:
-    """Begin a run's generation: remove the folders of older and killed runs except the ones
-    ``previous_paths`` (the path column of the table on disk, or None) still lists, then make a
-    new folder. Returns (folder, name, the kept names); after writing the run's table rows, call
-    :func:`prune_generations` with ``kept | {name}`` for the layout of earlier releases."""
-    keep = referenced_generations(previous_paths) if previous_paths is not None else set()
-    prune_generations(asset_dir, keep)
-    folder, name = new_generation(asset_dir)
-    return folder, name, keep
+class Generation:
+    """One run's generation folder of a per-frame asset.
+
+    ``Generation(asset_dir, previous_paths)`` removes the folders of older and killed runs except
+    the ones ``previous_paths`` (the path column of the table on disk, or None) still lists, then
+    makes a new, empty folder ``.dir`` named ``.name``. The run writes its files there under
+    names relative to ``.dir``; :meth:`commit` then prefixes the table's path columns with the
+    generation, so they stay relative to the asset dir, and removes the ``legacy`` entries of the
+    layout before generations.
+    """
+
+    def __init__(self, asset_dir: str | os.PathLike, previous_paths=None):
+        self.asset_dir = Path(asset_dir)
+        self.keep = referenced_generations(previous_paths) if previous_paths is not None else set()
+        prune_generations(self.asset_dir, self.keep)
+        self.dir, self.name = new_generation(self.asset_dir)
+
+    @classmethod
+    def for_table(cls, asset_dir: str | os.PathLike, previous_table, column: str) -> "Generation":
+        """A generation that keeps the one ``previous_table[column]`` lists (``previous_table`` may be None)."""
+        has = previous_table is not None and column in previous_table
+        return cls(asset_dir, previous_table[column] if has else None)
+
+    def commit(self, table, *columns: str, legacy: tuple[str, ...] = ()):
+        """Prefix ``columns`` of ``table`` (in place; empty paths stay empty), prune ``legacy``; returns table."""
+        for col in columns:
+            table[col] = [f"{self.name}/{v}" if isinstance(v, str) and v else v for v in table[col]]
+        prune_generations(self.asset_dir, self.keep | {self.name}, legacy=legacy)
+        return table
 
 
 def referenced_generations(paths) -> set[str]:

@@ -119,8 +119,4 @@ def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out
                          "masked_px": int(mask.sum()), "passthrough": False})
         if progress:
             progress(1)
-    keep = {row["path"] for row in rows}
-    for f in out_dir.glob("*.png"):
-        if f.name not in keep:
-            f.unlink()
     return pd.DataFrame(rows, columns=["frame_index", "path", "markers", "masked_px", "passthrough"])

@@ -132,7 +132,7 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
 
     out_dir = Path(out_dir)
     depth_of = dict(zip(frames_index["frame_index"].astype(int), frames_index["depth_path"]))
-    rows, written = [], set()
+    rows = []
     for r in masks_index.itertuples(index=False):
         k = int(r.frame_index)
         mask = cv2.imread(str(Path(masks_dir) / r.mask_path), cv2.IMREAD_UNCHANGED)
@@ -162,13 +162,9 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
                     (out_dir / bone).mkdir(parents=True, exist_ok=True)
                     write_ply(out_dir / name, pts, normals)
                     row["path"] = name
-                    written.add(name)
             rows.append(row)
         if progress:
             progress(1)
-    for f in out_dir.glob("*/*.ply"):          # stale clouds of an earlier run
-        if f"{f.parent.name}/{f.name}" not in written:
-            f.unlink()
     return pd.DataFrame(rows, columns=["frame_index", "bone", "mask_px", "points", "path", "reason"])
 
 

@@ -52,7 +52,8 @@ def _sha(path: Path) -> str:
 
 
 def _listed(layout: DataLayout, asset: str, columns: list[str]) -> dict[tuple, str]:
-    """{(frame_index, column): sha256} of every file the asset's table lists (all must exist)."""
+    """{(frame_index, column, path within the generation): sha256} of every file the asset's table
+    lists (all must exist)."""
     table = pd.read_parquet(layout.table_path(asset, SESSION))
     base = layout.asset_dir(asset, SESSION)
     out = {}
@@ -61,13 +62,13 @@ def _listed(layout: DataLayout, asset: str, columns: list[str]) -> dict[tuple, s
             rel = getattr(r, c)
             if rel:
                 assert (base / rel).is_file(), f"{asset} lists {rel}, which is missing"
-                out[(int(r.frame_index), c)] = _sha(base / rel)
+                out[(int(r.frame_index), c, rel.split("/", 1)[-1])] = _sha(base / rel)
     return out
 
 
 def _new_generation(layout: DataLayout, asset: str, before: set[str]):
     base = layout.asset_dir(asset, SESSION)
-    return lambda: any(p.name not in before and p.name.startswith("g") and any(p.rglob("*.png"))
+    return lambda: any(p.name not in before and p.name.startswith("g") and any(f.is_file() for f in p.rglob("*"))
                        for p in base.iterdir())
 
 
@@ -75,7 +76,8 @@ def test_killed_while_writing_frames_or_masks_the_previous_outputs_survive(ci_co
     root = copy_root(ci_cohort_materialized, tmp_path / "data")
     layout = DataLayout(root)
     rng = np.random.default_rng(5)
-    for asset, columns in (("frames", ["color_path", "depth_path"]), ("bone_masks", ["mask_path"])):
+    for asset, columns in (("frames", ["color_path", "depth_path"]), ("inpainted_frames", ["path"]),
+                           ("bone_masks", ["mask_path"]), ("bone_point_clouds", ["path"])):
         good = _listed(layout, asset, columns)
         before = {p.name for p in layout.asset_dir(asset, SESSION).iterdir()}
         # killed while the new generation is being written, then at a random moment of the run
@@ -122,8 +124,8 @@ def test_a_changed_recording_is_reingested_not_mixed(ci_cohort_materialized, tmp
     assert len(frames) == len(s01)
     new = _listed(layout, "frames", ["color_path"])
     s01_dir = layout.asset_dir("frames", "s01")
-    assert {k: v for k, v in new.items()} == {(int(r.frame_index), "color_path"): _sha(s01_dir / r.color_path)
-                                              for r in s01.itertuples(index=False)}
+    assert new == {(int(r.frame_index), "color_path", r.color_path.split("/", 1)[-1]): _sha(s01_dir / r.color_path)
+                   for r in s01.itertuples(index=False)}
     assert new != other
     assert frames["color_path"].str.split("/").str[0].nunique() == 1       # one generation, the new one
     recording = pd.read_parquet(layout.table_path("recording", SESSION))

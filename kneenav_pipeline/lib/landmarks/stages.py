@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..atomic import Generation
 from ..errors import InputError
 from ..layout import DataLayout
 from ..pointcloud import aligned_depth
@@ -52,6 +53,7 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
 
     from ..recording import stream_intrinsics
     from ..registration.evaluation import bone_marker_poses, marker_model_transforms
+    from ..results import read_asset_table
     from ..segmentation.labels import read_mask_png
     from ..segmentation.stages import write_mask_png
 
@@ -64,7 +66,7 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
     label_of = dict(zip(propagated_labels["frame_index"].astype(int), propagated_labels["label_path"]))
     frames_dir, lab_dir = layout.asset_dir("frames", session), layout.asset_dir("propagated_labels", session)
     out_dir = layout.asset_dir("landmark_labels", session)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    gen = Generation.for_table(out_dir, read_asset_table(layout, "landmark_labels", session), "mask_path")
     rows = []
     for r in frames.itertuples(index=False):
         i, n = int(r.frame_index), int(r.color_frame_number)
@@ -79,7 +81,7 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
                 poses[b], source[b] = truth[n][0][b], "simulator"
         bits, views = label_frame(landmarks, paths, poses, labels, depth_mm, intr, params)
         name = f"{i:06d}.png"
-        write_mask_png(out_dir / name, bits)
+        write_mask_png(gen.dir / name, bits)
         truth_views = {}
         if truth is not None and n in truth:
             t_poses, t_mask = truth[n]
@@ -110,11 +112,7 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
             rows.append(row)
         if progress:
             progress(1)
-    keep = {f"{int(i):06d}.png" for i in frames["frame_index"]}
-    for f in out_dir.glob("*.png"):
-        if f.name not in keep:
-            f.unlink()
-    table = pd.DataFrame(rows)
+    table = gen.commit(pd.DataFrame(rows), "mask_path", legacy=tuple(f.name for f in out_dir.glob("[0-9]*.png")))
     summary = {"frames": len(frames), "landmarks": len(landmarks),
                "poses": {f"{b}/{src}": int(c) for (b, src), c in
                          table.drop_duplicates(["frame_index", "bone"]).groupby(["bone", "pose"]).size().items()},

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import atomic_path, prune_generations, start_generation
+from ..atomic import Generation, atomic_path
 from ..errors import InputError
 from ..layout import DataLayout
 from .labels import load_label, read_manual_labels, read_mask_png
@@ -61,6 +61,8 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     """
     import pandas as pd
 
+    from ..results import read_asset_table
+
     manual = read_manual_labels(layout.manual_labels_dir(session))
     if not manual:
         reason = f"session {session} has no manual labels in {layout.manual_labels_dir(session)}"
@@ -83,7 +85,7 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     result = train_model(train, cfg, vgg11_weights=vgg11_weights, device=device, log=log)
     truth = truth_masks(layout, session)
     out_dir = layout.asset_dir("propagated_labels", session)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    gen = Generation.for_table(out_dir, read_asset_table(layout, "propagated_labels", session), "label_path")
     rows = []
     order = sorted(path_of)
     for start in range(0, len(order), 16):
@@ -93,7 +95,7 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
             manual_mask = load_label(labelled[i]) if i in labelled else None
             final = manual_mask if manual_mask is not None else pred
             name = f"{i:06d}.png"
-            write_mask_png(out_dir / name, final)
+            write_mask_png(gen.dir / name, final)
             row = {"frame_index": i, "color_frame_number": number_of[i], "label_path": name,
                    "source": "manual" if manual_mask is not None else "propagated", "held_out": i in held,
                    "femur_px": int((final == 1).sum()), "tibia_px": int((final == 2).sum())}
@@ -102,11 +104,7 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
             if number_of[i] in truth:
                 row.update(_bone_scores(final, read_mask_png(truth[number_of[i]]), "truth_"))
             rows.append(row)
-    keep = {r["label_path"] for r in rows}
-    for f in out_dir.glob("*.png"):
-        if f.name not in keep:
-            f.unlink()
-    table = pd.DataFrame(rows)
+    table = gen.commit(pd.DataFrame(rows), "label_path", legacy=tuple(f.name for f in out_dir.glob("[0-9]*.png")))
     summary = {"manual_labels": len(manual), "trained_on": len(train), "held_out": len(held),
                "train_seconds": round(result.seconds, 1), "final_loss": result.history[-1]["loss"]}
     for col in [c for c in table.columns if c.startswith(("agree_iou", "truth_iou"))]:
@@ -141,7 +139,7 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
     out_dir = layout.asset_dir("bone_masks", session)
     (out_dir / "overlays").mkdir(parents=True, exist_ok=True)
     previous = read_asset_table(layout, "bone_masks", session)
-    gen_dir, gen, keep = start_generation(out_dir, None if previous is None else previous["mask_path"])
+    gen = Generation.for_table(out_dir, previous, "mask_path")
     path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
     order = sorted(path_of)
     show = set(np.unique(np.round(np.linspace(0, len(order) - 1, min(overlays, len(order)))).astype(int)).tolist()) \
@@ -152,14 +150,14 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
         imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
         for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size))):
             name = f"{i:06d}.png"
-            write_mask_png(gen_dir / name, pred)
+            write_mask_png(gen.dir / name, pred)
             n = number_of.get(i, -1)
             ref, kind = None, None
             if n in truth:
                 ref, kind = read_mask_png(truth[n]), "truth"
             elif n in manual:
                 ref, kind = load_label(manual[n]), "manual"
-            row = {"frame_index": i, "color_frame_number": n, "mask_path": f"{gen}/{name}",
+            row = {"frame_index": i, "color_frame_number": n, "mask_path": name,
                    "femur_px": int((pred == 1).sum()),
                    "tibia_px": int((pred == 2).sum()), "reference": kind}
             if ref is not None:
@@ -169,10 +167,8 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
                     cv2.imwrite(str(tmp), np.ascontiguousarray(overlay(rgb, pred, ref)[..., ::-1]))
             rows.append(row)
         log(f"{session}: {min(start + 16, len(order))}/{len(order)} frames segmented")
-    table = pd.DataFrame(rows)
-    # masks of the layout before generations (NNNNNN.png beside overlays/), once nothing lists them
-    stale = tuple(p.name for p in out_dir.glob("[0-9]*.png"))
-    prune_generations(out_dir, keep | {gen}, legacy=stale)
+    # masks of the layout before generations (NNNNNN.png beside overlays/) go once nothing lists them
+    table = gen.commit(pd.DataFrame(rows), "mask_path", legacy=tuple(p.name for p in out_dir.glob("[0-9]*.png")))
     if "iou_femur" in table:
         long = pd.concat([pd.DataFrame({"session": session, "bone": b, "iou": table[f"iou_{b}"],
                                         "dice": table[f"dice_{b}"]}) for b in ("femur", "tibia")])

@@ -1,0 +1,269 @@
+"""`kneenav bench throughput`: the per-session path on one machine, by executor and session length.
+
+Setup (not timed): a demo-preset cohort is simulated and materialized in full (two train subjects
+and a test subject, so the segmentation and landmark models are trained), unless ``--data`` names a
+root where that was done already; the root is copied to a scratch folder, never changed. Test
+sessions of the demo's test subject are then simulated at 1, 2 and 4 s (10, 20, 40 frames at 10 fps).
+
+Timed: every per-session asset (ingest through the session report) of each test session, as one
+Dagster run in a fresh process, with the multiprocess executor (each step its own process, as the
+UI and the daemon run them) and, as the baseline, the in-process executor (what ``kneenav
+materialize`` uses); repeats alternate between the two. Per run: wall time, and the peak of the
+summed RSS of the whole process tree (polled every 0.1 s). Per step (multiprocess runs): its time
+from the run's events and its own peak RSS (``process_peak_rss_mb`` of its materialization).
+
+The sizing table extrapolates to a full-size session (10 min at 10 fps = 6000 frames, 1920x1080
+color): per step, time = a + b * frames fitted over the three sizes, scaled by the pixel ratio
+for the steps that touch full-resolution pixels; memory is the measured peak where it does not
+grow with frames.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import date
+from pathlib import Path
+
+from kneenav_pipeline.lib.results import write_results_section
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "RESULTS.md"
+SIZES_S = (1.0, 2.0, 4.0)
+FULL_FRAMES = 6000                      # 10 min at 10 fps
+FULL_PIXELS = 1920 * 1080
+# steps whose work is per full-resolution pixel (decode, PNG writes, inpainting, point clouds);
+# the networks run at their fixed input size and the registration on subsampled clouds
+PIXEL_BOUND = ("frames", "marker_poses", "inpainted_frames", "bone_point_clouds", "session_report")
+
+
+def _partitioned_assets() -> list[str]:
+    from kneenav_pipeline.defs.runner import toposorted_asset_keys
+    from kneenav_pipeline.definitions import ALL_ASSETS
+
+    part = {k.to_user_string() for a in ALL_ASSETS if a.partitions_def is not None for k in a.keys}
+    return [k for k in toposorted_asset_keys() if k in part]
+
+
+def _trained(root: Path) -> bool:
+    tables = root / "out" / "tables"
+    return all((tables / a / "all.parquet").is_file() for a in ("segmentation_model", "landmark_model"))
+
+
+def _setup_root(data: str | None, scratch: Path, progress) -> Path:
+    """A trained demo root in ``scratch`` (copied from ``data`` when that one is trained)."""
+    root = scratch / "root"
+    if data and _trained(Path(data)):
+        progress(f"copying the trained root {data}")
+        shutil.copytree(data, root, symlinks=True)
+        return root
+    progress(f"no trained root given: running kneenav demo into {root} (about 11 minutes on 2 cores)")
+    subprocess.run([sys.executable, "-m", "kneenav_pipeline", "demo", "--data", str(root)], check=True,
+                   stdout=subprocess.DEVNULL)
+    return root
+
+
+def _add_test_sessions(root: Path, progress) -> dict[str, int]:
+    """Simulate the demo's test subject at each of SIZES_S into ``root``; returns {session: frames}."""
+    from kneenav_pipeline.config import load_stage_params
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.sim.cohort import subject_specs
+    from kneenav_pipeline.sim.session import build_manifest, simulate_session, write_preop
+
+    layout = DataLayout(root)
+    out = {}
+    for seconds in SIZES_S:
+        params = load_stage_params("simulate", "demo", overrides={"seconds": seconds})
+        spec = subject_specs(params, seed=0)[-1]          # the test subject of the demo cohort
+        key = f"t{int(round(seconds * 10)):03d}"
+        preop = write_preop(layout, spec)
+        res = simulate_session(layout, key, spec, params)
+        build_manifest(layout, key, spec, res.recording, preop, params)
+        out[key] = int(round(seconds * 10))
+        progress(f"simulated {key}: {seconds} s, {res.frames} source frames")
+    return out
+
+
+def _tree_rss_mb(proc) -> float:
+    import psutil
+
+    try:
+        procs = [proc, *proc.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0.0
+    total = 0
+    for p in procs:
+        try:
+            total += p.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total / 2**20
+
+
+def _timed_run(cmd: list[str], env: dict) -> tuple[float, float]:
+    """Run ``cmd``; returns (seconds, peak summed RSS of its process tree in MB)."""
+    import psutil
+
+    t0 = time.perf_counter()
+    popen = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = psutil.Process(popen.pid)
+    peak = 0.0
+    while popen.poll() is None:
+        peak = max(peak, _tree_rss_mb(proc))
+        time.sleep(0.1)
+    seconds = time.perf_counter() - t0
+    err = popen.stderr.read()
+    if popen.returncode != 0:
+        tail = "\n".join(err.strip().splitlines()[-15:])
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({popen.returncode}):\n{tail}")
+    return seconds, peak
+
+
+def _step_records(root: Path, run_id: str | None = None) -> dict[str, dict]:
+    """{run_id: {step: {"seconds", "rss_mb"}}} from the root's Dagster instance."""
+    from dagster import DagsterEventType, DagsterInstance
+
+    os.environ["DAGSTER_HOME"] = str(root / ".dagster")
+    with DagsterInstance.get() as instance:
+        runs = {}
+        for run in instance.get_runs():
+            if run_id and run.run_id != run_id:
+                continue
+            starts, steps = {}, {}
+            for e in instance.all_logs(run.run_id):
+                ev = e.dagster_event
+                if ev is None or not ev.step_key:
+                    continue
+                if ev.event_type == DagsterEventType.STEP_START:
+                    starts[ev.step_key] = e.timestamp
+                elif ev.event_type == DagsterEventType.STEP_SUCCESS and ev.step_key in starts:
+                    steps.setdefault(ev.step_key, {})["seconds"] = e.timestamp - starts[ev.step_key]
+                elif ev.event_type == DagsterEventType.ASSET_MATERIALIZATION:
+                    md = ev.event_specific_data.materialization.metadata
+                    if "process_peak_rss_mb" in md:
+                        steps.setdefault(ev.step_key, {})["rss_mb"] = float(md["process_peak_rss_mb"].value)
+            runs[run.run_id] = {"tags": dict(run.tags), "steps": steps}
+        return runs
+
+
+def _fit(frames, values):
+    import numpy as np
+
+    b, a = np.polyfit(np.asarray(frames, float), np.asarray(values, float), 1)
+    return float(a), float(b)
+
+
+def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS, data: str | None = None,
+        progress=print) -> str:
+    import numpy as np
+    import pandas as pd
+
+    scratch = Path(tempfile.mkdtemp(prefix="kneenav-throughput-"))
+    try:
+        root = _setup_root(data or os.environ.get("KNEENAV_DATA"), scratch, progress)
+        sessions = _add_test_sessions(root, progress)
+        assets = _partitioned_assets()
+        env = {**os.environ, "KNEENAV_DATA": str(root), "DAGSTER_HOME": str(root / ".dagster"),
+               "KNEENAV_PRESET": "demo", "KNEENAV_DEPLOYMENT": "local"}
+        from dagster import DagsterInstance
+
+        os.environ["DAGSTER_HOME"] = env["DAGSTER_HOME"]
+        with DagsterInstance.get() as instance:
+            instance.add_dynamic_partitions("sessions", list(sessions))
+        commands = {
+            "multiprocess": lambda s: [sys.executable, "-m", "dagster", "asset", "materialize", "-m",
+                                       "kneenav_pipeline.definitions", "--select", ",".join(assets),
+                                       "--partition", s],
+            "in-process": lambda s: [sys.executable, "-m", "kneenav_pipeline", "materialize", "--data", str(root),
+                                     "--preset", "demo", "--select", ",".join(assets), "--session", s],
+        }
+        rows = []
+        for rep in range(repeats):
+            for session, frames in sessions.items():
+                order = list(commands) if rep % 2 == 0 else list(commands)[::-1]
+                for executor in order:
+                    secs, peak = _timed_run(commands[executor](session), env)
+                    rows.append({"executor": executor, "session": session, "frames": frames, "repeat": rep,
+                                 "seconds": secs, "tree_peak_rss_mb": peak})
+                    progress(f"{executor} {session} ({frames} frames) repeat {rep + 1}/{repeats}: "
+                             f"{secs:.1f} s, peak {peak:.0f} MB")
+        runs = pd.DataFrame(rows)
+        step_rows = []
+        for rec in _step_records(root).values():
+            part = rec["tags"].get("dagster/partition")
+            if part not in sessions or rec["tags"].get("kneenav/cli") == "materialize":
+                continue                       # in-process runs: per-step RSS is the run's, not the step's
+            for step, v in rec["steps"].items():
+                step_rows.append({"session": part, "frames": sessions[part], "step": step, **v})
+        steps = pd.DataFrame(step_rows)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return _write(runs, steps, repeats, results)
+
+
+def _med_iqr(s, fmt="{:.1f}") -> str:
+    return f"{fmt.format(s.median())} ({fmt.format(s.quantile(.25))}-{fmt.format(s.quantile(.75))})"
+
+
+def _write(runs, steps, repeats: int, results: Path) -> str:
+    import pandas as pd
+
+    from kneenav_pipeline.config import load_stage_params
+
+    sensor = load_stage_params("simulate", "demo").sensor
+    pixel_ratio = FULL_PIXELS / (sensor.color_width * sensor.color_height)
+    lines = ["## Throughput and sizing (`kneenav bench throughput`)", "",
+             f"Command: `kneenav bench throughput --repeats {repeats}`; date {date.today()}; machine: "
+             f"{platform.machine()} with {os.cpu_count()} cores, Python {platform.python_version()}.",
+             f"Inputs: the demo-preset test subject simulated at {', '.join(f'{s:g}' for s in SIZES_S)} s "
+             f"({', '.join(str(int(s * 10)) for s in SIZES_S)} frames at 10 fps; {sensor.color_width}x"
+             f"{sensor.color_height} color), models trained by `kneenav demo`. Each run materializes every "
+             f"per-session asset of one session in a fresh process; {repeats} alternating repeats per executor.", "",
+             "### Per-session path by executor", ""]
+    table = []
+    for (executor, frames), g in runs.groupby(["executor", "frames"]):
+        table.append({"executor": executor, "frames": frames, "seconds, median (IQR)": _med_iqr(g["seconds"]),
+                      "frames/s": f"{frames / g['seconds'].median():.2f}",
+                      "peak RSS of all processes (MB), median (IQR)": _med_iqr(g["tree_peak_rss_mb"], "{:.0f}")})
+    lines += [pd.DataFrame(table).to_markdown(index=False), ""]
+    med = runs.groupby(["executor", "frames"])["seconds"].median().unstack(0)
+    if {"multiprocess", "in-process"} <= set(med.columns):
+        ratio = (med["in-process"] / med["multiprocess"]).round(2)
+        lines += ["Speed-up of the multiprocess executor over in-process, by frames: "
+                  + ", ".join(f"{f}: {r}x" for f, r in ratio.items()), ""]
+    cohort_s = runs[runs.executor == "multiprocess"].groupby("frames")["seconds"].median()
+    a, b = _fit(cohort_s.index, cohort_s.values)
+    lines += [f"Growth (multiprocess): {a:.1f} s per session + {b:.2f} s per frame (least squares over the sizes); "
+              f"a cohort of N sessions of F frames takes about N x ({a:.0f} + {b:.2f} F) s here.", "",
+              "### Per step (multiprocess runs): time and the step process's own peak RSS", ""]
+    per = []
+    for step, g in steps.groupby("step"):
+        row = {"step": step}
+        for frames, gg in g.groupby("frames"):
+            row[f"s @ {frames} fr"] = _med_iqr(gg["seconds"])
+        for frames, gg in g.groupby("frames"):
+            row[f"MB @ {frames} fr"] = f"{gg['rss_mb'].median():.0f}" if gg["rss_mb"].notna().any() else "-"
+        sec = g.groupby("frames")["seconds"].median()
+        sa, sb = _fit(sec.index, sec.values)
+        scale = pixel_ratio if step in PIXEL_BOUND else 1.0
+        row["full-size session, h (extrapolated)"] = f"{(sa + sb * FULL_FRAMES * scale) / 3600:.2f}"
+        mem = g.groupby("frames")["rss_mb"].median()
+        if mem.notna().all() and len(mem) > 1:
+            ma, mb = _fit(mem.index, mem.values)
+            row["MB growth per frame"] = f"{mb:.2f}"
+        per.append(row)
+    lines += [pd.DataFrame(per).to_markdown(index=False), "",
+              f"Extrapolation: per step, time = a + b x frames fitted over the three sizes, at {FULL_FRAMES} frames; "
+              f"steps that work on full-resolution pixels ({', '.join(PIXEL_BOUND)}) are scaled by the pixel ratio "
+              f"{pixel_ratio:.1f} (1920x1080 / demo color). The networks run at their fixed input size, the "
+              f"registration on subsampled clouds, so their per-frame cost does not scale with the color size. "
+              f"A step whose memory grows with frames holds per-frame data; the others stream.", ""]
+    md = "\n".join(lines)
+    write_results_section(results, "throughput", md)
+    return md
