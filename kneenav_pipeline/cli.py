@@ -19,7 +19,7 @@ from .lib.errors import KneeNavError
 from .lib.layout import resolve_data_root
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
-BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11, "throughput": 9}
+BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11, "throughput": 9, "bop": 10}
 
 
 def _common() -> argparse.ArgumentParser:
@@ -254,7 +254,7 @@ def cmd_config(args) -> int:
 
 
 BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence", "throughput"}
+BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence", "throughput", "bop"}
 
 
 def _load_bench(name: str):

@@ -18,8 +18,12 @@ def add_parsers(sub, common) -> None:
                    help="kneenav: the project's register; fpfh-ransac: the Open3D baseline on the same masks")
     p.add_argument("--model", default=None, help="mask network folder (--masks model): loaded when it holds a "
                                                  "checkpoint, else trained there (default: <out>.masknet)")
-    p.add_argument("--train-images", type=int, default=400, help="synthetic training images (default 400)")
-    p.add_argument("--epochs", type=int, default=8, help="training epochs of the mask network (default 8)")
+    p.add_argument("--train-images", type=int, default=300, help="synthetic training images (default 300)")
+    p.add_argument("--epochs", type=int, default=4, help="training epochs of the mask network (default 4)")
+    p.add_argument("--input-size", type=int, nargs=2, default=[192, 256], metavar=("H", "W"),
+                   help="network input size, multiples of 32 (default 192 256)")
+    p.add_argument("--backgrounds", default=None,
+                   help="folder of real photographs for the composites (default ../shared/data/rgbd)")
 
     p = sub.add_parser("bop-eval", parents=[common], help="score a BOP results CSV: AR_VSD, AR_MSSD, AR_MSPD")
     p.add_argument("--dataset", required=True)
@@ -45,8 +49,11 @@ def cmd_bop(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     model = Path(args.model) if args.model else out.with_suffix(".masknet")
+    from .lib.bop.pipeline import DEFAULT_BACKGROUNDS
+
     estimates, quality = run_bop(args.dataset, args.masks, args.method, model_dir=model,
-                                 train_images=args.train_images, epochs=args.epochs,
+                                 train_images=args.train_images, epochs=args.epochs, input_size=args.input_size,
+                                 backgrounds=Path(args.backgrounds) if args.backgrounds else DEFAULT_BACKGROUNDS,
                                  log=lambda m: print(f"bop: {m}", flush=True))
     print(f"wrote {write_results_csv(out, estimates)} ({len(estimates)} poses)")
     if args.masks == "model" and quality:

@@ -206,6 +206,30 @@ def test_kneenav_bop_oracle_then_bop_eval(box_dataset, tmp_path, capsys):
     assert float(line.split()[1]) >= 0.9 and "AR_MSSD 1.000" in line and "on 2 targets in 1 images" in line
     assert main(["bop-eval", "--dataset", str(root), "--results", str(out)]) == 0
     assert capsys.readouterr().out.splitlines()[0] == line       # the CSV scores as the estimates did
+def test_kneenav_bop_model_masks_trains_once_then_loads(box_dataset, tmp_path, capsys):
+    import cv2
+
+    from kneenav_pipeline.cli import main
+    from kneenav_pipeline.lib.segmentation.train import load_checkpoint
+
+    root, _ = box_dataset
+    bgs = tmp_path / "photos"
+    bgs.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        cv2.imwrite(str(bgs / f"{k}.png"), cv2.GaussianBlur(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), (0, 0), 3))
+    args = ["bop", "--dataset", str(root), "--masks", "model", "--out", str(tmp_path / "m.csv"), "--train-images", "6",
+            "--epochs", "1", "--input-size", "64", "96", "--backgrounds", str(bgs)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "training the mask network" in out and "mask IoU against the oracle masks" in out
+    net, cfg, meta = load_checkpoint(tmp_path / "m.masknet")
+    assert meta["obj_ids"] == [1, 2] and cfg.num_classes == 3 and meta["synthetic_images"] == 6
+    assert main(args) == 0                                  # the second run loads it
+    assert "training the mask network" not in capsys.readouterr().out
+    assert read_results_csv(tmp_path / "m.csv") is not None
+
+
 @pytest.mark.skipif(not LMO.is_dir(), reason="../shared/data/bop/lmo_sample is absent")
 def test_lmo_ground_truth_scores_one_and_a_shifted_pose_less():
     from kneenav_pipeline.lib.bop.evaluate import evaluate

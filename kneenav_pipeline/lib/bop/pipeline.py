@@ -21,8 +21,8 @@ def depth_images(ds: BopDataset) -> list[BopImage]:
     return [im for sid in ds.scene_ids() for im in ds.images(sid) if im.depth_path is not None]
 
 
-def train_mask_model(ds: BopDataset, models: dict[int, ObjectModel], out_dir: Path, *, images: int = 400,
-                     epochs: int = 8, input_size=(256, 320), backgrounds: Path = DEFAULT_BACKGROUNDS,
+def train_mask_model(ds: BopDataset, models: dict[int, ObjectModel], out_dir: Path, *, images: int = 300,
+                     epochs: int = 4, input_size=(192, 256), backgrounds: Path = DEFAULT_BACKGROUNDS,
                      device: str = "auto", log=print) -> Path:
     """Train a UNet11 (one class per object, in ``sorted(models)`` order, 0 = background) on
     ``images`` synthetic composites; saves the checkpoint in ``out_dir`` and returns it."""
@@ -91,7 +91,8 @@ def model_masks(img: BopImage, model, cfg, obj_ids: list[int]) -> tuple[dict[int
 
 
 def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_dir: Path | None = None,
-            train_images: int = 400, epochs: int = 8, log=print) -> tuple[list[Estimate], dict]:
+            train_images: int = 300, epochs: int = 4, input_size=(192, 256),
+            backgrounds: Path = DEFAULT_BACKGROUNDS, log=print) -> tuple[list[Estimate], dict]:
     """Estimate poses on every depth image of ``dataset``; returns (estimates, mask quality)."""
     from ..segmentation.train import load_checkpoint
 
@@ -108,7 +109,8 @@ def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_d
             raise InputError("--masks model needs a model folder (--model DIR)")
         if not (Path(model_dir) / "checkpoint.json").is_file():
             log(f"training the mask network into {model_dir} ({train_images} synthetic images, {epochs} epochs)")
-            train_mask_model(ds, models, Path(model_dir), images=train_images, epochs=epochs, log=log)
+            train_mask_model(ds, models, Path(model_dir), images=train_images, epochs=epochs, input_size=input_size,
+                             backgrounds=Path(backgrounds), log=log)
         net, cfg, meta = load_checkpoint(Path(model_dir))
         if sorted(meta.get("obj_ids", [])) != sorted(models):
             raise InputError(f"mask model {model_dir} was trained for objects {meta.get('obj_ids')}, "

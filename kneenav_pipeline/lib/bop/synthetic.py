@@ -93,7 +93,7 @@ def synthetic_image(models: list[ObjectModel], intr: Intrinsics, backgrounds: li
     """(rgb uint8 (H,W,3), label uint8 (H,W)) of one training image; label k+1 = ``models[k]``."""
     import cv2
 
-    n = int(rng.integers(3, min(6, len(models)) + 1))
+    n = int(rng.integers(min(3, len(models)), min(6, len(models)) + 1))
     pick = rng.choice(len(models), size=n, replace=False)
     poses = []
     for _ in pick:
