@@ -19,7 +19,7 @@ from .lib.errors import KneeNavError
 from .lib.layout import resolve_data_root
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
-BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11, "throughput": 9, "bop": 10}
+BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11, "throughput": 9, "bop": 10, "confidence-scene": 11}
 
 
 def _common() -> argparse.ArgumentParser:
@@ -254,17 +254,17 @@ def cmd_config(args) -> int:
 
 
 BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence", "throughput", "bop"}
+BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence", "throughput", "bop", "confidence-scene"}
 
 
 def _load_bench(name: str):
     """benchmarks/<name>.py of the source checkout (benchmarks are not part of the wheel)."""
     import importlib.util
 
-    path = BENCHES_DIR / f"{name}.py"
+    path = BENCHES_DIR / f"{name.replace('-', '_')}.py"
     if not path.is_file():
         raise KneeNavError(f"benchmark {path} not found: run kneenav bench from a source checkout")
-    spec = importlib.util.spec_from_file_location(f"kneenav_benchmarks_{name}", path)
+    spec = importlib.util.spec_from_file_location(f"kneenav_benchmarks_{name.replace('-', '_')}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

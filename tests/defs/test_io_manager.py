@@ -36,7 +36,11 @@ def test_parquet_io_manager_layout_and_atomicity(layout, dagster_instance):
     assert path.read_bytes() == good
     assert sorted(p.name for p in path.parent.iterdir()) == ["s01.parquet"]
 
-    assert materialize([unpartitioned], instance=dagster_instance, resources=io).success
+    result = materialize([unpartitioned], instance=dagster_instance, resources=io)
+    assert result.success
+    # every stored table records the step process's peak memory (the sizing in the README)
+    md = result.asset_materializations_for_node("segmentation_model")[0].metadata
+    assert 50 < md["process_peak_rss_mb"].value < 100_000 and md["children_peak_rss_mb"].value >= 0
     assert layout.table_path("segmentation_model").name == "all.parquet"
     assert layout.table_path("segmentation_model").exists()
 

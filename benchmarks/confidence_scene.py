@@ -1,0 +1,138 @@
+"""`kneenav bench confidence-scene`: the success test on the full simulated surgical scene.
+
+`kneenav bench confidence` calibrates on single-bone depth views. Here the hypotheses come from a
+materialized data root (``--data``, e.g. a `kneenav demo` root): for every other frame of every
+session, the registration stage's own cloud (the network's mask), the frame's aligned depth (leg,
+drapes, tissue, the other bone) and the simulator's true pose. Hypotheses per cloud: the pose
+``bone_registrations`` accepted or refused, ``register`` without tracking, ICP from the truth
+perturbed by 5-30 deg (twice), and ICP from the truth turned 180 deg about the viewing ray, the
+bone's long axis and their normal; each refined with depth as ``register`` does. Correct: within
+3 deg and 3 mm. Reported: precision and recall of the new test and of the thesis rule, and the
+wrong poses the new test accepts.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from kneenav_pipeline.lib.results import write_results_section
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "RESULTS.md"
+
+
+def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
+    import pandas as pd
+
+    from kneenav_pipeline.cli import _load_bench
+    from kneenav_pipeline.defs.registration import _truth
+    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.manifest import load_manifest
+    from kneenav_pipeline.lib.mesh import load_preop_meshes
+    from kneenav_pipeline.lib.pointcloud import aligned_depth
+    from kneenav_pipeline.lib.recording import stream_intrinsics
+    from kneenav_pipeline.lib.registration import (RegistrationParams, _icp, _prepare_scene, prepare_model,
+                                                   refine_with_depth, register)
+    from kneenav_pipeline.lib.registration.confidence import pose_evidence
+    from kneenav_pipeline.lib.registration.session import read_ply_points
+
+    conf = _load_bench("confidence")
+    layout = DataLayout(root)
+    prm = RegistrationParams()
+    rng = np.random.default_rng(0)
+    rows = []
+    for s in layout.session_keys():
+        def table(asset):
+            return pd.read_parquet(layout.table_path(asset, s))
+
+        frames, rec, clouds, regs = table("frames"), table("recording"), table("bone_point_clouds"), \
+            table("bone_registrations")
+        meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
+        models = {b: prepare_model(m, prm) for b, m in meshes.items()}
+        truth = _truth(layout, s, frames)
+        intr = stream_intrinsics(rec, "color")
+        depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
+        accepted = {(int(r.frame_index), r.bone): np.asarray(r.T_cam_model).reshape(4, 4)
+                    for r in regs.itertuples() if r.T_cam_model is not None}
+        for k in sorted(clouds["frame_index"].unique())[::every]:
+            depth = aligned_depth(layout.asset_dir("frames", s), depth_path.get(int(k), ""), rec)
+            for r in clouds[(clouds["frame_index"] == k) & (clouds["path"] != "")].itertuples():
+                pts, normals = read_ply_points(layout.asset_dir("bone_point_clouds", s) / r.path)
+                G, centre, model = truth[(int(k), r.bone)], pts.mean(axis=0), models[r.bone]
+                scene_pts, _ = _prepare_scene(pts, None, prm.voxel_mm)
+
+                def refined(T0):
+                    return refine_with_depth(_icp(scene_pts, model, T0, prm), pts, model, depth, intr, prm)
+
+                cands = [("bone_registrations", accepted.get((int(k), r.bone))),
+                         ("register", register(pts, meshes[r.bone], scene_normals=normals, params=prm,
+                                               depth_mm=depth, intrinsics=intr).T_scene_model)]
+                for _ in range(2):
+                    R = conf._rot(rng.normal(size=3), rng.uniform(5, 30))
+                    cands.append(("perturbed+ICP", refined(conf._about(G, R, centre, rng.normal(0, 6, 3)))))
+                ray = centre / np.linalg.norm(centre)
+                for name, axis in (("flipped about the ray", ray), ("flipped about the long axis", G[:3, 2]),
+                                   ("flipped about their normal", np.cross(ray, G[:3, 2]))):
+                    cands.append((name, refined(conf._about(G, conf._rot(axis, 180), centre))))
+                for source, T in cands:
+                    if T is None:
+                        continue
+                    ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth, intr=intr)
+                    rot, trans = rotation_error_deg(T[:3, :3], G[:3, :3]), translation_error_mm(T, G, centre)
+                    rows.append({"session": s, "frame": int(k), "bone": r.bone, "source": source, "rot_err_deg": rot,
+                                 "trans_err_mm": trans, "correct": rot <= 3.0 and trans <= 3.0,
+                                 "support": ev.support, "violation_ratio": ev.violation_ratio,
+                                 "consistent_ratio": ev.consistent_ratio, "tested_pixels": ev.tested_pixels,
+                                 "accepted": ev.accepted})
+        progress(f"{s}: {len(rows)} hypotheses so far")
+    return rows
+
+
+def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS, data: str | None = None,
+        progress=print) -> str:
+    import pandas as pd
+
+    from kneenav_pipeline.cli import _load_bench
+    from kneenav_pipeline.lib.errors import InputError
+
+    root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
+    if not (root / "out" / "tables" / "bone_registrations").is_dir():
+        raise InputError(f"{root} has no bone_registrations: run kneenav demo (or materialize) there first")
+    conf = _load_bench("confidence")
+    t0 = time.perf_counter()
+    df = pd.DataFrame(scene_hypotheses(root, progress=progress))
+    correct = df["correct"].to_numpy()
+    table = []
+    for rule, acc in (("thesis (>= 80 % within 2 mm)", df["support"].to_numpy() >= 0.8),
+                      ("free space + support (defaults)", df["accepted"].to_numpy())):
+        p, r = conf._pr(acc, correct)
+        table.append({"rule": rule, "hypotheses": len(df), "correct": int(correct.sum()), "accepted": int(acc.sum()),
+                      "precision": p, "recall": r, "wrong accepted": int((acc & ~correct).sum())})
+    by_source = []
+    for source, d in df.groupby("source", sort=False):
+        p, r = conf._pr(d["accepted"].to_numpy(), d["correct"].to_numpy())
+        by_source.append({"hypotheses from": source, "n": len(d), "correct": int(d["correct"].sum()),
+                          "accepted": int(d["accepted"].sum()), "precision": p, "recall": r})
+    wrong = df[df["accepted"] & ~df["correct"]]
+    wrong_tab = wrong[["session", "frame", "source", "rot_err_deg", "trans_err_mm", "support", "violation_ratio",
+                       "consistent_ratio"]]
+    lines = ["## Registration success test on full simulated scenes (`kneenav bench confidence-scene`)", "",
+             f"Command: `kneenav --data {root} bench confidence-scene`; date {date.today()}; machine: "
+             f"{platform.machine()} with {os.cpu_count()} cores; {time.perf_counter() - t0:.0f} s.",
+             f"Inputs: every other frame of the {df['session'].nunique()} sessions of {root}: the registration "
+             f"stage's clouds ({', '.join(sorted(df['bone'].unique()))}; the bones the network segmented) with "
+             "the frame's depth and the simulator's truth; hypotheses as in the module docstring.", "",
+             pd.DataFrame(table).to_markdown(index=False, floatfmt=".3f"), "",
+             pd.DataFrame(by_source).to_markdown(index=False, floatfmt=".3f"), "",
+             "Wrong poses the new test accepts:", "", wrong_tab.to_markdown(index=False, floatfmt=".3f")
+             if len(wrong_tab) else "none", ""]
+    md = "\n".join(lines)
+    write_results_section(results, "confidence-scene", md)
+    return md
