@@ -110,18 +110,20 @@ def _timed_run(cmd: list[str], env: dict) -> tuple[float, float]:
     """Run ``cmd``; returns (seconds, peak summed RSS of its process tree in MB)."""
     import psutil
 
-    t0 = time.perf_counter()
-    popen = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    proc = psutil.Process(popen.pid)
-    peak = 0.0
-    while popen.poll() is None:
-        peak = max(peak, _tree_rss_mb(proc))
-        time.sleep(0.1)
-    seconds = time.perf_counter() - t0
-    err = popen.stderr.read()
-    if popen.returncode != 0:
-        tail = "\n".join(err.strip().splitlines()[-15:])
-        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({popen.returncode}):\n{tail}")
+    # the log goes to a file: a pipe nobody reads while the run lasts fills up and blocks Dagster
+    with tempfile.TemporaryFile(mode="w+") as log:
+        t0 = time.perf_counter()
+        popen = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+        proc = psutil.Process(popen.pid)
+        peak = 0.0
+        while popen.poll() is None:
+            peak = max(peak, _tree_rss_mb(proc))
+            time.sleep(0.1)
+        seconds = time.perf_counter() - t0
+        if popen.returncode != 0:
+            log.seek(0)
+            tail = "\n".join(log.read().strip().splitlines()[-15:])
+            raise RuntimeError(f"{' '.join(cmd[:4])} ... failed ({popen.returncode}):\n{tail}")
     return seconds, peak
 
 
@@ -204,6 +206,9 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         steps = pd.DataFrame(step_rows)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
+    # the measurements themselves, so the tables can be re-derived without re-running
+    runs.to_csv(Path(results).parent / "throughput_runs.csv", index=False)
+    steps.to_csv(Path(results).parent / "throughput_steps.csv", index=False)
     return _write(runs, steps, repeats, results)
 
 
@@ -251,6 +256,7 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
             row[f"MB @ {frames} fr"] = f"{gg['rss_mb'].median():.0f}" if gg["rss_mb"].notna().any() else "-"
         sec = g.groupby("frames")["seconds"].median()
         sa, sb = _fit(sec.index, sec.values)
+        sb = max(sb, 0.0)                   # a negative slope is noise: no growth with frames
         scale = pixel_ratio if step in PIXEL_BOUND else 1.0
         row["full-size session, h (extrapolated)"] = f"{(sa + sb * FULL_FRAMES * scale) / 3600:.2f}"
         mem = g.groupby("frames")["rss_mb"].median()
