@@ -8,8 +8,9 @@ inference steps request one ``nvidia.com/gpu`` each and share the ``gpu`` concur
 daemon never starts more GPU steps than the pool's limit (set in the Helm values), whatever the
 executor.
 
-The sizes below are starting points for a full-size session (1920x1080 color, ~10 min at 10 fps
-after subsampling); see the README's sizing table for how they were derived.
+The sizes below are for a full-size session (1920x1080 color, ~10 min at 10 fps after
+subsampling), from the per-step peaks that ``kneenav bench throughput`` measures; see the
+README's sizing table.
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ GPU_ASSETS = ("propagated_labels", "segmentation_search", "segmentation_model", 
               "landmark_predictions")
 
 # (cpu request, memory request/limit) per step kind
-_SIZES = {"gpu": ("4", "16Gi"), "cpu_heavy": ("2", "8Gi"), "light": ("1", "2Gi")}
+# measured peaks at 640x360 (kneenav bench throughput): 0.2-0.9 GB per step, flat in the number of
+# frames; full resolution multiplies the pixel buffers ~9x. GPU: training at the full configuration.
+_SIZES = {"gpu": ("4", "16Gi"), "cpu_heavy": ("2", "4Gi"), "light": ("1", "1Gi")}
 _CPU_HEAVY = ("frames", "inpainted_frames", "bone_point_clouds", "bone_registrations", "landmark_labels",
               "session_report", "registration_evaluation", "marker_poses")
 

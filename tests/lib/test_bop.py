@@ -206,6 +206,32 @@ def test_kneenav_bop_oracle_then_bop_eval(box_dataset, tmp_path, capsys):
     assert float(line.split()[1]) >= 0.9 and "AR_MSSD 1.000" in line and "on 2 targets in 1 images" in line
     assert main(["bop-eval", "--dataset", str(root), "--results", str(out)]) == 0
     assert capsys.readouterr().out.splitlines()[0] == line       # the CSV scores as the estimates did
+def test_synthetic_composites_label_the_front_most_object(box_dataset, tmp_path):
+    import cv2
+    import trimesh
+
+    from kneenav_pipeline.lib.bop.estimate import ObjectModel, load_models
+    from kneenav_pipeline.lib.bop.synthetic import render_scene, write_training_set
+    from kneenav_pipeline.lib.registration.confidence import mesh_raycaster
+
+    root, _ = box_dataset
+    models = list(load_models(BopDataset(root), [1, 2]).values())
+    cube = trimesh.creation.box(extents=(50, 50, 50))
+    models.append(ObjectModel(3, cube, mesh_raycaster(cube.vertices, cube.faces), trimesh.bounds.corners(cube.bounds)))
+    # the cube in front of object 1: the overlap is labelled as the cube (the nearer one)
+    near, far = _T(t=(0, 0, 400)), _T(t=(0, 0, 700))
+    rgb, index, depth = render_scene([models[0], models[2]], [far, near], INTR, np.array([0, 0, -1.0]))
+    assert index[120, 160] == 1 and depth[120, 160] == pytest.approx(375.0, abs=0.5)
+    assert (index == 0).any() and 0.3 < rgb[index == 1].mean() < 1.0
+    bgs = tmp_path / "photos"
+    bgs.mkdir()
+    cv2.imwrite(str(bgs / "a.png"), np.full((120, 160, 3), 90, np.uint8))
+    samples = write_training_set(models, INTR, [bgs / "a.png"], tmp_path / "syn", count=4)
+    labels = np.stack([s.label for s in samples])
+    assert labels.shape == (4, INTR.height, INTR.width) and labels.max() == 3     # class ids 1..3, beyond 2
+    assert all(Path(s.image).is_file() for s in samples)
+
+
 def test_kneenav_bop_model_masks_trains_once_then_loads(box_dataset, tmp_path, capsys):
     import cv2
 

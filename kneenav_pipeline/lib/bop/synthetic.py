@@ -119,7 +119,8 @@ def synthetic_image(models: list[ObjectModel], intr: Intrinsics, backgrounds: li
 
 def write_training_set(models: list[ObjectModel], intr: Intrinsics, backgrounds: list[Path], out_dir: str | Path,
                        count: int, seed: int = 0, progress=None) -> list:
-    """``count`` synthetic images and labels as PNG under ``out_dir``; returns training Samples."""
+    """``count`` synthetic images as PNG under ``out_dir``; returns training Samples whose labels
+    are the arrays (class ids up to the number of objects, which the bone-label PNG reader refuses)."""
     import cv2
 
     from ..atomic import atomic_path
@@ -130,13 +131,11 @@ def write_training_set(models: list[ObjectModel], intr: Intrinsics, backgrounds:
     rng = np.random.default_rng(seed)
     samples = []
     for k in range(count):
-        img_path, lab_path = out_dir / f"{k:05d}_rgb.png", out_dir / f"{k:05d}_label.png"
+        img_path = out_dir / f"{k:05d}_rgb.png"
         rgb, label = synthetic_image(models, intr, backgrounds, rng)
         with atomic_path(img_path) as tmp:
             cv2.imwrite(str(tmp), rgb[..., ::-1])
-        with atomic_path(lab_path) as tmp:
-            cv2.imwrite(str(tmp), label)
-        samples.append(Sample(img_path, lab_path, f"synthetic/{k}"))
+        samples.append(Sample(img_path, label, f"synthetic/{k}"))
         if progress and ((k + 1) % 50 == 0 or k + 1 == count):
             progress(f"synthetic images: {k + 1}/{count}")
     return samples
