@@ -89,22 +89,69 @@ def mask_points(depth_mm: np.ndarray, mask: np.ndarray, intr: Intrinsics, erode_
     return np.stack([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z], axis=1)
 
 
+def registration_params():
+    """``register``'s parameters for BOP objects and a Kinect-class sensor."""
+    from ..registration import RegistrationParams
+
+    return RegistrationParams(voxel_mm=BOP_VOXEL_MM, model_spacing_mm=BOP_VOXEL_MM, inlier_threshold_mm=BOP_INLIER_MM,
+                              sensor_sigma_mm=3.0, band_mm=(20.0, 80.0), min_points=MIN_MASK_POINTS)
+
+
+def prepare_registration(models: dict[int, ObjectModel], method: str) -> float:
+    """Build each model's search structures once (``kneenav``: pair table and trees;
+    ``fpfh-ransac``: model features), offline, as BOP's timing rule excludes model
+    preprocessing; returns the seconds spent."""
+    from ..registration import prepare_model
+
+    t0 = time.perf_counter()
+    for m in models.values():
+        if method == "kneenav":
+            prepare_model(m.mesh, registration_params())
+        else:
+            fpfh_model(m)
+    return time.perf_counter() - t0
+
+
 def register_kneenav(points: np.ndarray, model: ObjectModel, depth_mm: np.ndarray, intr: Intrinsics):
     """(T_cam_model, score) by the project's ``register`` (2 point+normal sets, robust ICP, depth
     refinement); score = depth-confirmed share of the visible model x support."""
     from ..pointcloud import clean_cloud
-    from ..registration import RegistrationParams, register
+    from ..registration import register
     from ..registration.confidence import ConfidenceParams
 
     pts, normals = clean_cloud(points, normal_radius_mm=3 * BOP_VOXEL_MM)
-    prm = RegistrationParams(voxel_mm=BOP_VOXEL_MM, model_spacing_mm=BOP_VOXEL_MM, inlier_threshold_mm=BOP_INLIER_MM,
-                             sensor_sigma_mm=3.0, band_mm=(20.0, 80.0), min_points=MIN_MASK_POINTS)
+    prm = registration_params()
     conf = ConfidenceParams(inlier_threshold_mm=BOP_INLIER_MM, tol_mm=6.0, sensor_sigma_mm=3.0)
     reg = register(pts, model.mesh, scene_normals=normals, params=prm, depth_mm=depth_mm, intrinsics=intr,
                    confidence=conf)
     ev = reg.evidence
     score = float(reg.inlier_ratio * (ev.consistent_ratio if ev is not None else 1.0))
     return reg.T_scene_model, score
+
+
+def _fpfh_prepare(pc, voxel: float):
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    pc = pc.voxel_down_sample(voxel)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+    return pc, reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+
+
+_FPFH_MODELS: dict[int, tuple] = {}
+
+
+def fpfh_model(model: ObjectModel, seed: int = 0):
+    """The baseline's model side (20000 surface samples, downsampled, FPFH), once per object."""
+    import open3d as o3d
+
+    key = id(model.mesh)
+    if key not in _FPFH_MODELS:
+        o3d.utility.random.seed(seed)
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(model.mesh.vertices, float)),
+                                         o3d.utility.Vector3iVector(np.asarray(model.mesh.faces, np.int32)))
+        _FPFH_MODELS[key] = _fpfh_prepare(mesh.sample_points_uniformly(20000), BOP_VOXEL_MM)
+    return _FPFH_MODELS[key]
 
 
 def register_fpfh_ransac(points: np.ndarray, model: ObjectModel, seed: int = 0):
@@ -114,19 +161,10 @@ def register_fpfh_ransac(points: np.ndarray, model: ObjectModel, seed: int = 0):
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    o3d.utility.random.seed(seed)
     voxel = BOP_VOXEL_MM
-
-    def prep(pc):
-        pc = pc.voxel_down_sample(voxel)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
-        return pc, reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
-
-    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(model.mesh.vertices, float)),
-                                     o3d.utility.Vector3iVector(np.asarray(model.mesh.faces, np.int32)))
-    src, f_src = prep(mesh.sample_points_uniformly(20000))
-    scene = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    dst, f_dst = prep(scene)
+    src, f_src = fpfh_model(model, seed)
+    o3d.utility.random.seed(seed)
+    dst, f_dst = _fpfh_prepare(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)), voxel)
     dst.orient_normals_towards_camera_location(np.zeros(3))
     result = reg.registration_ransac_based_on_feature_matching(
         src, dst, f_src, f_dst, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import InputError
 from .dataset import BopDataset, BopImage
-from .estimate import ObjectModel, estimate_image, load_models, oracle_masks
+from .estimate import ObjectModel, estimate_image, load_models, oracle_masks, prepare_registration
 from .results import Estimate
 
 DEFAULT_BACKGROUNDS = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "rgbd"
@@ -115,6 +115,8 @@ def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_d
         if sorted(meta.get("obj_ids", [])) != sorted(models):
             raise InputError(f"mask model {model_dir} was trained for objects {meta.get('obj_ids')}, "
                              f"the dataset has {sorted(models)}")
+    log(f"model preparation ({method}, once per object; not in the per-image time): "
+        f"{prepare_registration(models, method):.1f} s")
     estimates, quality = [], {}
     for n, img in enumerate(images):
         depth = img.depth_mm()

@@ -112,7 +112,7 @@ def prepare_model(model_mesh, params: RegistrationParams = RegistrationParams())
         pts, nrm = _sample_model(mesh, params.model_spacing_mm, params.seed)
         table = P.build_pair_table(pts, nrm, tuple(params.band_mm))
         dense, _ = _sample_model(mesh, 1.0, params.seed + 1)
-        if len(_MODEL_CACHE) >= 8:
+        if len(_MODEL_CACHE) >= 16:         # e.g. the 8 objects of a BOP scene, or many sessions' bones
             _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
         from .confidence import mesh_raycaster
 
