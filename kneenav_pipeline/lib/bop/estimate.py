@@ -138,14 +138,16 @@ def _fpfh_prepare(pc, voxel: float):
     return pc, reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
 
 
-_FPFH_MODELS: dict[int, tuple] = {}
+_FPFH_MODELS: dict[str, tuple] = {}
 
 
 def fpfh_model(model: ObjectModel, seed: int = 0):
     """The baseline's model side (20000 surface samples, downsampled, FPFH), once per object."""
+    import hashlib
+
     import open3d as o3d
 
-    key = id(model.mesh)
+    key = hashlib.sha1(np.ascontiguousarray(model.mesh.vertices, np.float64).tobytes()).hexdigest()
     if key not in _FPFH_MODELS:
         o3d.utility.random.seed(seed)
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(model.mesh.vertices, float)),
