@@ -54,14 +54,13 @@ class BopImage:
     gt: list[GtInstance] = field(default_factory=list)
     rgb_path: Path | None = None
     depth_path: Path | None = None
+    width: int = 640                 # px, from the image files (else camera.json)
+    height: int = 480
 
     @property
     def intrinsics(self) -> Intrinsics:
         return Intrinsics(self.width, self.height, float(self.K[0, 0]), float(self.K[1, 1]), float(self.K[0, 2]),
                           float(self.K[1, 2]))
-
-    width: int = 640
-    height: int = 480
 
     def depth_mm(self) -> np.ndarray | None:
         """(H,W) float32 depth in mm (0 = no measurement), or None when the image has no depth."""
