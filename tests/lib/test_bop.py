@@ -205,7 +205,8 @@ def test_kneenav_bop_oracle_then_bop_eval(box_dataset, tmp_path, capsys):
     line = next(x for x in printed.splitlines() if x.startswith("AR "))
     assert float(line.split()[1]) >= 0.9 and "AR_MSSD 1.000" in line and "on 2 targets in 1 images" in line
     assert main(["bop-eval", "--dataset", str(root), "--results", str(out)]) == 0
-    assert capsys.readouterr().out.splitlines()[0] == line       # the CSV scores as the estimates did
+    # the CSV scores as the estimates did (its time column is rounded to 0.1 ms)
+    assert capsys.readouterr().out.splitlines()[0].rsplit(";", 1)[0] == line.rsplit(";", 1)[0]
 def test_synthetic_composites_label_the_front_most_object(box_dataset, tmp_path):
     import cv2
     import trimesh
