@@ -18,8 +18,9 @@ def add_parsers(sub, common) -> None:
                    help="kneenav: the project's register; fpfh-ransac: the Open3D baseline on the same masks")
     p.add_argument("--model", default=None, help="mask network folder (--masks model): loaded when it holds a "
                                                  "checkpoint, else trained there (default: <out>.masknet)")
-    p.add_argument("--train-images", type=int, default=300, help="synthetic training images (default 300)")
-    p.add_argument("--epochs", type=int, default=4, help="training epochs of the mask network (default 4)")
+    p.add_argument("--train-images", type=int, default=400, help="synthetic training images (default 400)")
+    p.add_argument("--epochs", type=int, default=8, help="training epochs of the mask network (default 8; "
+                                                          "about 30 min on 2 CPU cores)")
     p.add_argument("--input-size", type=int, nargs=2, default=[192, 256], metavar=("H", "W"),
                    help="network input size, multiples of 32 (default 192 256)")
     p.add_argument("--backgrounds", default=None,

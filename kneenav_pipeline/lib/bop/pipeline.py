@@ -21,8 +21,8 @@ def depth_images(ds: BopDataset) -> list[BopImage]:
     return [im for sid in ds.scene_ids() for im in ds.images(sid) if im.depth_path is not None]
 
 
-def train_mask_model(ds: BopDataset, models: dict[int, ObjectModel], out_dir: Path, *, images: int = 300,
-                     epochs: int = 4, input_size=(192, 256), backgrounds: Path = DEFAULT_BACKGROUNDS,
+def train_mask_model(ds: BopDataset, models: dict[int, ObjectModel], out_dir: Path, *, images: int = 400,
+                     epochs: int = 8, input_size=(192, 256), backgrounds: Path = DEFAULT_BACKGROUNDS,
                      device: str = "auto", log=print) -> Path:
     """Train a UNet11 (one class per object, in ``sorted(models)`` order, 0 = background) on
     ``images`` synthetic composites; saves the checkpoint in ``out_dir`` and returns it."""
@@ -91,7 +91,7 @@ def model_masks(img: BopImage, model, cfg, obj_ids: list[int]) -> tuple[dict[int
 
 
 def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_dir: Path | None = None,
-            train_images: int = 300, epochs: int = 4, input_size=(192, 256),
+            train_images: int = 400, epochs: int = 8, input_size=(192, 256),
             backgrounds: Path = DEFAULT_BACKGROUNDS, log=print) -> tuple[list[Estimate], dict]:
     """Estimate poses on every depth image of ``dataset``; returns (estimates, mask quality)."""
     from ..segmentation.train import load_checkpoint
