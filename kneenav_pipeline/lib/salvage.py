@@ -195,7 +195,15 @@ class SalvagedDb3:
     def __init__(self, path: Path, typestore) -> None:
         self.path, self._typestore = Path(path), typestore
         self._tmpdir = tempfile.mkdtemp(prefix="kneenav-salvage-")
-        copy = Path(self._tmpdir) / "recording.db3"
+        self._db = None
+        try:
+            self._open(Path(self._tmpdir) / "recording.db3")
+        except BaseException:
+            self.close()            # a file too damaged to open must not leave its copy behind
+            raise
+
+    def _open(self, copy: Path) -> None:
+        path = self.path
         with open(path, "rb") as src:
             header = bytearray(src.read(100))
             (page_size,) = struct.unpack(">H", header[16:18])
@@ -237,5 +245,6 @@ class SalvagedDb3:
         return self._typestore.deserialize_cdr(raw, msgtype)
 
     def close(self) -> None:
-        self._db.close()
+        if self._db is not None:
+            self._db.close()
         shutil.rmtree(self._tmpdir, ignore_errors=True)
