@@ -84,9 +84,7 @@ def mask_points(depth_mm: np.ndarray, mask: np.ndarray, intr: Intrinsics, erode_
     m = mask.astype(np.uint8)
     if erode_px:
         m = cv2.erode(m, np.ones((2 * erode_px + 1,) * 2, np.uint8))
-    v, u = np.nonzero((m > 0) & (depth_mm > 0))
-    z = depth_mm[v, u].astype(float)
-    return np.stack([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z], axis=1)
+    return intr.backproject(depth_mm)[(m > 0) & (depth_mm > 0)]
 
 
 def registration_params():

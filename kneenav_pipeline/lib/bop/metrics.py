@@ -41,15 +41,10 @@ def mssd(T_est: np.ndarray, T_gt: np.ndarray, points_model: np.ndarray, symmetri
     return float(min(np.linalg.norm(est - _apply(T_gt @ S, points_model), axis=1).max() for S in symmetries))
 
 
-def project(intr: Intrinsics, pts_cam: np.ndarray) -> np.ndarray:
-    z = np.where(np.abs(pts_cam[:, 2]) < 1e-9, 1e-9, pts_cam[:, 2])
-    return np.stack([intr.fx * pts_cam[:, 0] / z + intr.ppx, intr.fy * pts_cam[:, 1] / z + intr.ppy], axis=1)
-
-
 def mspd(T_est: np.ndarray, T_gt: np.ndarray, points_model: np.ndarray, symmetries, intr: Intrinsics) -> float:
     """Maximum Symmetry-aware Projection Distance (px)."""
-    est = project(intr, _apply(T_est, points_model))
-    return float(min(np.linalg.norm(est - project(intr, _apply(T_gt @ S, points_model)), axis=1).max()
+    est = intr.project(_apply(T_est, points_model))
+    return float(min(np.linalg.norm(est - intr.project(_apply(T_gt @ S, points_model)), axis=1).max()
                      for S in symmetries))
 
 
