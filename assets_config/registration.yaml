@@ -15,3 +15,4 @@ success_test:                    # Registration.success (the thesis rule stays a
   tol_mm: 1.5                    # + 2 sigma(z) of the 5x5-median depth
   silhouette_margin_px: 2
   max_incidence_deg: 70.0
+  max_rival_ratio: 0.9           # refuse when a distinct pose has 90 % of the pose's depth-confirmed pixels (rivals.py)

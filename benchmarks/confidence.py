@@ -8,7 +8,8 @@ hypotheses per view: the output of ``register`` itself, robust ICP from the true
 5-30 deg and up to 15 mm (local minima: wrong poses with high inlier ratios), and ICP from the true
 pose flipped 180 deg about the viewing axis; each refined with the depth image as ``register``
 does (``refine_with_depth``). A hypothesis is correct within 3 deg and 3 mm (translation at the
-cloud's centroid).
+cloud's centroid). For every hypothesis the free-space test accepts, the strongest distinct rival
+(``lib/registration/rivals.py``) gives the margin ``rival_ratio``.
 
 The views are split in two: the thresholds of the new test (support floor, free-space violation
 limit, depth-confirmed surface floor) are chosen on the calibration half (highest recall with
@@ -33,6 +34,7 @@ RESULTS = REPO / "benchmarks" / "RESULTS.md"
 SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
 LEAKS = (0.0, 0.1, 0.2, 0.3, 0.4)
 PATCHES = (np.inf, 30.0, 20.0)
+RIVAL_SWEEP = (0.8, 0.85, 0.9, 0.95, 1.0)
 
 
 def _meshes(seed: int):
@@ -83,7 +85,8 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
     from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
     from kneenav_pipeline.lib.registration import (RegistrationParams, _icp, _prepare_scene, prepare_model,
                                                    refine_with_depth, register)
-    from kneenav_pipeline.lib.registration.confidence import mesh_raycaster, pose_evidence
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, mesh_raycaster, pose_evidence
+    from kneenav_pipeline.lib.registration.rivals import strongest_rival
     from kneenav_pipeline.sim.views import render_depth_view
 
     import trimesh
@@ -122,6 +125,9 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
                     for source, T in cands:
                         ev = pose_evidence(T, v.points_mm, rc, bbox, model.dense_tree, depth_mm=v.depth_mm,
                                            intr=v.intr)
+                        # the margin to the strongest distinct rival, for the poses the free-space test accepts
+                        rival = (strongest_rival(T, ev, v.points_mm, scene_pts, model, prm, ConfidenceParams(),
+                                                 depth_mm=v.depth_mm, intr=v.intr) if ev.accepted else None)
                         rot = rotation_error_deg(T[:3, :3], v.T_cam_model[:3, :3])
                         trans = translation_error_mm(T, v.T_cam_model, centre)
                         rows.append({"mesh": name, "view": f"{m_i}-{view_id}", "half": view_id % 2, "leak": leak,
@@ -130,6 +136,7 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
                                      "violation_ratio": ev.violation_ratio, "consistent_ratio": ev.consistent_ratio,
                                      "residual_mm": ev.residual_mm,
                                      "tested_pixels": ev.tested_pixels, "T": T.ravel().tolist(),
+                                     "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
                                      "centre": centre.tolist()})
                     view_id += 1
         progress(f"{name}: {view_id} views, {len(rows)} hypotheses so far")
@@ -149,6 +156,29 @@ def accept(df, s: float, v: float, c: float, min_tested: int = 50) -> np.ndarray
             & (df["consistent_ratio"].to_numpy() >= c) & (df["tested_pixels"].to_numpy() >= min_tested))
 
 
+def accept_unrivalled(df, s: float, v: float, c: float, r: float) -> np.ndarray:
+    """:func:`accept`, and no distinct rival with ``r`` or more of the pose's confirmed pixels
+    (``rival_ratio``; NaN = not computed, counted as no rival)."""
+    return accept(df, s, v, c) & (df["rival_ratio"].fillna(0.0).to_numpy() < r)
+
+
+def rival_sweep(df, s: float, v: float, c: float, leaks=(0.2, None)) -> "pd.DataFrame":
+    """Precision and recall with the rival margin at several ratios (inf = off), at each of ``leaks``
+    (None = all rows)."""
+    import pandas as pd
+
+    rows = []
+    for r in RIVAL_SWEEP + (np.inf,):
+        row = {"refuse when a rival has >= this share": "off" if np.isinf(r) else f"{r:.2f}"}
+        for leak in leaks:
+            d = df if leak is None else df[np.isclose(df["leak"], leak)]
+            p, rc = _pr(accept_unrivalled(d, s, v, c, r), d["correct"].to_numpy())
+            tag = "all" if leak is None else f"{int(leak * 100)} % leaks"
+            row[f"precision ({tag})"], row[f"recall ({tag})"] = p, rc
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def calibrate(df, min_precision: float = 0.98) -> tuple[float, float, float]:
     """(min_support, max_violation_ratio, min_consistent_ratio) with the highest recall at
     precision >= ``min_precision`` (ties: the strictest violation limit)."""
@@ -163,10 +193,10 @@ def calibrate(df, min_precision: float = 0.98) -> tuple[float, float, float]:
     return best[1], best[2], best[3]
 
 
-def roc_png(df, s: float, c: float, path: Path) -> Path:
+def roc_png(df, s: float, v: float, c: float, path: Path) -> Path:
     """Precision against recall at 20 and 40 % leaks: the thesis rule sweeping its inlier-ratio
-    threshold, the new test sweeping its violation limit at the calibrated support and
-    confirmed-surface floors."""
+    threshold, the free-space test sweeping its violation limit at the calibrated support and
+    confirmed-surface floors, and the whole test sweeping the rival margin."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -182,6 +212,9 @@ def roc_png(df, s: float, c: float, path: Path) -> Path:
         ax.plot([r for _, r in pts], [p for p, _ in pts], "o-", ms=3, label="thesis: inlier ratio >= t")
         pts = [_pr(accept(d, s, v, c), correct) for v in np.concatenate([[0.0], np.logspace(-3, 0, 30)])]
         ax.plot([r for _, r in pts], [p for p, _ in pts], "s-", ms=3, label="free space: violations <= v")
+        pts = [_pr(accept_unrivalled(d, s, v, c, r), correct) for r in np.linspace(0.5, 1.5, 21)]
+        ax.plot([r for _, r in pts], [p for p, _ in pts], "^-", ms=3,
+                label=f"free space (v = {v:.1%}) + rival share < r")
         ax.axhline(0.98, color="gray", lw=0.8, ls="--")
         ax.axvline(0.90, color="gray", lw=0.8, ls="--")
         ax.set_xlabel("recall (correct poses accepted)")
@@ -201,25 +234,31 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     import pandas as pd
 
     t0 = time.perf_counter()
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams
+
     df = pd.DataFrame(hypotheses(max(2, repeats), seed=3, progress=progress))
+    # the raw evidence, so that other thresholds can be studied without a rerun
+    df.drop(columns=["T", "centre"]).to_csv(Path(results).parent / "confidence_hypotheses.csv", index=False)
     cal, ev = df[df["half"] == 0], df[df["half"] == 1]
     s, v, c = calibrate(cal)
+    r_max = ConfidenceParams().max_rival_ratio
     table = []
     for leak in LEAKS:
         d = ev[np.isclose(ev["leak"], leak)]
         correct = d["correct"].to_numpy()
         thesis = d["support"].to_numpy() >= 0.8
         new = accept(d, s, v, c)
-        for rule, acc in (("thesis (>= 80 % within 2 mm)", thesis), ("free space + support", new)):
+        for rule, acc in (("thesis (>= 80 % within 2 mm)", thesis), ("free space + support", new),
+                          (f"+ rival margin (< {r_max:.0%})", accept_unrivalled(d, s, v, c, r_max))):
             p, r = _pr(acc, correct)
             table.append({"leaks": f"{int(leak * 100)} %", "rule": rule, "hypotheses": len(d),
                           "correct": int(correct.sum()), "accepted": int(acc.sum()),
                           "precision": p, "recall": r,
                           "wrong accepted": int((acc & ~correct).sum()), "correct refused": int((~acc & correct).sum())})
-    plot = roc_png(ev, s, c, Path(results).parent / "confidence_roc.png")
+    plot = roc_png(ev, s, v, c, Path(results).parent / "confidence_roc.png")
     by_source = []
     for source, d in ev.groupby("source"):
-        p, r = _pr(accept(d, s, v, c), d["correct"].to_numpy())
+        p, r = _pr(accept_unrivalled(d, s, v, c, r_max), d["correct"].to_numpy())
         pt, rt = _pr(d["support"].to_numpy() >= 0.8, d["correct"].to_numpy())
         by_source.append({"hypotheses from": source, "n": len(d), "correct": int(d["correct"].sum()),
                           "new precision": p, "new recall": r, "thesis precision": pt, "thesis recall": rt})
@@ -236,7 +275,10 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              f">= {s}, free-space violations <= {v:.1%}, depth-confirmed surface >= {c:.0%}. Measured on the other "
              "half:", "",
              pd.DataFrame(table).to_markdown(index=False, floatfmt=".3f"), "",
-             "By where the hypotheses come from (all leak rates, evaluation half):", "",
+             f"The rival margin (`lib/registration/rivals.py`; default {r_max:.2f}, chosen on this bench and "
+             "`bench confidence-scene` together) at other ratios, evaluation half:", "",
+             rival_sweep(ev, s, v, c).to_markdown(index=False, floatfmt=".3f"), "",
+             "By where the hypotheses come from (all leak rates, evaluation half; new = the whole test):", "",
              pd.DataFrame(by_source).to_markdown(index=False, floatfmt=".3f"), "",
              "Free-space violation ratio of correct and wrong hypotheses (evaluation half):", "",
              sep.rename(index={True: "correct", False: "wrong"}).to_markdown(floatfmt=".3f"), "",

@@ -7,7 +7,8 @@ drapes, tissue, the other bone) and the simulator's true pose. Hypotheses per cl
 ``bone_registrations`` accepted or refused, ``register`` without tracking, ICP from the truth
 perturbed by 5-30 deg (twice), and ICP from the truth turned 180 deg about the viewing ray, the
 bone's long axis and their normal; each refined with depth as ``register`` does. Correct: within
-3 deg and 3 mm. Reported: precision and recall of the new test and of the thesis rule, and the
+3 deg and 3 mm. Each pose the free-space test accepts also faces its strongest distinct rival
+(``lib/registration/rivals.py``). Reported: precision and recall of the new test and of the thesis rule, and the
 wrong poses the new test accepts.
 """
 
@@ -40,7 +41,8 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
     from kneenav_pipeline.lib.recording import stream_intrinsics
     from kneenav_pipeline.lib.registration import (RegistrationParams, _icp, _prepare_scene, prepare_model,
                                                    refine_with_depth, register)
-    from kneenav_pipeline.lib.registration.confidence import pose_evidence
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, pose_evidence
+    from kneenav_pipeline.lib.registration.rivals import strongest_rival
     from kneenav_pipeline.lib.registration.session import read_ply_points
 
     conf = _load_bench("confidence")
@@ -85,12 +87,16 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
                     if T is None:
                         continue
                     ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth, intr=intr)
+                    rival = (strongest_rival(T, ev, pts, scene_pts, model, prm, ConfidenceParams(), depth_mm=depth,
+                                             intr=intr) if ev.accepted else None)
                     rot, trans = rotation_error_deg(T[:3, :3], G[:3, :3]), translation_error_mm(T, G, centre)
                     rows.append({"session": s, "frame": int(k), "bone": r.bone, "source": source, "rot_err_deg": rot,
                                  "trans_err_mm": trans, "correct": rot <= 3.0 and trans <= 3.0,
                                  "support": ev.support, "violation_ratio": ev.violation_ratio,
                                  "consistent_ratio": ev.consistent_ratio, "tested_pixels": ev.tested_pixels,
-                                 "accepted": ev.accepted})
+                                 "accepted": ev.accepted,
+                                 "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
+                                 "rival": f"{rival.start} ({rival.rotation_deg:.0f} deg)" if rival else ""})
         progress(f"{s}: {len(rows)} hypotheses so far")
     return rows
 
@@ -105,24 +111,31 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
     if not (root / "out" / "tables" / "bone_registrations").is_dir():
         raise InputError(f"{root} has no bone_registrations: run kneenav demo (or materialize) there first")
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams
+
     conf = _load_bench("confidence")
+    dflt = ConfidenceParams()
+    s, v, c, r_max = dflt.min_support, dflt.max_violation_ratio, dflt.min_consistent_ratio, dflt.max_rival_ratio
     t0 = time.perf_counter()
     df = pd.DataFrame(scene_hypotheses(root, progress=progress))
+    df.to_csv(Path(results).parent / "confidence_scene_hypotheses.csv", index=False)
+    df["accepted_unrivalled"] = conf.accept_unrivalled(df, s, v, c, r_max) & df["accepted"].to_numpy()
     correct = df["correct"].to_numpy()
     table = []
     for rule, acc in (("thesis (>= 80 % within 2 mm)", df["support"].to_numpy() >= 0.8),
-                      ("free space + support (defaults)", df["accepted"].to_numpy())):
+                      ("free space + support (defaults)", df["accepted"].to_numpy()),
+                      (f"+ rival margin (< {r_max:.0%})", df["accepted_unrivalled"].to_numpy())):
         p, r = conf._pr(acc, correct)
         table.append({"rule": rule, "hypotheses": len(df), "correct": int(correct.sum()), "accepted": int(acc.sum()),
                       "precision": p, "recall": r, "wrong accepted": int((acc & ~correct).sum())})
     by_source = []
     for source, d in df.groupby("source", sort=False):
-        p, r = conf._pr(d["accepted"].to_numpy(), d["correct"].to_numpy())
+        p, r = conf._pr(d["accepted_unrivalled"].to_numpy(), d["correct"].to_numpy())
         by_source.append({"hypotheses from": source, "n": len(d), "correct": int(d["correct"].sum()),
-                          "accepted": int(d["accepted"].sum()), "precision": p, "recall": r})
+                          "accepted": int(d["accepted_unrivalled"].sum()), "precision": p, "recall": r})
     wrong = df[df["accepted"] & ~df["correct"]]
     wrong_tab = wrong[["session", "frame", "source", "rot_err_deg", "trans_err_mm", "support", "violation_ratio",
-                       "consistent_ratio"]]
+                       "consistent_ratio", "rival_ratio", "rival"]]
     lines = ["## Registration success test on full simulated scenes (`kneenav bench confidence-scene`)", "",
              f"Command: `kneenav --data {root} bench confidence-scene`; date {date.today()}; machine: "
              f"{platform.machine()} with {os.cpu_count()} cores; {time.perf_counter() - t0:.0f} s.",
@@ -130,8 +143,12 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              f"stage's clouds ({', '.join(sorted(df['bone'].unique()))}; the bones the network segmented) with "
              "the frame's depth and the simulator's truth; hypotheses as in the module docstring.", "",
              pd.DataFrame(table).to_markdown(index=False, floatfmt=".3f"), "",
+             "The rival margin at other ratios:", "",
+             conf.rival_sweep(df, s, v, c, leaks=(None,)).to_markdown(index=False, floatfmt=".3f"), "",
+             "By where the hypotheses come from (the whole test):", "",
              pd.DataFrame(by_source).to_markdown(index=False, floatfmt=".3f"), "",
-             "Wrong poses the new test accepts:", "", wrong_tab.to_markdown(index=False, floatfmt=".3f")
+             "Wrong poses the free-space test accepts, with their strongest rival (refused when its share "
+             f">= {r_max:.2f}):", "", wrong_tab.to_markdown(index=False, floatfmt=".3f")
              if len(wrong_tab) else "none", ""]
     md = "\n".join(lines)
     write_results_section(results, "confidence-scene", md)

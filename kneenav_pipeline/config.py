@@ -140,6 +140,8 @@ class SuccessTestParams(_Params):
     tol_mm: float = Field(1.5, gt=0)
     silhouette_margin_px: int = Field(2, ge=0)
     max_incidence_deg: float = Field(70.0, gt=0, le=90)
+    max_rival_ratio: float = Field(0.9, gt=0, description="refuse when a distinct pose (lib/registration/rivals.py) "
+                                   "has this share of the pose's depth-confirmed pixels; a large value turns it off")
 
 
 class RegistrationParams(_Params):

@@ -6,9 +6,9 @@ subset of scene points). Refinement: robust point-to-plane ICP (Open3D, Tukey lo
 tied to the sensor noise); with the frame's depth image, a second robust ICP that adds the depth
 points lying on the posed model's visible surface (the bone seen beyond the mask). Success is
 decided by :mod:`.confidence` (free-space evidence from the depth image, support with a floor that
-tolerates leaks); the thesis criterion (at least
-``min_inlier_ratio`` of the scene points within ``inlier_threshold_mm`` of the posed model) is
-kept as ``thesis_success``. Scene points are in the camera frame (camera at the origin, looking
+tolerates leaks) and :mod:`.rivals` (no distinct pose may fit the depth image about as well). The
+thesis criterion (at least ``min_inlier_ratio`` of the scene points within ``inlier_threshold_mm``
+of the posed model) is kept as ``thesis_success``. Scene points are in the camera frame (camera at the origin, looking
 down +z), mm.
 """
 
@@ -231,6 +231,34 @@ def refine_with_depth(T: np.ndarray, scene_points: np.ndarray, model: _Model, de
     return T
 
 
+def _settle_rivals(best: Registration, pts, scene_pts, model: _Model, prm: RegistrationParams, conf, depth_mm, intr,
+                   max_rounds: int = 3) -> Registration:
+    """The accepted pose against its strongest distinct rival (:mod:`.rivals`): a rival the depth
+    image confirms more replaces it (then faces its own rivals); one that comes within
+    ``conf.max_rival_ratio`` of it makes the frame ambiguous, and the pose is refused."""
+    from .rivals import strongest_rival
+
+    for _ in range(max_rounds):
+        rival = strongest_rival(best.T_scene_model, best.evidence, pts, scene_pts, model, prm, conf,
+                                depth_mm=depth_mm, intr=intr)
+        if rival is None:
+            best.evidence.rival_ratio = 0.0
+            return best
+        best.evidence.rival_ratio = rival.ratio
+        best.evidence.rival = (f"{rival.start}: {rival.rotation_deg:.1f} deg, {rival.translation_mm:.1f} mm away, "
+                               f"{rival.ratio:.0%} of the confirmed pixels")
+        if rival.ratio <= 1.0:
+            break
+        ratio, rmse = _inlier_stats(rival.T_scene_model, pts, model.dense_tree, prm.inlier_threshold_mm)
+        best = Registration(rival.T_scene_model, ratio, rmse, True, 0.0, True, best.mode, len(pts),
+                            thesis_success=ratio >= prm.min_inlier_ratio, evidence=rival.evidence)
+    if best.evidence.rival_ratio >= conf.max_rival_ratio:
+        best.success = False
+        best.evidence.accepted = False
+        best.evidence.reason = f"ambiguous: a distinct pose ({best.evidence.rival}) fits the depth image about as well"
+    return best
+
+
 def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
              params: RegistrationParams | None = None, depth_mm: np.ndarray | None = None,
              intrinsics=None, confidence=None) -> Registration:
@@ -304,6 +332,8 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
             break
     if best is None:
         return failed("no pose hypothesis (no matching pair invariants)")
+    if best.success and np.isfinite(conf.max_rival_ratio):
+        best = _settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics)
     best.seconds = time.perf_counter() - t0
     if not best.success:
         best.reason = best.evidence.reason

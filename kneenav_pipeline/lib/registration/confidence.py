@@ -49,6 +49,11 @@ class ConfidenceParams:
     k_sigma: float = 2.0
     sensor_sigma_mm: float = 1.0          # per-pixel depth noise at 400 mm (before the 5x5 median)
     inlier_threshold_mm: float = 2.0
+    # the margin to the strongest distinct rival (:mod:`.rivals`); inf turns the check off
+    max_rival_ratio: float = 0.9          # a rival with this share of the pose's confirmed pixels: ambiguous
+    distinct_deg: float = 3.0             # a rival differs by more than this rotation ...
+    distinct_mm: float = 3.0              # ... or translation at the cloud's centroid
+    rival_perturb_deg: float = 10.0       # rival starts: the pose turned by this and by 180 deg
 
 
 @dataclass
@@ -61,6 +66,8 @@ class PoseEvidence:
     accepted: bool
     reason: str = ""
     residual_mm: float = float("nan")   # median |measured - model| depth where they are within 10 mm
+    rival_ratio: float = float("nan")   # strongest distinct rival's confirmed pixels / this pose's (.rivals)
+    rival: str = ""                     # how that rival was found, and how far it lies
 
 
 def virtual_camera(points_mm: np.ndarray, pixel_mm: float = 1.5) -> Intrinsics:

@@ -26,7 +26,7 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
                      truth: dict | None = None, depth_of=None, intrinsics: Intrinsics | None = None,
                      confidence=None, progress=None):
     """One row per cloud row (frame, bone): success (the confidence test), thesis_success,
-    inlier_ratio, the evidence (violation_ratio, consistent_ratio, tested_pixels), rmse_mm,
+    inlier_ratio, the evidence (violation_ratio, consistent_ratio, tested_pixels, rival_ratio), rmse_mm,
     T_cam_model (16 floats, row-major), seconds, points, mode (global | tracked | none), reason,
     and, when ``truth`` ({(frame_index, bone): T_cam_model}) is given, the true rotation (deg) and
     translation (mm, at the cloud's centroid) error. ``depth_of(frame_index)``: the frame's depth (mm) aligned to
@@ -39,6 +39,7 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
     for r in clouds.sort_values(["frame_index", "bone"]).itertuples(index=False):
         row = {"frame_index": int(r.frame_index), "bone": r.bone, "success": False, "thesis_success": False,
                "inlier_ratio": np.nan, "violation_ratio": np.nan, "consistent_ratio": np.nan, "tested_pixels": 0,
+               "rival_ratio": np.nan,
                "rmse_mm": np.nan, "T_cam_model": None, "seconds": 0.0, "points": int(r.points), "mode": "none",
                "reason": r.reason}
         if r.path:
@@ -59,7 +60,7 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
                        reason=reg.reason)
             if ev is not None:
                 row.update(violation_ratio=ev.violation_ratio, consistent_ratio=ev.consistent_ratio,
-                           tested_pixels=ev.tested_pixels)
+                           tested_pixels=ev.tested_pixels, rival_ratio=ev.rival_ratio)
             previous[r.bone] = reg.T_scene_model if reg.success else None
             key = (int(r.frame_index), r.bone)
             if truth is not None and key in truth:

@@ -1,0 +1,123 @@
+"""Is the pose the only one the data supports? The margin to the strongest distinct rival.
+
+Free space and support judge one pose. On a smooth, largely covered bone (the distal femur under
+tissue, 30-40 % of it confirmed by the depth image), a second pose can pass the same test: ICP
+minima 4-16 deg away, or the bone turned 180 deg about its long axis or the viewing ray, which
+maps a nearly symmetric distal femur onto itself. The depth image confirms both about equally,
+so neither can be trusted to 3 deg.
+
+The test here restarts the refinement from the pose turned about three axes through the cloud's
+centroid (the viewing ray, the model's long axis, their common normal): by 180 deg, and by
++-``perturb_deg``. Each start goes through the same robust ICP and depth refinement as
+``register``; a 180 deg start first through a coarse ICP (Tukey scale 10 mm, correspondences up to
+32 mm), because a symmetric counterpart lies 15-25 mm from where the turn about the centroid puts
+the model, beyond the 2 mm Tukey scale of the fine ICP. A rival is a result that passes the free-space test and is farther than
+``distinct_deg`` or ``distinct_mm`` from the pose. Its score is the number of model pixels that the
+depth image confirms (``PoseEvidence.consistent_ratio x tested_pixels``), and the margin is
+``rival_ratio`` = rival score / the pose's own score. Above 1, the rival explains the frame better
+and ``register`` adopts it. Close to 1 (``>= ConfidenceParams.max_rival_ratio``), the frame is
+ambiguous and the pose is refused.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Rival:
+    """The strongest distinct rival of a pose: ``T_scene_model`` (4x4), its ``evidence``, how it
+    was started (``start``), how far it lies from the pose (deg, and mm at the cloud centroid), and
+    ``ratio`` = its depth-confirmed pixels / the pose's."""
+
+    T_scene_model: np.ndarray
+    evidence: object
+    start: str
+    rotation_deg: float
+    translation_mm: float
+    ratio: float
+
+
+def confirmed_pixels(ev) -> float:
+    """Model pixels the depth image confirms (within the tolerance): the score rivals compete on."""
+    return float(ev.consistent_ratio * ev.tested_pixels)
+
+
+def _turn(T: np.ndarray, axis: np.ndarray, deg: float, centre: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    M = np.eye(4)
+    M[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(deg)).as_matrix()
+    M[:3, 3] = centre - M[:3, :3] @ centre
+    return M @ T
+
+
+def _distinct(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray, conf) -> bool:
+    from ..camera import rotation_error_deg, translation_error_mm
+
+    return (rotation_error_deg(T[:3, :3], T_ref[:3, :3]) > conf.distinct_deg
+            or translation_error_mm(T, T_ref, centre) > conf.distinct_mm)
+
+
+def rival_starts(T_scene_model: np.ndarray, model_points: np.ndarray, centre: np.ndarray,
+                 perturb_deg: float = 10.0) -> list[tuple[str, np.ndarray]]:
+    """(name, start pose) turned about the viewing ray through ``centre``, the model's long axis
+    (principal axis of ``model_points``, model frame) and their normal: 180 deg and +-``perturb_deg``."""
+    ray = centre / np.linalg.norm(centre)
+    p = model_points - model_points.mean(axis=0)
+    long_axis = T_scene_model[:3, :3] @ np.linalg.svd(p, full_matrices=False)[2][0]
+    normal = np.cross(ray, long_axis)
+    if np.linalg.norm(normal) < 1e-3:       # long axis along the ray: any normal to the ray
+        normal = np.cross(ray, [1.0, 0.0, 0.0] if abs(ray[0]) < 0.9 else [0.0, 1.0, 0.0])
+    long_axis = np.cross(normal, ray)       # orthogonal frame: the ray, the long axis seen across it
+    starts = []
+    for name, axis in (("ray", ray), ("long axis", long_axis), ("normal", normal)):
+        starts.append((f"180 deg about the {name}", _turn(T_scene_model, axis, 180.0, centre)))
+        for sign in (1, -1):
+            starts.append((f"{sign * perturb_deg:+.0f} deg about the {name}",
+                           _turn(T_scene_model, axis, sign * perturb_deg, centre)))
+    return starts
+
+
+def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.ndarray, scene_pts_voxel: np.ndarray,
+                    model, prm, conf, *, depth_mm=None, intr=None) -> Rival | None:
+    """The distinct pose (farther than ``conf.distinct_deg`` / ``conf.distinct_mm``) that passes
+    the free-space test with the most depth-confirmed pixels, from :func:`rival_starts`; None when
+    no start ends at one. ``evidence``: the pose's own :class:`.confidence.PoseEvidence`;
+    ``scene_points_mm`` the cloud (camera frame, mm), ``scene_pts_voxel`` its voxelized points
+    (ICP input), ``model`` the prepared model, ``prm`` / ``conf`` the registration and test
+    parameters."""
+    from dataclasses import replace
+
+    from ..camera import rotation_error_deg, translation_error_mm
+    from . import _icp, refine_with_depth
+    from .confidence import pose_evidence
+
+    coarse = replace(prm, sensor_sigma_mm=5.0, inlier_threshold_mm=8.0)    # Tukey k = 10 mm, 32 mm reach
+
+    pts = np.asarray(scene_points_mm, float)
+    centre = pts.mean(axis=0)
+    own = max(confirmed_pixels(evidence), 1.0)
+    best = None
+    for start, T0 in rival_starts(T_scene_model, model.points, centre, conf.rival_perturb_deg):
+        if start.startswith("180"):
+            T0 = _icp(scene_pts_voxel, model, T0, coarse)
+        T = _icp(scene_pts_voxel, model, T0, prm)
+        if not _distinct(T, T_scene_model, centre, conf):
+            continue                        # back to the pose itself (most starts: no refinement spent)
+        if depth_mm is not None and intr is not None:
+            T = refine_with_depth(T, pts, model, depth_mm, intr, prm)
+            if not _distinct(T, T_scene_model, centre, conf):
+                continue
+        rot = rotation_error_deg(T[:3, :3], T_scene_model[:3, :3])
+        trans = translation_error_mm(T, T_scene_model, centre)
+        ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm, intr=intr,
+                           params=conf)
+        if not ev.accepted:
+            continue
+        ratio = confirmed_pixels(ev) / own
+        if best is None or ratio > best.ratio:
+            best = Rival(T, ev, start, rot, trans, ratio)
+    return best
