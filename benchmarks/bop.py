@@ -29,6 +29,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     import pandas as pd
 
     from kneenav_pipeline.lib.bop.dataset import BopDataset
+    from kneenav_pipeline.lib.bop.estimate import load_models
     from kneenav_pipeline.lib.bop.evaluate import evaluate
     from kneenav_pipeline.lib.bop.pipeline import run_bop
     from kneenav_pipeline.lib.bop.results import write_results_csv
@@ -38,6 +39,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     if not dataset.is_dir():
         raise InputError(f"BOP dataset {dataset} is absent (../shared/data/bop/lmo_sample/lmo or --data)")
     ds = BopDataset(dataset)
+    models = load_models(ds, sorted(ds.objects))     # meshes and raycasters once, for every run and score
     out_dir = REPO / "benchmarks" / "bop"
     out_dir.mkdir(exist_ok=True)
     model_dir = out_dir / "masknet"          # trained once, then loaded (delete it to retrain)
@@ -48,13 +50,13 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         for method in ("kneenav", "fpfh-ransac"):
             times = []
             for rep in range(max(1, repeats)):
-                ests, quality = run_bop(dataset, masks, method, model_dir=model_dir, log=progress)
+                ests, quality = run_bop(dataset, masks, method, model_dir=model_dir, models=models, log=progress)
                 times.append(float(np.mean([e.time_s for e in ests])) if ests else float("nan"))
                 progress(f"{masks} masks, {method}, repeat {rep + 1}: {times[-1]:.1f} s/image")
             if masks == "model":
                 mask_iou = quality
             csv = write_results_csv(out_dir / f"lmo_{masks}_{method}.csv", ests)
-            s = evaluate(ds, ests)
+            s = evaluate(ds, ests, models=models)
             t = pd.Series(times)
             rows.append({"masks": masks, "method": method, "AR": s.ar, "AR_VSD": s.ar_vsd, "AR_MSSD": s.ar_mssd,
                          "AR_MSPD": s.ar_mspd, "targets": s.targets,

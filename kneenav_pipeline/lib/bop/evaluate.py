@@ -33,10 +33,12 @@ def _counted_gt(img: BopImage, obj_id: int) -> list:
     return [g for g in img.gt if g.obj_id == obj_id and (g.visib_fract is None or g.visib_fract >= M.VISIB_GT_MIN)]
 
 
-def evaluate(ds: BopDataset, estimates: list[Estimate], *, targets: str = "depth", progress=None) -> BopScores:
+def evaluate(ds: BopDataset, estimates: list[Estimate], *, targets: str = "depth", models: dict | None = None,
+             progress=None) -> BopScores:
     """``targets``: "depth" (the BOP19 targets whose image has a depth image; VSD needs one, and a
-    depth-based method runs only there) or "all" (every target; VSD over those with depth)."""
-    from ..registration.confidence import mesh_raycaster, model_depth
+    depth-based method runs only there) or "all" (every target; VSD over those with depth).
+    ``models``: {obj_id: :class:`.estimate.ObjectModel`} already loaded (the others are loaded here)."""
+    from .estimate import load_models, render_depth
 
     if targets not in ("depth", "all"):
         raise ValueError(f"targets must be 'depth' or 'all', got {targets!r}")
@@ -52,34 +54,30 @@ def evaluate(ds: BopDataset, estimates: list[Estimate], *, targets: str = "depth
     for e in estimates:
         if (e.scene_id, e.im_id, e.obj_id) in wanted:
             by_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
-    eval_pts, raycasters, bboxes = {}, {}, {}
+    models = dict(models or {})
     err_mssd, err_mspd, err_vsd = {}, {}, {}
     depth_cache: dict[tuple, np.ndarray | None] = {}
     for n, (key, ests) in enumerate(sorted(by_key.items())):
         sid, im_id, oid = key
         img = images[(sid, im_id)]
         info = ds.objects[oid]
-        if oid not in eval_pts:
-            import trimesh
-
-            mesh = ds.mesh(oid)
-            eval_pts[oid] = np.asarray(mesh.vertices, float)
-            raycasters[oid] = mesh_raycaster(mesh.vertices, mesh.faces)
-            bboxes[oid] = trimesh.bounds.corners(mesh.bounds)
+        if oid not in models:
+            models.update(load_models(ds, [oid]))
+        model, pts = models[oid], np.asarray(models[oid].mesh.vertices, float)
         gts = _counted_gt(img, oid)
         intr = img.intrinsics
         scores = [e.score for e in ests]
-        err_mssd[key] = (scores, [[M.mssd(e.T_cam_model, g.T_cam_model, eval_pts[oid], info.symmetries) for g in gts]
+        err_mssd[key] = (scores, [[M.mssd(e.T_cam_model, g.T_cam_model, pts, info.symmetries) for g in gts]
                                   for e in ests])
-        err_mspd[key] = (scores, [[M.mspd(e.T_cam_model, g.T_cam_model, eval_pts[oid], info.symmetries, intr)
+        err_mspd[key] = (scores, [[M.mspd(e.T_cam_model, g.T_cam_model, pts, info.symmetries, intr)
                                    for g in gts] for e in ests])
         if (sid, im_id) not in depth_cache:
             d = img.depth_mm()
             depth_cache[(sid, im_id)] = None if d is None else M.distance_map(d, intr)
         dist_test = depth_cache[(sid, im_id)]
         if dist_test is not None:
-            def dist(T):
-                return M.distance_map(model_depth(raycasters[oid], T, intr, bboxes[oid]), intr)
+            def dist(T, model=model):
+                return M.distance_map(render_depth(model, T, intr), intr)
 
             gt_maps = [dist(g.T_cam_model) for g in gts]
             err_vsd[key] = (scores, [[M.vsd(dist(e.T_cam_model), gm, dist_test, info.diameter_mm) for gm in gt_maps]

@@ -92,8 +92,10 @@ def model_masks(img: BopImage, model, cfg, obj_ids: list[int]) -> tuple[dict[int
 
 def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_dir: Path | None = None,
             train_images: int = 400, epochs: int = 8, input_size=(192, 256),
-            backgrounds: Path = DEFAULT_BACKGROUNDS, log=print) -> tuple[list[Estimate], dict]:
-    """Estimate poses on every depth image of ``dataset``; returns (estimates, mask quality)."""
+            backgrounds: Path = DEFAULT_BACKGROUNDS, models: dict[int, ObjectModel] | None = None,
+            log=print) -> tuple[list[Estimate], dict]:
+    """Estimate poses on every depth image of ``dataset``; returns (estimates, mask quality).
+    ``models``: the dataset's objects already loaded (:func:`.estimate.load_models`), else loaded here."""
     from ..segmentation.train import load_checkpoint
 
     if masks not in ("oracle", "model"):
@@ -102,7 +104,7 @@ def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_d
     images = depth_images(ds)
     if not images:
         raise InputError(f"BOP dataset {ds.root}: no annotated image has a depth image")
-    models = load_models(ds, sorted(ds.objects))
+    models = models or load_models(ds, sorted(ds.objects))
     net = cfg = None
     if masks == "model":
         if model_dir is None:
