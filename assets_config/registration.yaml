@@ -16,3 +16,5 @@ success_test:                    # Registration.success (the thesis rule stays a
   silhouette_margin_px: 2
   max_incidence_deg: 70.0
   max_rival_ratio: 0.9           # refuse when a distinct pose has 90 % of the pose's depth-confirmed pixels (rivals.py)
+  max_motion_deg: 20.0           # tracking: only rivals this close to the previous frame's pose compete
+  max_motion_mm: 30.0

@@ -63,6 +63,7 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
         depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
         accepted = {(int(r.frame_index), r.bone): np.asarray(r.T_cam_model).reshape(4, 4)
                     for r in regs.itertuples() if r.T_cam_model is not None}
+        stage_success = {(int(r.frame_index), r.bone): bool(r.success) for r in regs.itertuples()}
         for k in sorted(clouds["frame_index"].unique())[::every]:
             depth = aligned_depth(layout.asset_dir("frames", s), depth_path.get(int(k), ""), rec)
             for r in clouds[(clouds["frame_index"] == k) & (clouds["path"] != "")].itertuples():
@@ -96,7 +97,9 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
                                  "consistent_ratio": ev.consistent_ratio, "tested_pixels": ev.tested_pixels,
                                  "accepted": ev.accepted,
                                  "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
-                                 "rival": f"{rival.start} ({rival.rotation_deg:.0f} deg)" if rival else ""})
+                                 "rival": f"{rival.start} ({rival.rotation_deg:.0f} deg)" if rival else "",
+                                 "stage_success": stage_success.get((int(k), r.bone), False)
+                                 if source == "bone_registrations" else None})
         progress(f"{s}: {len(rows)} hypotheses so far")
     return rows
 
@@ -128,6 +131,11 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         p, r = conf._pr(acc, correct)
         table.append({"rule": rule, "hypotheses": len(df), "correct": int(correct.sum()), "accepted": int(acc.sum()),
                       "precision": p, "recall": r, "wrong accepted": int((acc & ~correct).sum())})
+    stage = df[df["source"] == "bone_registrations"]
+    p, r = conf._pr(stage["stage_success"].astype(bool).to_numpy(), stage["correct"].to_numpy())
+    table.append({"rule": "the stage's decisions (bone_registrations.success, tracked)", "hypotheses": len(stage), "correct": int(stage["correct"].sum()),
+                  "accepted": int(stage["stage_success"].sum()), "precision": p, "recall": r,
+                  "wrong accepted": int((stage["stage_success"].astype(bool) & ~stage["correct"]).sum())})
     by_source = []
     for source, d in df.groupby("source", sort=False):
         p, r = conf._pr(d["accepted_unrivalled"].to_numpy(), d["correct"].to_numpy())

@@ -142,6 +142,9 @@ class SuccessTestParams(_Params):
     max_incidence_deg: float = Field(70.0, gt=0, le=90)
     max_rival_ratio: float = Field(0.9, gt=0, description="refuse when a distinct pose (lib/registration/rivals.py) "
                                    "has this share of the pose's depth-confirmed pixels; a large value turns it off")
+    max_motion_deg: float = Field(20.0, gt=0, description="tracking: rivals farther from the previous frame's pose "
+                                  "do not compete")
+    max_motion_mm: float = Field(30.0, gt=0)
 
 
 class RegistrationParams(_Params):

@@ -94,13 +94,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
     prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
                              min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
-    st = p.success_test
-    conf = ConfidenceParams(min_support=st.min_support, max_violation_ratio=st.max_violation_ratio,
-                            max_violation_ratio_cloud_only=st.max_violation_ratio_cloud_only,
-                            min_consistent_ratio=st.min_consistent_ratio, min_tested_pixels=st.min_tested_pixels,
-                            tol_mm=st.tol_mm, silhouette_margin_px=st.silhouette_margin_px,
-                            max_incidence_deg=st.max_incidence_deg, max_rival_ratio=st.max_rival_ratio,
-                            inlier_threshold_mm=p.inlier_threshold_mm)
+    conf = ConfidenceParams(**p.success_test.model_dump(), inlier_threshold_mm=p.inlier_threshold_mm)
     depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
     frames_dir = layout.asset_dir("frames", s)
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,

@@ -1,4 +1,5 @@
-"""The rival margin: a pose that a distinct pose fits about as well is refused; a better rival is found."""
+"""The rival margin: a pose that a distinct pose fits about as well is refused, unless tracking
+rules the rival out; a better rival is found."""
 
 import numpy as np
 import pytest
@@ -52,6 +53,11 @@ def test_register_refuses_a_pose_that_a_symmetric_bone_makes_ambiguous():
     assert reg.evidence.rival_ratio >= ConfidenceParams().max_rival_ratio
     off = ConfidenceParams(max_rival_ratio=np.inf)   # without the margin the pose passes
     assert register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=off).success
+    # tracking: the previous frame's pose rules out the 180 deg counterpart (a bone does not turn
+    # that far in a frame), so the tracked pose is accepted, and is the true one
+    tracked = register(view.points_mm, ell, init=view.T_cam_model, depth_mm=view.depth_mm, intrinsics=view.intr)
+    assert tracked.success and tracked.mode == "tracked", tracked.reason
+    assert rotation_error_deg(tracked.T_scene_model, view.T_cam_model) < 2.0
 
 
 def test_the_rival_search_finds_the_true_pose_from_a_pose_ten_degrees_off():

@@ -232,15 +232,16 @@ def refine_with_depth(T: np.ndarray, scene_points: np.ndarray, model: _Model, de
 
 
 def _settle_rivals(best: Registration, pts, scene_pts, model: _Model, prm: RegistrationParams, conf, depth_mm, intr,
-                   max_rounds: int = 3) -> Registration:
+                   prior=None, max_rounds: int = 3) -> Registration:
     """The accepted pose against its strongest distinct rival (:mod:`.rivals`): a rival the depth
     image confirms more replaces it (then faces its own rivals); one that comes within
-    ``conf.max_rival_ratio`` of it makes the frame ambiguous, and the pose is refused."""
+    ``conf.max_rival_ratio`` of it makes the frame ambiguous, and the pose is refused. ``prior``:
+    the previous frame's pose, for a tracked pose."""
     from .rivals import strongest_rival
 
     for _ in range(max_rounds):
         rival = strongest_rival(best.T_scene_model, best.evidence, pts, scene_pts, model, prm, conf,
-                                depth_mm=depth_mm, intr=intr)
+                                depth_mm=depth_mm, intr=intr, prior=prior)
         if rival is None:
             best.evidence.rival_ratio = 0.0
             return best
@@ -333,7 +334,8 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
     if best is None:
         return failed("no pose hypothesis (no matching pair invariants)")
     if best.success and np.isfinite(conf.max_rival_ratio):
-        best = _settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics)
+        best = _settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics,
+                              prior=np.asarray(init, float) if best.mode == "tracked" else None)
     best.seconds = time.perf_counter() - t0
     if not best.success:
         best.reason = best.evidence.reason

@@ -54,6 +54,8 @@ class ConfidenceParams:
     distinct_deg: float = 3.0             # a rival differs by more than this rotation ...
     distinct_mm: float = 3.0              # ... or translation at the cloud's centroid
     rival_perturb_deg: float = 10.0       # rival starts: the pose turned by this and by 180 deg
+    max_motion_deg: float = 20.0          # tracking: rivals farther than this from the previous frame's pose ...
+    max_motion_mm: float = 30.0           # ... (a hand-held camera at 10 fps) do not compete
 
 
 @dataclass

@@ -16,7 +16,8 @@ the model, beyond the 2 mm Tukey scale of the fine ICP. A rival is a result that
 depth image confirms (``PoseEvidence.consistent_ratio x tested_pixels``), and the margin is
 ``rival_ratio`` = rival score / the pose's own score. Above 1, the rival explains the frame better
 and ``register`` adopts it. Close to 1 (``>= ConfidenceParams.max_rival_ratio``), the frame is
-ambiguous and the pose is refused.
+ambiguous and the pose is refused. When tracking, the previous frame's pose is evidence too: only
+rivals within a frame's motion of it compete.
 """
 
 from __future__ import annotations
@@ -82,13 +83,15 @@ def rival_starts(T_scene_model: np.ndarray, model_points: np.ndarray, centre: np
 
 
 def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.ndarray, scene_pts_voxel: np.ndarray,
-                    model, prm, conf, *, depth_mm=None, intr=None) -> Rival | None:
+                    model, prm, conf, *, depth_mm=None, intr=None, prior: np.ndarray | None = None) -> Rival | None:
     """The distinct pose (farther than ``conf.distinct_deg`` / ``conf.distinct_mm``) that passes
     the free-space test with the most depth-confirmed pixels, from :func:`rival_starts`; None when
     no start ends at one. ``evidence``: the pose's own :class:`.confidence.PoseEvidence`;
     ``scene_points_mm`` the cloud (camera frame, mm), ``scene_pts_voxel`` its voxelized points
     (ICP input), ``model`` the prepared model, ``prm`` / ``conf`` the registration and test
-    parameters."""
+    parameters. ``prior``: the previous frame's accepted pose when tracking; a bone does not turn
+    by 180 deg between frames, so the 180 deg starts are skipped and rivals farther from the prior
+    than ``conf.max_motion_deg`` / ``conf.max_motion_mm`` do not count."""
     from dataclasses import replace
 
     from ..camera import rotation_error_deg, translation_error_mm
@@ -102,6 +105,8 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
     own = max(confirmed_pixels(evidence), 1.0)
     best = None
     for start, T0 in rival_starts(T_scene_model, model.points, centre, conf.rival_perturb_deg):
+        if prior is not None and start.startswith("180"):
+            continue
         if start.startswith("180"):
             T0 = _icp(scene_pts_voxel, model, T0, coarse)
         T = _icp(scene_pts_voxel, model, T0, prm)
@@ -113,6 +118,9 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
                 continue
         rot = rotation_error_deg(T[:3, :3], T_scene_model[:3, :3])
         trans = translation_error_mm(T, T_scene_model, centre)
+        if prior is not None and (rotation_error_deg(T[:3, :3], prior[:3, :3]) > conf.max_motion_deg
+                                  or translation_error_mm(T, prior, centre) > conf.max_motion_mm):
+            continue                        # farther from the previous frame than a bone moves in one
         ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm, intr=intr,
                            params=conf)
         if not ev.accepted:
