@@ -9,7 +9,8 @@ so neither can be trusted to 3 deg.
 The test here restarts the refinement from the pose turned about three axes through the cloud's
 centroid (the viewing ray, the model's long axis, their common normal): by 180 deg, and by
 +-``perturb_deg``. Each start goes through the same robust ICP and depth refinement as
-``register``; a 180 deg start first through a coarse ICP (Tukey scale 10 mm, correspondences up to
+``register`` (the refinement even when ICP alone returns to the pose: the depth points can pull
+it out of a minimum of the segmented points); a 180 deg start first through a coarse ICP (Tukey scale 10 mm, correspondences up to
 32 mm), because a symmetric counterpart lies 15-25 mm from where the turn about the centroid puts
 the model, beyond the 2 mm Tukey scale of the fine ICP. A rival is a result that passes the free-space test and is farther than
 ``distinct_deg`` or ``distinct_mm`` from the pose. Its score is the number of model pixels that the
@@ -55,11 +56,11 @@ def _turn(T: np.ndarray, axis: np.ndarray, deg: float, centre: np.ndarray) -> np
     return M @ T
 
 
-def _distinct(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray, conf) -> bool:
+def _farther(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray, deg: float, mm: float) -> bool:
+    """Whether T differs from T_ref by more than ``deg`` of rotation or ``mm`` at ``centre``."""
     from ..camera import rotation_error_deg, translation_error_mm
 
-    return (rotation_error_deg(T[:3, :3], T_ref[:3, :3]) > conf.distinct_deg
-            or translation_error_mm(T, T_ref, centre) > conf.distinct_mm)
+    return rotation_error_deg(T[:3, :3], T_ref[:3, :3]) > deg or translation_error_mm(T, T_ref, centre) > mm
 
 
 def rival_starts(T_scene_model: np.ndarray, model_points: np.ndarray, centre: np.ndarray,
@@ -105,21 +106,18 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
     own = max(confirmed_pixels(evidence), 1.0)
     best = None
     for start, T0 in rival_starts(T_scene_model, model.points, centre, conf.rival_perturb_deg):
-        if prior is not None and start.startswith("180"):
-            continue
         if start.startswith("180"):
+            if prior is not None:
+                continue
             T0 = _icp(scene_pts_voxel, model, T0, coarse)
         T = _icp(scene_pts_voxel, model, T0, prm)
-        if not _distinct(T, T_scene_model, centre, conf):
-            continue                        # back to the pose itself (most starts: no refinement spent)
         if depth_mm is not None and intr is not None:
+            # even a start that ICP brings back to the pose can leave it here: the segmented points
+            # may hold a minimum that the depth points on the visible surface pull out of
             T = refine_with_depth(T, pts, model, depth_mm, intr, prm)
-            if not _distinct(T, T_scene_model, centre, conf):
-                continue
-        rot = rotation_error_deg(T[:3, :3], T_scene_model[:3, :3])
-        trans = translation_error_mm(T, T_scene_model, centre)
-        if prior is not None and (rotation_error_deg(T[:3, :3], prior[:3, :3]) > conf.max_motion_deg
-                                  or translation_error_mm(T, prior, centre) > conf.max_motion_mm):
+        if not _farther(T, T_scene_model, centre, conf.distinct_deg, conf.distinct_mm):
+            continue                        # back to the pose itself
+        if prior is not None and _farther(T, prior, centre, conf.max_motion_deg, conf.max_motion_mm):
             continue                        # farther from the previous frame than a bone moves in one
         ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm, intr=intr,
                            params=conf)
@@ -127,5 +125,6 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
             continue
         ratio = confirmed_pixels(ev) / own
         if best is None or ratio > best.ratio:
-            best = Rival(T, ev, start, rot, trans, ratio)
+            best = Rival(T, ev, start, rotation_error_deg(T[:3, :3], T_scene_model[:3, :3]),
+                         translation_error_mm(T, T_scene_model, centre), ratio)
     return best
