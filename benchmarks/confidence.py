@@ -67,9 +67,9 @@ def _knee_end(V: np.ndarray, name: str) -> np.ndarray:
 
 
 def _rot(axis, deg):
-    from scipy.spatial.transform import Rotation
+    from kneenav_pipeline.lib.camera import rotation_about
 
-    return Rotation.from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * np.radians(deg)).as_matrix()
+    return rotation_about(axis, deg)
 
 
 def _about(T_cam_model: np.ndarray, R: np.ndarray, centre_cam: np.ndarray, t=np.zeros(3)) -> np.ndarray:
@@ -233,9 +233,9 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     """``repeats``: views per (mesh, leak rate, patch size) cell."""
     import pandas as pd
 
-    t0 = time.perf_counter()
     from kneenav_pipeline.lib.registration.confidence import ConfidenceParams
 
+    t0 = time.perf_counter()
     df = pd.DataFrame(hypotheses(max(2, repeats), seed=3, progress=progress))
     # the raw evidence, so that other thresholds can be studied without a rerun
     df.drop(columns=["T", "centre"]).to_csv(Path(results).parent / "confidence_hypotheses.csv", index=False)

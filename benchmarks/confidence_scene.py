@@ -8,8 +8,8 @@ drapes, tissue, the other bone) and the simulator's true pose. Hypotheses per cl
 perturbed by 5-30 deg (twice), and ICP from the truth turned 180 deg about the viewing ray, the
 bone's long axis and their normal; each refined with depth as ``register`` does. Correct: within
 3 deg and 3 mm. Each pose the free-space test accepts also faces its strongest distinct rival
-(``lib/registration/rivals.py``). Reported: precision and recall of the new test and of the thesis rule, and the
-wrong poses the new test accepts.
+(``lib/registration/rivals.py``). Reported: precision and recall of the new test and of the thesis
+rule, and the wrong poses the new test accepts.
 """
 
 from __future__ import annotations
@@ -122,7 +122,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     t0 = time.perf_counter()
     df = pd.DataFrame(scene_hypotheses(root, progress=progress))
     df.to_csv(Path(results).parent / "confidence_scene_hypotheses.csv", index=False)
-    df["accepted_unrivalled"] = conf.accept_unrivalled(df, s, v, c, r_max) & df["accepted"].to_numpy()
+    df["accepted_unrivalled"] = conf.accept_unrivalled(df, s, v, c, r_max)     # the defaults: as "accepted"
     correct = df["correct"].to_numpy()
     table = []
     for rule, acc in (("thesis (>= 80 % within 2 mm)", df["support"].to_numpy() >= 0.8),
@@ -133,7 +133,8 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
                       "precision": p, "recall": r, "wrong accepted": int((acc & ~correct).sum())})
     stage = df[df["source"] == "bone_registrations"]
     p, r = conf._pr(stage["stage_success"].astype(bool).to_numpy(), stage["correct"].to_numpy())
-    table.append({"rule": "the stage's decisions (bone_registrations.success, tracked)", "hypotheses": len(stage), "correct": int(stage["correct"].sum()),
+    table.append({"rule": "the stage's decisions (bone_registrations.success, tracked)", "hypotheses": len(stage),
+                  "correct": int(stage["correct"].sum()),
                   "accepted": int(stage["stage_success"].sum()), "precision": p, "recall": r,
                   "wrong accepted": int((stage["stage_success"].astype(bool) & ~stage["correct"]).sum())})
     by_source = []

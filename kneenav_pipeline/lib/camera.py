@@ -119,6 +119,22 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
 
 
+def rotation_about(axis: np.ndarray, deg: float) -> np.ndarray:
+    """(3,3) rotation by ``deg`` degrees about ``axis`` (any length; right-handed)."""
+    from scipy.spatial.transform import Rotation
+
+    axis = np.asarray(axis, dtype=np.float64)
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(deg)).as_matrix()
+
+
+def turn_about(T: np.ndarray, axis: np.ndarray, deg: float, centre: np.ndarray) -> np.ndarray:
+    """The 4x4 pose ``T`` turned by ``deg`` about the line along ``axis`` through ``centre`` (both
+    in T's target frame, e.g. camera frame, mm)."""
+    R = rotation_about(axis, deg)
+    centre = np.asarray(centre, dtype=np.float64)
+    return make_T(R, centre - R @ centre) @ T
+
+
 def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Angle of R_a^T R_b in degrees: arccos((tr - 1) / 2)."""
     c = (np.trace(R_a[:3, :3].T @ R_b[:3, :3]) - 1.0) / 2.0

@@ -14,22 +14,12 @@ from kneenav_pipeline.lib.bop import metrics as M
 from kneenav_pipeline.lib.bop.dataset import BopDataset, pose_matrix, symmetry_transforms
 from kneenav_pipeline.lib.bop.results import Estimate, read_results_csv, write_results_csv
 from kneenav_pipeline.lib.camera import Intrinsics
+from kneenav_pipeline.lib.camera import make_T as _T
+from kneenav_pipeline.lib.camera import rotation_about as _rot
 from kneenav_pipeline.lib.errors import InputError
 
 LMO = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "bop" / "lmo_sample" / "lmo"
 INTR = Intrinsics(320, 240, 300.0, 300.0, 160.0, 120.0)
-
-
-def _rot(axis, deg):
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * np.radians(deg)).as_matrix()
-
-
-def _T(R=np.eye(3), t=(0, 0, 0)):
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
 
 
 BOX_SYMMETRY = _T(_rot([0, 0, 1], 180))        # a box 80x50x30 mm is symmetric under 180 deg about z

@@ -4,21 +4,13 @@ rules the rival out; a better rival is found."""
 import numpy as np
 import pytest
 import trimesh
-from scipy.spatial.transform import Rotation
 
-from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm, turn_about
 from kneenav_pipeline.lib.registration import RegistrationParams, _prepare_scene, prepare_model, register
 from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, pose_evidence
 from kneenav_pipeline.lib.registration.rivals import rival_starts, strongest_rival
 from kneenav_pipeline.sim.bones import procedural_femur
 from kneenav_pipeline.sim.views import render_depth_view
-
-
-def _turn(T, axis, deg, c):
-    M = np.eye(4)
-    M[:3, :3] = Rotation.from_rotvec(np.asarray(axis, float) / np.linalg.norm(axis) * np.radians(deg)).as_matrix()
-    M[:3, 3] = c - M[:3, :3] @ c
-    return M @ T
 
 
 def test_rival_starts_turn_about_the_ray_the_long_axis_and_their_normal():
@@ -71,7 +63,7 @@ def test_the_rival_search_finds_the_true_pose_from_a_pose_ten_degrees_off():
                              target_mm=knee, view_dir=np.array([0.2, 1.0, -0.3]), max_occluded=0.0)
     c = view.points_mm.mean(axis=0)
     conf = ConfidenceParams()
-    off = _turn(view.T_cam_model, view.T_cam_model[:3, 2], 10.0, c)         # 10 deg about the femur's long axis
+    off = turn_about(view.T_cam_model, view.T_cam_model[:3, 2], 10.0, c)         # 10 deg about the femur's long axis
     ev = pose_evidence(off, view.points_mm, model.raycaster, model.bbox, model.dense_tree, depth_mm=view.depth_mm,
                        intr=view.intr)
     scene_pts, _ = _prepare_scene(view.points_mm, None, prm.voxel_mm)

@@ -103,7 +103,7 @@ def pose_matrix(R, t) -> np.ndarray:
 
 def symmetry_transforms(info: dict, continuous_step_deg: float = 5.0) -> list[np.ndarray]:
     """The symmetry transforms of one ``models_info.json`` entry (identity first)."""
-    from scipy.spatial.transform import Rotation
+    from ..camera import make_T, rotation_about
 
     out = [np.eye(4)]
     discrete = [np.asarray(m, float).reshape(4, 4) for m in info.get("symmetries_discrete", [])]
@@ -113,11 +113,8 @@ def symmetry_transforms(info: dict, continuous_step_deg: float = 5.0) -> list[np
         axis = np.asarray(c["axis"], float)
         offset = np.asarray(c.get("offset", [0, 0, 0]), float)
         for k in range(1, int(round(360.0 / continuous_step_deg))):
-            R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(k * continuous_step_deg)).as_matrix()
-            T = np.eye(4)
-            T[:3, :3] = R
-            T[:3, 3] = offset - R @ offset
-            conts.append(T)
+            R = rotation_about(axis, k * continuous_step_deg)
+            conts.append(make_T(R, offset - R @ offset))
     for d in [np.eye(4), *discrete]:
         for c in conts:
             S = d @ c

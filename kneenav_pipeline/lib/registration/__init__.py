@@ -8,8 +8,8 @@ points lying on the posed model's visible surface (the bone seen beyond the mask
 decided by :mod:`.confidence` (free-space evidence from the depth image, support with a floor that
 tolerates leaks) and :mod:`.rivals` (no distinct pose may fit the depth image about as well). The
 thesis criterion (at least ``min_inlier_ratio`` of the scene points within ``inlier_threshold_mm``
-of the posed model) is kept as ``thesis_success``. Scene points are in the camera frame (camera at the origin, looking
-down +z), mm.
+of the posed model) is kept as ``thesis_success``. Scene points are in the camera frame (camera at
+the origin, looking down +z), mm.
 """
 
 from __future__ import annotations

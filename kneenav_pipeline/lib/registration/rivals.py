@@ -9,16 +9,19 @@ so neither can be trusted to 3 deg.
 The test here restarts the refinement from the pose turned about three axes through the cloud's
 centroid (the viewing ray, the model's long axis, their common normal): by 180 deg, and by
 +-``perturb_deg``. Each start goes through the same robust ICP and depth refinement as
-``register`` (the refinement even when ICP alone returns to the pose: the depth points can pull
-it out of a minimum of the segmented points); a 180 deg start first through a coarse ICP (Tukey scale 10 mm, correspondences up to
-32 mm), because a symmetric counterpart lies 15-25 mm from where the turn about the centroid puts
-the model, beyond the 2 mm Tukey scale of the fine ICP. A rival is a result that passes the free-space test and is farther than
-``distinct_deg`` or ``distinct_mm`` from the pose. Its score is the number of model pixels that the
-depth image confirms (``PoseEvidence.consistent_ratio x tested_pixels``), and the margin is
-``rival_ratio`` = rival score / the pose's own score. Above 1, the rival explains the frame better
-and ``register`` adopts it. Close to 1 (``>= ConfidenceParams.max_rival_ratio``), the frame is
-ambiguous and the pose is refused. When tracking, the previous frame's pose is evidence too: only
-rivals within a frame's motion of it compete.
+``register``; the refinement runs even when ICP alone returns to the pose, because the depth
+points can pull it out of a minimum of the segmented points. A 180 deg start goes first through
+a coarse ICP (Tukey scale 10 mm, correspondences up to 32 mm): a symmetric counterpart lies
+15-25 mm from where the turn about the centroid puts the model, beyond the 2 mm Tukey scale of
+the fine ICP.
+
+A rival is a result that passes the free-space test and is farther than ``distinct_deg`` or
+``distinct_mm`` from the pose. Its score is the number of model pixels that the depth image
+confirms (``PoseEvidence.consistent_ratio x tested_pixels``), and the margin is ``rival_ratio`` =
+rival score / the pose's own score. Above 1, the rival explains the frame better and ``register``
+adopts it. Close to 1 (``>= ConfidenceParams.max_rival_ratio``), the frame is ambiguous and the
+pose is refused. When tracking, the previous frame's pose is evidence too: only rivals within a
+frame's motion of it compete.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..camera import rotation_error_deg, translation_error_mm, turn_about
 
 
 @dataclass
@@ -47,19 +52,8 @@ def confirmed_pixels(ev) -> float:
     return float(ev.consistent_ratio * ev.tested_pixels)
 
 
-def _turn(T: np.ndarray, axis: np.ndarray, deg: float, centre: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    M = np.eye(4)
-    M[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(deg)).as_matrix()
-    M[:3, 3] = centre - M[:3, :3] @ centre
-    return M @ T
-
-
 def _farther(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray, deg: float, mm: float) -> bool:
     """Whether T differs from T_ref by more than ``deg`` of rotation or ``mm`` at ``centre``."""
-    from ..camera import rotation_error_deg, translation_error_mm
-
     return rotation_error_deg(T[:3, :3], T_ref[:3, :3]) > deg or translation_error_mm(T, T_ref, centre) > mm
 
 
@@ -76,10 +70,10 @@ def rival_starts(T_scene_model: np.ndarray, model_points: np.ndarray, centre: np
     long_axis = np.cross(normal, ray)       # orthogonal frame: the ray, the long axis seen across it
     starts = []
     for name, axis in (("ray", ray), ("long axis", long_axis), ("normal", normal)):
-        starts.append((f"180 deg about the {name}", _turn(T_scene_model, axis, 180.0, centre)))
+        starts.append((f"180 deg about the {name}", turn_about(T_scene_model, axis, 180.0, centre)))
         for sign in (1, -1):
             starts.append((f"{sign * perturb_deg:+.0f} deg about the {name}",
-                           _turn(T_scene_model, axis, sign * perturb_deg, centre)))
+                           turn_about(T_scene_model, axis, sign * perturb_deg, centre)))
     return starts
 
 
@@ -95,7 +89,6 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
     than ``conf.max_motion_deg`` / ``conf.max_motion_mm`` do not count."""
     from dataclasses import replace
 
-    from ..camera import rotation_error_deg, translation_error_mm
     from . import _icp, refine_with_depth
     from .confidence import pose_evidence
 
