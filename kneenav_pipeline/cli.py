@@ -79,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all", action="store_true", help="every session with a manifest")
     p.add_argument("--select", metavar="ASSETS", help="comma-separated asset keys (default: all)")
     p.add_argument("--preset", choices=["ci", "demo"], default=None, help="parameter preset")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 3 when a WARN check fails too (ERROR checks always do)")
 
     p = sub.add_parser("ui", parents=[common], help="the Dagster UI on 127.0.0.1")
     p.add_argument("--port", type=int, default=3000)
@@ -130,11 +132,16 @@ def cmd_sessions(args) -> int:
 
     from .defs.runner import use_data_root
 
+    from .lib.recording import open_recording
+
     rec = Path(args.recording).expanduser().absolute()
-    if not rec.is_file():
-        raise KneeNavError(f"recording {rec} does not exist")
     if rec.suffix not in (".bag", ".db3"):
         raise KneeNavError(f"recording {rec} is not a .bag or .db3 file")
+    with open_recording(rec) as opened:      # refuse what the pipeline cannot read, in the reader's words
+        summary = (f"{opened.format}, color {opened.color.width}x{opened.color.height} "
+                   f"@ {opened.stream('color').fps:g} fps, depth {opened.depth.width}x{opened.depth.height}, "
+                   f"depth scale {opened.depth_scale_m:g} m ({opened.depth_scale_source}), "
+                   f"{opened.frame_counts['color']} color frames, {opened.duration_s:.2f} s")
     session = args.session or rec.stem
     layout = use_data_root(layout.root)
 
@@ -174,7 +181,7 @@ def cmd_sessions(args) -> int:
     instance = DagsterInstance.get()
     if session not in instance.get_dynamic_partitions("sessions"):
         instance.add_dynamic_partitions("sessions", [session])
-    print(f"added session {session}: {path}")
+    print(f"added session {session}: {path}\n  recording: {summary}")
     return 0
 
 
@@ -196,9 +203,13 @@ def _sessions_for(args, layout) -> list[str]:
     return list(args.session)
 
 
+EXIT_CHECKS_FAILED = 3     # materialized, but an asset check failed (ERROR, or WARN with --strict)
+
+
 def run_materialize(layout, select: list[str], sessions: list[str], preset: str | None,
-                    debug: bool = False) -> None:
-    """Materialize with progress lines; raises KneeNavError naming the failed step."""
+                    debug: bool = False) -> list:
+    """Materialize with progress lines; raises KneeNavError naming the failed step. Prints each
+    failed asset check on one line and returns them (``defs.runner.CheckFailure``)."""
     from .defs.runner import materialize_assets
 
     def progress(keys, session):
@@ -206,11 +217,15 @@ def run_materialize(layout, select: list[str], sessions: list[str], preset: str 
 
     runs = materialize_assets(layout, select, sessions, preset=preset, progress=progress,
                               log_level="DEBUG" if debug else "CRITICAL")
+    checks = [c for r in runs for c in r.failed_checks]
+    for c in checks:
+        print(c.line(), flush=True)
     failed = [r for r in runs if not r.success]
     if failed:
         r = failed[0]
         where = f" [{r.session}]" if r.session else ""
         raise KneeNavError(f"materialize {','.join(r.assets)}{where} failed: {r.error}")
+    return checks
 
 
 def cmd_materialize(args) -> int:
@@ -226,8 +241,12 @@ def cmd_materialize(args) -> int:
     sessions = _sessions_for(args, layout)
     if needs_sessions and not sessions:
         raise KneeNavError("give --session KEY (repeatable) or --all")
-    run_materialize(layout, select, sessions, args.preset, debug=getattr(args, "debug", False))
-    print("done")
+    checks = run_materialize(layout, select, sessions, args.preset, debug=getattr(args, "debug", False))
+    failing = [c for c in checks if c.severity == "ERROR" or args.strict]
+    if failing:
+        print(f"materialized, but {len(failing)} check(s) failed")
+        return EXIT_CHECKS_FAILED
+    print("done" + (f" ({len(checks)} WARN check(s) failed; --strict makes them fail the command)" if checks else ""))
     return 0
 
 
@@ -372,14 +391,31 @@ VERBS = {"bop": cmd_bop, "bop-eval": cmd_bop_eval, "demo": cmd_demo, "simulate":
          "ui": cmd_ui, "daemon": cmd_daemon, "bench": cmd_bench, "results": cmd_results, "config": cmd_config}
 
 
+def _one_line_warnings(show):
+    """A ``warnings.showwarning`` that prints the reader's warnings (truncated file, assumed depth
+    units) as one ``kneenav: warning:`` line and leaves every other warning to ``show``."""
+    from .lib.recording import RecordingWarning
+
+    def showwarning(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, RecordingWarning):
+            print(f"kneenav: warning: {message}", file=sys.stderr)
+        else:
+            show(message, category, filename, lineno, file, line)
+    return showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
     parser = build_parser()
     args = parser.parse_args(argv)
     debug = getattr(args, "debug", False)
     if getattr(args, "data", None):
         os.environ["KNEENAV_DATA"] = str(Path(args.data).expanduser().absolute())
     try:
-        return VERBS[args.verb](args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warnings(warnings.showwarning)
+            return VERBS[args.verb](args)
     except KneeNavError as e:
         if debug:
             raise

@@ -3,7 +3,7 @@
 import warnings
 
 import pandas as pd
-from dagster import (AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, MetadataValue, asset,
+from dagster import (AssetCheckResult, AssetCheckSeverity, AssetExecutionContext, AssetIn, MetadataValue, asset,
                      asset_check)
 
 from .deployment import asset_kwargs
@@ -24,26 +24,29 @@ def _manifest(data_layout: DataLayoutResource, session: str):
     return layout, load_manifest(layout.manifest_path(session))
 
 
-@asset(**asset_kwargs("recording"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("recording"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="Metadata of the session's RealSense recording: one row per stream (resolution, fps, "
                    "encoding, intrinsics with distortion, depth-to-color extrinsics, depth scale, frame "
                    "counts, dropped frames, duration, device).")
 def recording(context: AssetExecutionContext, data_layout: DataLayoutResource) -> pd.DataFrame:
     from ..lib.discovery import recording_signature
-    from ..lib.recording import open_recording
+    from ..lib.recording import RecordingWarning, open_recording
 
     layout, manifest = _manifest(data_layout, context.partition_key)
     path = manifest.recording_path(layout.root)
     signature = recording_signature(path)      # taken before reading: a file replaced meanwhile re-fires
-    with open_recording(path) as rec:
-        if rec.truncated:
-            context.log.warning(f"{rec.path} is truncated: ingesting the {rec.frame_counts['color']} color and "
-                                f"{rec.frame_counts['depth']} depth frames before the damage")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RecordingWarning)
+        rec = open_recording(path)
+    for w in caught:                           # truncation, assumed depth units: to the run's log
+        context.log.warning(str(w.message))
+    with rec:
         table = rec.metadata_table()
         table["source_size_bytes"], table["source_mtime_ns"] = signature
         context.add_output_metadata({
             "path": MetadataValue.path(str(rec.path)), "format": rec.format, "truncated": bool(rec.truncated),
             "duration_s": round(float(rec.duration_s), 3), "depth_scale_m": float(rec.depth_scale_m),
+            "depth_scale_source": rec.depth_scale_source,
             "color": f"{rec.color.width}x{rec.color.height}", "depth": f"{rec.depth.width}x{rec.depth.height}",
             "frames": MetadataValue.json(rec.frame_counts), "device": rec.device.get("Name", ""),
             "streams": MetadataValue.md(table[["stream", "kind", "width", "height", "fps", "encoding", "frames",
@@ -52,24 +55,32 @@ def recording(context: AssetExecutionContext, data_layout: DataLayoutResource) -
     return table
 
 
-@asset_check(asset=recording, partitions_def=sessions_partitions, description="The streams the pipeline needs (color and depth, with intrinsics "
-                                          "and a plausible depth scale) are in the recording.")
+@asset_check(asset=recording, partitions_def=sessions_partitions,
+             description="The streams the pipeline needs (color and depth, with intrinsics and a plausible "
+                         "depth scale) are in the recording, and its duration and frame counts are plausible.")
 def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
-    kinds = set(recording["kind"])
-    problems = [f"no {k} stream" for k in ("color", "depth") if k not in kinds]
-    vid = recording[recording["kind"].isin(["color", "depth"])]
-    if (vid["width"] <= 0).any() or vid["fx"].isna().any():
-        problems.append("a video stream has no intrinsics")
-    if (vid["frames"] <= 0).any():
-        problems.append("a video stream has no frames")
-    scale = float(recording["depth_scale_m"].iloc[0]) if len(recording) else 0.0
-    if not 1e-5 <= scale <= 0.01:
-        problems.append(f"depth scale {scale} m is implausible")
-    return AssetCheckResult(passed=bool(not problems), severity=AssetCheckSeverity.ERROR,
-                            metadata={"problems": "; ".join(problems) or "none", "streams": ", ".join(sorted(kinds))})
+    from ..lib.recording_checks import required_stream_problems
+
+    problems = required_stream_problems(recording)
+    return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
+                            description="; ".join(problems) or None,
+                            metadata={"problems": "; ".join(problems) or "none",
+                                      "streams": ", ".join(sorted(set(recording["kind"])))})
 
 
-@asset(**asset_kwargs("frames"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[recording],
+@asset_check(asset=recording, partitions_def=sessions_partitions,
+             description="The recording is whole: its depth units are declared, no more than 5 % of a video "
+                         "stream's frames were dropped, and it was not cut off.")
+def recording_is_complete(recording: pd.DataFrame) -> AssetCheckResult:
+    from ..lib.recording_checks import completeness_problems
+
+    problems = completeness_problems(recording)
+    return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.WARN,
+                            description="; ".join(problems) or None,
+                            metadata={"problems": "; ".join(problems) or "none"})
+
+
+@asset(**asset_kwargs("frames"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2", deps=[recording],
        description="Color frames at 10 fps (FFmpeg fps filter, configurable) written as images under "
                    "out/frames/{session}/{generation}/color, with the depth frame nearest in time (within half a depth "
                    "period, else marked missing) as 16-bit PNG under .../depth. Table: frame index, "
@@ -104,16 +115,21 @@ def frames(context: AssetExecutionContext, data_layout: DataLayoutResource, para
     return table
 
 
-@asset_check(asset=frames, partitions_def=sessions_partitions, description="The frame count matches the recording duration x fps within one frame.")
-def frames_count_matches_duration(context, frames: pd.DataFrame, params: ParamsResource) -> AssetCheckResult:
-    fps = params.stage("ingest").frames.fps
+@asset_check(asset=frames, partitions_def=sessions_partitions, additional_ins={"recording": AssetIn("recording")},
+             description="The frame count matches the recording's color span x the output fps within one frame.")
+def frames_count_matches_duration(context, frames: pd.DataFrame, recording: pd.DataFrame,
+                                  params: ParamsResource) -> AssetCheckResult:
+    from ..lib.recording_checks import expected_output_frames
+
     if len(frames) == 0:
-        return AssetCheckResult(passed=False, metadata={"frames": 0})
-    span_s = (frames["color_t_ns"].iloc[-1] - frames["color_t_ns"].iloc[0]) / 1e9
-    # the recording lasts span + one source period; the filter emits about duration x fps frames
-    expected = (span_s + 1.0 / 30.0) * fps
-    return AssetCheckResult(passed=bool(abs(len(frames) - expected) <= 1.0),
-                            metadata={"frames": len(frames), "expected": round(float(expected), 2)})
+        return AssetCheckResult(passed=False, description="no frames", metadata={"frames": 0})
+    src_fps = float(recording.loc[recording["kind"] == "color", "fps"].iloc[0])
+    expected = expected_output_frames(frames["color_t_ns"].to_numpy(), src_fps, params.stage("ingest").frames.fps)
+    passed = bool(abs(len(frames) - expected) <= 1.0)
+    return AssetCheckResult(passed=passed, description=None if passed else
+                            f"{len(frames)} frames, expected {expected:.1f} (source {src_fps:g} fps)",
+                            metadata={"frames": len(frames), "expected": round(float(expected), 2),
+                                      "source_fps": src_fps})
 
 
 @asset(**asset_kwargs("marker_poses"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
@@ -200,4 +216,5 @@ def inpainted_frames_have_no_markers(context, inpainted_frames: pd.DataFrame, da
 
 
 assets = [recording, frames, marker_poses, inpainted_frames]
-asset_checks = [recording_has_required_streams, frames_count_matches_duration, inpainted_frames_have_no_markers]
+asset_checks = [recording_has_required_streams, recording_is_complete, frames_count_matches_duration,
+                inpainted_frames_have_no_markers]

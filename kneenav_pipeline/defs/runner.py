@@ -8,11 +8,26 @@ session, unpartitioned ones once.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..lib.errors import KneeNavError
 from ..lib.layout import DataLayout, ensure_instance_config
+
+
+@dataclass(frozen=True)
+class CheckFailure:
+    """An asset check that ran and did not pass."""
+
+    asset: str
+    check: str
+    session: str | None
+    severity: str          # "ERROR" | "WARN"
+    message: str
+
+    def line(self) -> str:
+        where = f" [{self.session}]" if self.session else ""
+        return f"check {self.asset}.{self.check}{where} failed ({self.severity}): {self.message}"
 
 
 @dataclass
@@ -22,6 +37,7 @@ class PhaseRun:
     success: bool
     error: str | None
     run_id: str
+    failed_checks: list[CheckFailure] = field(default_factory=list)
 
 
 def use_data_root(root: Path) -> DataLayout:
@@ -88,6 +104,28 @@ def _first_error(result) -> str:
     return "run failed (see the Dagster logs)"
 
 
+def _check_message(evaluation) -> str:
+    """The check's own description, else its metadata in one line."""
+    if evaluation.description:
+        return evaluation.description.strip().splitlines()[0]
+    items = []
+    for k, v in (evaluation.metadata or {}).items():
+        value = getattr(v, "value", v)
+        items.append(f"{k}={value}")
+    return ", ".join(items)[:300] or "no details"
+
+
+def failed_checks(result, session: str | None) -> list[CheckFailure]:
+    """The asset checks of a run that did not pass, in the order they ran."""
+    out = []
+    for ev in result.get_asset_check_evaluations():
+        if ev.passed:
+            continue
+        out.append(CheckFailure(ev.asset_key.to_user_string(), ev.check_name, session,
+                                getattr(ev.severity, "value", str(ev.severity)), _check_message(ev)))
+    return out
+
+
 def materialize_assets(layout: DataLayout, selected: list[str], sessions: list[str], *,
                        preset: str | None = None, progress=None, log_level: str = "WARNING") -> list[PhaseRun]:
     """Materialize ``selected`` for ``sessions`` in a persistent instance; stops at the first failure."""
@@ -117,7 +155,7 @@ def materialize_assets(layout: DataLayout, selected: list[str], sessions: list[s
                 run_config={"loggers": {"console": {"config": {"log_level": log_level}}}},
                 tags={"kneenav/cli": "materialize"})
             run = PhaseRun(keys, session, result.success, None if result.success else _first_error(result),
-                           result.run_id)
+                           result.run_id, failed_checks(result, session))
             runs.append(run)
             if not run.success:
                 return runs

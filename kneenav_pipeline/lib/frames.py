@@ -71,7 +71,7 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
     import ffmpeg
     import pandas as pd
 
-    from .recording import TruncatedRecordingWarning, open_recording
+    from .recording import RecordingWarning, open_recording
 
     if ffmpeg_exe is None:
         import imageio_ffmpeg
@@ -106,8 +106,8 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
 
         def depth_worker():
             try:
-                with warnings.catch_warnings():      # the caller has been told of a truncation
-                    warnings.simplefilter("ignore", TruncatedRecordingWarning)
+                with warnings.catch_warnings():      # the caller has been told (truncation, assumed units)
+                    warnings.simplefilter("ignore", RecordingWarning)
                     depth_rec = open_recording(rec.path)
                 with depth_rec:
                     _match_depth(depth_rec, iter(todo.get, None), work, depth_rows)

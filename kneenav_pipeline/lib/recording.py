@@ -2,19 +2,27 @@
 
 ``open_recording(path)`` reads the static block (device, sensors, streams, camera infos, extrinsics,
 depth units) and returns a :class:`Recording` whose ``iter_color()`` / ``iter_depth()`` stream
-frames one message at a time (a whole file is never loaded). Handles files written by
-librealsense (``.bag`` up to 2.57, ``.db3`` from 2.58), SDK-recorded bags whose depth Image carries
-the 4-byte depth-units trailer, and compressed images of the 2.59 recorder. Bad input raises
-:class:`RecordingError` with one line naming the file and the problem. See
+frames one message at a time (a whole file is never loaded). It reads what librealsense's own
+player reads (``src/media/ros/ros_reader.cpp``, ``src/media/ros2/ros2_reader.cpp``):
+
+- frame number and timestamp: ``header.seq`` and ``header.stamp`` in a ``.bag``; the per-frame
+  metadata String (``Frame number=``, ``timestamp=`` in ms) in a ``.db3``, whose headers carry the
+  file's clock. One recording gives the same numbers and camera timestamps in both formats.
+- depth units: the depth sensor's ``Depth Units`` option in either spelling (``Depth Units`` from
+  older SDKs, ``Depth_Units`` from newer ones, a v2 ``property``), else the first depth frame's own
+  units (the SDK's Image trailer, or ``depth_units=`` of the ``.db3`` metadata); a file with none
+  is read as 0.001 m with a :class:`RecordingWarning` and ``depth_scale_source`` says so.
+- duration: first to last frame (bag time of the image messages), as pyrealsense2's
+  ``playback.get_duration()``; static messages at 1 ns do not count.
+
+Bad input raises :class:`RecordingError` with one line naming the file and the problem. See
 ../shared/reference/realsense-bag.md.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 import re
-import struct
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,20 +32,24 @@ import numpy as np
 
 from .camera import Intrinsics
 from .errors import InputError
+from .rs_codec import (RecordingError, decode_color, decode_depth, deserialize_image, kv_string, ms_text_to_ns,
+                       short_error, stamp_ns, typestores)
 
-STREAM_INFO_MSG = "uint32 fps\nstring encoding\nbool is_recommended\n"
-COLOR_ENCODINGS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True)}
-DEPTH_ENCODINGS = {"mono16", "z16"}
+__all__ = ["Frame", "Recording", "RecordingError", "RecordingWarning", "StreamInfo", "TruncatedRecordingWarning",
+           "open_recording", "recording_geometry", "stream_intrinsics"]
+
 _STREAM_RE = re.compile(r"^/device_0/sensor_(\d+)/([A-Za-z]+)_(\d+)/")
+_OPTION_RE = re.compile(r"^/device_0/sensor_(\d+)/option/(.+)/value$")
+ASSUMED_DEPTH_SCALE_M = 0.001     # the D400 default; librealsense's ROS1 player would take 0.01
 log = logging.getLogger(__name__)
 
 
-class TruncatedRecordingWarning(UserWarning):
+class RecordingWarning(UserWarning):
+    """A recording that is read, but with something assumed or missing."""
+
+
+class TruncatedRecordingWarning(RecordingWarning):
     """A recording was cut short; only the frames before the damage are read."""
-
-
-class RecordingError(InputError):
-    """A recording that cannot be read as a RealSense file."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +69,8 @@ class StreamInfo:
 
 @dataclass(frozen=True)
 class Frame:
-    frame_number: int
-    t_ns: int             # header stamp, ns (device clock)
+    frame_number: int     # the camera's frame counter
+    t_ns: int             # the camera's frame timestamp, ns (its timestamp domain's clock)
     pixels: np.ndarray    # (H,W,3) uint8 RGB for color, (H,W) uint16 raw units for depth
 
 
@@ -75,8 +87,11 @@ class Recording:
     T_color_depth: np.ndarray                     # depth-camera points -> color camera, mm
     depth_scale_m: float                          # metres per raw depth unit
     frame_counts: dict[str, int]
-    duration_s: float
+    duration_s: float                             # first to last frame of the video streams
     truncated: bool = False                       # True: read up to the damage only
+    depth_scale_source: str = ""                  # where depth_scale_m comes from
+    file_version: int | None = None               # /file_version (librealsense writes 2-4)
+    stream_spans_s: dict[str, float] = field(default_factory=dict)   # per kind: first to last frame
     _reader: object = field(repr=False, default=None)
     _topics: dict = field(repr=False, default_factory=dict)
 
@@ -94,127 +109,98 @@ class Recording:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _messages(self, kind: str):
-        conns = self._topics.get(f"{kind}_image", [])
+    def _messages(self, conns):
         try:
-            for conn, _, raw in self._reader.messages(connections=conns):
-                yield conn, raw
+            yield from self._reader.messages(connections=conns)
         except Exception as e:  # rosbags raises several types on damaged data
-            raise RecordingError(f"recording {self.path} is damaged after some frames: {_short(e)}") from None
+            raise RecordingError(f"recording {self.path} is damaged after some frames: {short_error(e)}") from None
+
+    def _frame_messages(self, kind: str):
+        """(connection, raw image, metadata dict or None) per frame of ``kind``, in file order. A
+        ``.db3`` frame's metadata String is the one at the frame's bag time on its stream's
+        metadata topic (librealsense writes it right after the image)."""
+        data, meta = self._topics[f"{kind}_image"], self._topics.get(f"{kind}_metadata", [])
+        if not meta:
+            for conn, _, raw in self._messages(data):
+                yield conn, raw, None
+            return
+        meta_topics = {c.topic for c in meta}
+        pending, early = None, {}            # an image waiting for its metadata; metadata before its image
+        for conn, t, raw in self._messages(data + meta):
+            if conn.topic in meta_topics:
+                kv = kv_string(self._reader.deserialize(raw, conn.msgtype).data)
+                if pending is not None and pending[0] == t:
+                    yield pending[1], pending[2], kv
+                    pending = None
+                else:
+                    early = {t: kv}
+                continue
+            if pending is not None:
+                yield pending[1], pending[2], early.pop(pending[0], None)
+            pending = None
+            if t in early:
+                yield conn, raw, early.pop(t)
+            else:
+                pending = (t, conn, raw)
+        if pending is not None:
+            yield pending[1], pending[2], early.pop(pending[0], None)
 
     def _frames(self, kind: str, decode) -> Iterator[Frame]:
-        for i, (conn, raw) in enumerate(self._messages(kind)):
-            msg, _ = _deserialize(self._reader, raw, conn.msgtype)
-            # ROS1 headers carry the frame number in seq; ROS2 headers have none: use the order.
-            number = int(msg.header.seq) if hasattr(msg.header, "seq") else i
-            yield Frame(number, _stamp_ns(msg.header), decode(msg, self.path))
+        for i, (conn, raw, meta) in enumerate(self._frame_messages(kind)):
+            msg, _ = deserialize_image(self._reader, raw, conn.msgtype)
+            if meta is not None and "Frame number" in meta and "timestamp" in meta:
+                try:
+                    number, t_ns = int(meta["Frame number"]), ms_text_to_ns(meta["timestamp"])
+                except ValueError as e:
+                    raise RecordingError(f"recording {self.path}: garbled {kind} frame metadata: {e}") from None
+            elif hasattr(msg.header, "seq"):
+                number, t_ns = int(msg.header.seq), stamp_ns(msg.header)
+            else:                               # a .db3 without metadata: the order and the header
+                number, t_ns = i, stamp_ns(msg.header)
+            yield Frame(number, t_ns, decode(msg, self.path))
 
     def iter_color(self) -> Iterator[Frame]:
         """Color frames in file order as RGB uint8."""
-        return self._frames("color", _decode_color)
+        return self._frames("color", decode_color)
 
     def iter_depth(self) -> Iterator[Frame]:
         """Depth frames in file order as raw uint16 (multiply by ``depth_scale_m`` for metres)."""
-        return self._frames("depth", _decode_depth)
+        return self._frames("depth", decode_depth)
+
+    def first_depth_frame_units(self) -> float | None:
+        """Depth units (m) the first depth frame carries (SDK Image trailer, ``.db3`` metadata)."""
+        for conn, raw, meta in self._frame_messages("depth"):
+            if meta is not None:
+                v = meta.get("depth_units")
+                return float(v) if v and float(v) > 0 else None
+            _, units = deserialize_image(self._reader, raw, conn.msgtype)
+            return float(units) if units else None
+        return None
 
     def metadata_table(self):
-        """One row per stream: the ``recording`` asset's Parquet table."""
+        """One row per stream: the ``recording`` asset's Parquet table. ``expected_frames`` and
+        ``dropped_frames`` come from each stream's own first-to-last frame span and fps."""
         import pandas as pd
 
         rows = []
         for s in self.streams:
             intr = self.color if s.kind == "color" else self.depth if s.kind == "depth" else None
+            frames = self.frame_counts.get(s.kind, 0)
+            span = self.stream_spans_s.get(s.kind)
+            expected = int(round(span * s.fps)) + 1 if (s.fps and span is not None and frames) else frames
             rows.append({"stream": s.name, "kind": s.kind, "sensor": s.sensor, "fps": s.fps, "encoding": s.encoding,
-                         "width": s.width, "height": s.height,
-                         "frames": self.frame_counts.get(s.kind, 0),
-                         "expected_frames": int(round(self.duration_s * s.fps)) + 1 if s.fps else 0,
-                         "dropped_frames": max(0, int(round(self.duration_s * s.fps)) + 1 - self.frame_counts.get(s.kind, 0))
-                         if s.kind in self.frame_counts else 0,
+                         "width": s.width, "height": s.height, "frames": frames,
+                         "span_s": span, "expected_frames": expected, "dropped_frames": max(0, expected - frames),
                          "fx": intr.fx if intr else None, "fy": intr.fy if intr else None,
                          "ppx": intr.ppx if intr else None, "ppy": intr.ppy if intr else None,
                          "distortion_model": intr.model if intr else None,
                          "coeffs": list(intr.coeffs) if intr else None,
                          "T_color_depth": self.T_color_depth.ravel().tolist(),
-                         "depth_scale_m": self.depth_scale_m, "duration_s": self.duration_s,
+                         "depth_scale_m": self.depth_scale_m, "depth_scale_source": self.depth_scale_source,
+                         "duration_s": self.duration_s, "file_version": self.file_version,
                          "format": self.format, "truncated": self.truncated, "device": self.device.get("Name", ""),
                          "serial": self.device.get("Serial Number", ""), "path": str(self.path)})
         return pd.DataFrame(rows)
-
-
-def _short(e: Exception) -> str:
-    return (str(e).splitlines() or [type(e).__name__])[0][:160]
-
-
-def _stamp_ns(header) -> int:
-    s = header.stamp
-    return int(s.sec) * 10**9 + int(s.nanosec)
-
-
-def _deserialize(reader, raw: bytes, msgtype: str):
-    """Deserialize; SDK-recorded depth Images carry a float32 depth-units trailer after ``data``."""
-    try:
-        return reader.deserialize(raw, msgtype), None
-    except Exception:
-        if msgtype.endswith("Image") and len(raw) > 4:
-            msg = reader.deserialize(raw[:-4], msgtype)
-            return msg, struct.unpack("<f", raw[-4:])[0]
-        raise
-
-
-def _decode_color(msg, path: Path) -> np.ndarray:
-    import cv2
-
-    if hasattr(msg, "format"):  # CompressedImage
-        img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-        if img is None:
-            raise RecordingError(f"recording {path}: a compressed color frame cannot be decoded")
-        return img[..., ::-1].copy()
-    enc = msg.encoding.lower()
-    if enc not in COLOR_ENCODINGS:
-        raise RecordingError(f"recording {path}: color stream has unknown encoding {msg.encoding!r}")
-    ch, bgr = COLOR_ENCODINGS[enc]
-    data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data, np.uint8)
-    img = data.reshape(msg.height, msg.step)[:, : msg.width * ch].reshape(msg.height, msg.width, ch)[..., :3]
-    if bgr:
-        return img[..., ::-1].copy()
-    # a packed rgb8 frame is used as is: the message owns a fresh buffer, so no copy is needed
-    return img if img.flags.c_contiguous else img.copy()
-
-
-def _decode_depth(msg, path: Path) -> np.ndarray:
-    import cv2
-
-    if hasattr(msg, "format"):  # compressedDepth: 12-byte config header, then a 16-bit PNG
-        buf = np.frombuffer(bytes(msg.data), np.uint8)
-        png = buf[12:] if "compresseddepth" in msg.format.lower() else buf
-        img = cv2.imdecode(png, cv2.IMREAD_UNCHANGED)
-        if img is None or img.dtype != np.uint16:
-            raise RecordingError(f"recording {path}: a compressed depth frame cannot be decoded")
-        return img
-    if msg.encoding.lower() not in DEPTH_ENCODINGS:
-        raise RecordingError(f"recording {path}: depth stream has unknown encoding {msg.encoding!r}")
-    data = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, np.ndarray) else msg.data, np.uint8)
-    dt = np.dtype(">u2" if msg.is_bigendian else "<u2")
-    return data.reshape(msg.height, msg.step)[:, : msg.width * 2].copy().view(dt).reshape(msg.height, msg.width).astype(np.uint16)
-
-
-def _kv_string(text: str) -> dict[str, str]:
-    out = {}
-    for part in text.split(";"):
-        if "=" in part:
-            k, v = part.split("=", 1)
-            out[k.strip()] = v.strip()
-    return out
-
-
-@functools.lru_cache(maxsize=1)
-def _typestores():
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    ros1 = get_typestore(Stores.ROS1_NOETIC)
-    ros1.register(get_types_from_msg(STREAM_INFO_MSG, "realsense_msgs/msg/StreamInfo"))
-    ros2 = get_typestore(Stores.ROS2_HUMBLE)
-    return ros1, ros2
 
 
 def _sniff(path: Path) -> str:
@@ -231,39 +217,51 @@ def _sniff(path: Path) -> str:
     raise RecordingError(f"recording {path} is not a RealSense .bag or .db3 file")
 
 
+def _open_reader(path: Path, fmt: str):
+    """(reader, truncated, damage text): rosbags' AnyReader, else a salvage reader of the part
+    before the damage. Every file handle is closed on every failure."""
+    from rosbags.highlevel import AnyReader
+
+    from .salvage import SalvagedBag, SalvagedDb3
+
+    ros1, ros2 = typestores()
+    reader = AnyReader([path], default_typestore=ros1 if fmt == "bag" else ros2)
+    try:
+        reader.open()
+        return reader, False, ""
+    except Exception as e:
+        damage = short_error(e)
+        for inner in getattr(reader, "readers", []):      # AnyReader leaves them open when open() fails
+            try:
+                inner.close()
+            except Exception:
+                pass
+    try:
+        return (SalvagedBag(path, ros1) if fmt == "bag" else SalvagedDb3(path, ros2)), True, damage
+    except Exception:
+        raise RecordingError(f"recording {path} is truncated or corrupt: {damage}") from None
+
+
 def open_recording(path: str | Path) -> Recording:
     """Open a RealSense ``.bag`` or ``.db3``; raises RecordingError on bad input.
 
     A truncated file whose first part is readable opens with ``truncated=True``: its frames up to
     the damage are read, and a :class:`TruncatedRecordingWarning` gives the count recovered.
     """
-    from rosbags.highlevel import AnyReader
-
-    from .salvage import SalvagedBag, SalvagedDb3
-
     path = Path(path)
     fmt = _sniff(path)
-    ros1, ros2 = _typestores()
+    reader, truncated, damage = _open_reader(path, fmt)
     try:
-        reader = AnyReader([path], default_typestore=ros1 if fmt == "bag" else ros2)
-        reader.open()
-        truncated = False
-    except Exception as e:
-        damage = _short(e)
-        try:
-            reader = SalvagedBag(path, ros1) if fmt == "bag" else SalvagedDb3(path, ros2)
-        except Exception:
-            raise RecordingError(f"recording {path} is truncated or corrupt: {damage}") from None
-        truncated = True
-    try:
-        rec = _read_static(path, fmt, reader, ros1)
+        rec = _read_static(path, fmt, reader, typestores()[0])
+        if not rec.depth_scale_source:
+            _depth_scale_from_frames(rec)
     except RecordingError as e:
         reader.close()
         if truncated:
             raise RecordingError(f"recording {path} is truncated or corrupt ({damage}) and nothing usable "
                                  f"precedes the damage: {str(e).removeprefix(f'recording {path} ')}") from None
         raise
-    except Exception:
+    except BaseException:
         reader.close()
         raise
     if truncated:
@@ -273,6 +271,51 @@ def open_recording(path: str | Path) -> Recording:
         log.warning(msg)
         warnings.warn(msg, TruncatedRecordingWarning, stacklevel=2)
     return rec
+
+
+def _depth_scale_from_frames(rec: Recording) -> None:
+    """No Depth Units option: the first depth frame's own units, else the D400 default, said loudly."""
+    units = rec.first_depth_frame_units()
+    if units is not None and 1e-6 < units < 1.0:
+        rec.depth_scale_m, rec.depth_scale_source = units, "first depth frame"
+        return
+    rec.depth_scale_m = ASSUMED_DEPTH_SCALE_M
+    rec.depth_scale_source = f"assumed {ASSUMED_DEPTH_SCALE_M:g} m (no Depth Units in the file)"
+    msg = (f"recording {rec.path} declares no depth units (no Depth Units option, none on its frames): "
+           f"assuming {ASSUMED_DEPTH_SCALE_M:g} m, the D400 default; check the distances")
+    log.warning(msg)
+    warnings.warn(msg, RecordingWarning, stacklevel=3)
+
+
+def _time_span(reader, conns) -> tuple[int, int] | None:
+    """First and last bag time (ns) of the messages on ``conns``; from the index where the
+    reader has one (no message data is read), else by reading those messages."""
+    if not conns:
+        return None
+    if hasattr(reader, "time_span"):                     # the salvage readers
+        return reader.time_span(conns)
+    inner = getattr(reader, "readers", [])
+    indexes = getattr(inner[0], "indexes", None) if len(inner) == 1 else None
+    if indexes is not None:                              # rosbags' ROS1 reader
+        times = [i.time for c in conns for i in indexes.get(c.id, ())]
+    else:
+        times = [t for _, t, _ in reader.messages(connections=conns)]
+    return (min(times), max(times)) if times else None
+
+
+def _option_value(values: dict, sensor: int, name: str) -> tuple[float, str] | None:
+    """An option of ``sensor`` in any spelling librealsense reads (``Depth Units``, ``Depth_Units``;
+    the last value, as its player keeps), or a v2 ``property``; (value, source) or None."""
+    want = name.replace("_", " ").lower()
+    for topic, msgs in values.items():
+        m = _OPTION_RE.match(topic)
+        if m and int(m.group(1)) == sensor and m.group(2).replace("_", " ").lower() == want and msgs:
+            v = msgs[-1].data
+            return float(v.strip() if isinstance(v, str) else v), f"option {m.group(2)!r}"
+    for kv in values.get(f"/device_0/sensor_{sensor}/property", []):
+        if getattr(kv, "key", "").replace("_", " ").lower() == want:
+            return float(kv.value), f"property {kv.key!r}"
+    return None
 
 
 def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
@@ -288,7 +331,7 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
                 msg = reader.deserialize(raw, conn.msgtype)
             values.setdefault(conn.topic, []).append(msg)
     except Exception as e:
-        raise RecordingError(f"recording {path} is truncated or corrupt in its header block: {_short(e)}") from None
+        raise RecordingError(f"recording {path} is truncated or corrupt in its header block: {short_error(e)}") from None
 
     def text_of(topic: str) -> dict[str, str]:
         msgs = values.get(topic, [])
@@ -297,11 +340,12 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
             if hasattr(m, "key"):
                 out[m.key] = m.value
             elif hasattr(m, "data") and isinstance(m.data, str):
-                out.update(_kv_string(m.data) or {"value": m.data})
+                out.update(kv_string(m.data) or {"value": m.data})
         return out
 
     streams: dict[str, StreamInfo] = {}
     image_topics: dict[str, list] = {}
+    metadata_topics: dict[str, list] = {}
     for c in conns:
         m = _STREAM_RE.match(c.topic)
         if not m:
@@ -318,6 +362,8 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
             streams[name] = StreamInfo(name, kind, sensor, fps, enc)
         if "/image/data" in c.topic:
             image_topics.setdefault(kind, []).append(c)
+        elif c.topic.endswith("/image/metadata") and fmt == "db3":
+            metadata_topics.setdefault(kind, []).append(c)
     for kind in ("depth", "color"):
         if not any(s.kind == kind for s in streams.values()) or kind not in image_topics:
             raise RecordingError(f"recording {path} has no {kind} stream")
@@ -344,7 +390,7 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
             return intrinsics_of(s)
         except (ValueError, KeyError, IndexError) as e:   # zero focal length, a missing or garbled field
             raise RecordingError(f"recording {path}: stream {s.name} has invalid intrinsics "
-                                 f"{_short(e).removeprefix('invalid intrinsics ')}") from None
+                                 f"{short_error(e).removeprefix('invalid intrinsics ')}") from None
 
     depth_s = next(s for s in streams.values() if s.kind == "depth")
     color_s = next(s for s in streams.values() if s.kind == "color")
@@ -352,11 +398,13 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
     streams[depth_s.name] = StreamInfo(**{**depth_s.__dict__, "width": depth_i.width, "height": depth_i.height})
     streams[color_s.name] = StreamInfo(**{**color_s.__dict__, "width": color_i.width, "height": color_i.height})
 
-    def extrinsic(s: StreamInfo) -> np.ndarray | None:
-        for topic in (f"{s.base}/tf/0", f"{s.base}/tf/ref_0"):
-            msgs = values.get(topic)
-            if not msgs:
+    def extrinsics(s: StreamInfo) -> dict[str, np.ndarray]:
+        """Reference group -> T_stream_ref (4x4, mm): ``<stream>/tf/<group>`` (``tf/ref_<group>`` in .db3)."""
+        out = {}
+        for topic, msgs in values.items():
+            if not topic.startswith(f"{s.base}/tf/") or not msgs:
                 continue
+            group = topic.rsplit("/", 1)[1].removeprefix("ref_")
             m = msgs[0]
             T = np.eye(4)
             if hasattr(m, "translation"):
@@ -366,36 +414,39 @@ def _read_static(path: Path, fmt: str, reader, ros1) -> Recording:
                 T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
                 T[:3, 3] = [m.translation.x * 1000, m.translation.y * 1000, m.translation.z * 1000]
             else:
-                kv = _kv_string(m.data)
+                kv = kv_string(m.data)
                 rot = np.array([float(x) for x in kv["rotation"].split(",")]).reshape(3, 3).T  # column-major
                 T[:3, :3] = rot
                 T[:3, 3] = np.array([float(x) for x in kv["translation"].split(",")]) * 1000
-            return T
-        return None
+            out[group] = T
+        return out
 
-    T_color_ref, T_depth_ref = extrinsic(color_s), extrinsic(depth_s)
-    if T_color_ref is None or T_depth_ref is None:
+    color_tf, depth_tf = extrinsics(color_s), extrinsics(depth_s)
+    common = sorted(set(color_tf) & set(depth_tf))
+    if not common:
         raise RecordingError(f"recording {path} has no depth-to-color extrinsics (tf)")
     # Each stream's tf maps reference-group points into the stream (librealsense convention,
     # checked against pyrealsense2's get_extrinsics_to).
-    T_color_depth = T_color_ref @ np.linalg.inv(T_depth_ref)
+    T_color_depth = color_tf[common[0]] @ np.linalg.inv(depth_tf[common[0]])
 
-    units = values.get(f"/device_0/sensor_{depth_s.sensor}/option/Depth_Units/value")
-    if units:
-        v = units[0].data
-        depth_scale = float(v) if not isinstance(v, str) else float(v.strip())
-    else:
-        depth_scale = 0.001
+    depth_scale, scale_source = _option_value(values, depth_s.sensor, "Depth Units") or (ASSUMED_DEPTH_SCALE_M, "")
     if not 1e-6 < depth_scale < 1.0:
         raise RecordingError(f"recording {path}: implausible depth units {depth_scale} m")
 
+    version = values.get("/file_version") or values.get("/FILE_VERSION")
     counts = {k: sum(c.msgcount for c in v) for k, v in image_topics.items()}
-    t0, t1 = reader.start_time, reader.end_time
+    spans_ns = {k: _time_span(reader, metadata_topics.get(k) or image_topics[k]) for k in ("color", "depth")}
+    spans_ns = {k: v for k, v in spans_ns.items() if v is not None}
+    duration_ns = (max(b for _, b in spans_ns.values()) - min(a for a, _ in spans_ns.values())) if spans_ns else 0
     device = text_of("/device_0/info")
     return Recording(path=path, format=fmt, device=device, streams=list(streams.values()), color=color_i,
                      depth=depth_i, T_color_depth=T_color_depth, depth_scale_m=depth_scale, frame_counts=counts,
-                     duration_s=max(0.0, (t1 - t0) / 1e9), _reader=reader,
-                     _topics={"color_image": image_topics["color"], "depth_image": image_topics["depth"]})
+                     duration_s=duration_ns / 1e9, depth_scale_source=scale_source,
+                     file_version=int(version[0].data) if version else None,
+                     stream_spans_s={k: (b - a) / 1e9 for k, (a, b) in spans_ns.items()}, _reader=reader,
+                     _topics={"color_image": image_topics["color"], "depth_image": image_topics["depth"],
+                              "color_metadata": metadata_topics.get("color", []),
+                              "depth_metadata": metadata_topics.get("depth", [])})
 
 
 def stream_intrinsics(metadata: "pd.DataFrame", kind: str) -> Intrinsics:  # noqa: F821

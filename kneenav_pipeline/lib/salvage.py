@@ -5,7 +5,12 @@ ROS1 index (it is written last) and, for ``.db3``, a SQLite header that promises
 longer has; rosbags refuses both. These readers scan what is there instead and offer the small
 part of rosbags' ``AnyReader`` interface that :mod:`.recording` uses (``connections`` with
 ``topic``/``msgtype``/``msgcount``, ``messages(connections=...)``, ``deserialize``,
-``start_time``/``end_time`` in ns, ``close``).
+``start_time``/``end_time`` and ``time_span(connections)`` in ns, ``close``).
+
+A recorder killed mid-write leaves the last chunk's header as it starts one: data length 0 (the
+length is written when the chunk closes), the compressed bytes after it, and no index. Such a
+chunk is decompressed as a stream up to where its bytes end, and its complete records are kept,
+as those of a cut uncompressed chunk are.
 
 ROS1 bag format: http://wiki.ros.org/Bags/Format/2.0 (records of header fields ``name=value`` and
 data; ops 0x02 message, 0x03 bag header, 0x05 chunk, 0x07 connection).
@@ -40,7 +45,8 @@ def _ros2_name(ros1_type: str) -> str:
     return f"{pkg}/msg/{name}" if "/msg/" not in ros1_type else ros1_type
 
 
-def _fields(header: bytes) -> dict[str, bytes]:
+def record_fields(header: bytes) -> dict[str, bytes]:
+    """The ``name=value`` fields of a ROS1 bag record header (values as raw bytes)."""
     out, pos = {}, 0
     while pos + 4 <= len(header):
         (n,) = struct.unpack_from("<I", header, pos)
@@ -65,7 +71,7 @@ def _records(buf: memoryview, base: int = 0) -> Iterator[tuple[dict, int, int]]:
         data_at = pos + 8 + hlen
         if data_at + dlen > len(buf):
             return
-        yield _fields(header), base + data_at, dlen
+        yield record_fields(header), base + data_at, dlen
         pos = data_at + dlen
 
 
@@ -80,8 +86,13 @@ class SalvagedBag:
         # (connection id, time ns, chunk position or -1, offset, length)
         self._index: list[tuple[int, int, int, int, int]] = []
         self._chunk_cache: tuple[int, bytes] | None = None
-        self._compression: dict[int, tuple[str, int]] = {}   # chunk data position -> (kind, length)
-        self._scan(by_id)
+        # chunk data position -> (compression, compressed length, complete: False for a cut chunk)
+        self._compression: dict[int, tuple[str, int, bool]] = {}
+        try:
+            self._scan(by_id)
+        except BaseException:
+            self._f.close()          # a file too damaged to scan must not leave its handle open
+            raise
         times = [t for _, t, *_ in self._index]
         self.start_time = min(times) if times else 0
         self.end_time = max(times) if times else 0
@@ -101,7 +112,7 @@ class SalvagedBag:
                 return
             (dlen,) = struct.unpack("<I", raw_dlen)
             data_at = pos + 8 + hlen
-            fields = _fields(header)
+            fields = record_fields(header)
             op = fields.get("op", b"\0")[0]
             if op == _OP_CHUNK:
                 compression = fields.get("compression", b"none").decode()
@@ -110,11 +121,17 @@ class SalvagedBag:
                     self._f.seek(data_at)
                     inner = memoryview(self._f.read(min(dlen, size - data_at)))
                     self._scan_inner(inner, data_at, -1, by_id)
-                elif data_at + dlen <= size:
+                elif dlen > 0 and data_at + dlen <= size and self._whole_chunk(compression, data_at, dlen):
+                    self._scan_inner(memoryview(self._chunk_cache[1]), 0, data_at, by_id)
+                else:
+                    # the chunk being written when the recording stopped: its length is 0 or runs
+                    # past the end; what decompresses before the end holds whole records
+                    cut = size - data_at if dlen == 0 else min(dlen, size - data_at)
                     self._f.seek(data_at)
-                    inner = memoryview(self._decompress(compression, self._f.read(dlen)))
-                    self._compression[data_at] = (compression, dlen)
+                    inner = memoryview(self._decompress_prefix(compression, self._f.read(cut)))
+                    self._compression[data_at] = (compression, cut, False)
                     self._scan_inner(inner, 0, data_at, by_id)
+                    return                   # nothing after a cut chunk can be trusted
             elif op == _OP_CONNECTION:
                 self._add_connection(fields, data_at, dlen, by_id, None)
             elif op == _OP_MSG:
@@ -142,6 +159,43 @@ class SalvagedBag:
             return lz4.frame.decompress(data)
         raise ValueError(f"unknown chunk compression {compression!r}")
 
+    def _whole_chunk(self, compression: str, data_at: int, dlen: int) -> bool:
+        """Decompress a complete chunk into the cache; False when its bytes do not decompress."""
+        self._f.seek(data_at)
+        try:
+            self._chunk_cache = (data_at, self._decompress(compression, self._f.read(dlen)))
+        except ValueError:
+            raise
+        except Exception:
+            return False
+        self._compression[data_at] = (compression, dlen, True)
+        return True
+
+    @staticmethod
+    def _decompress_prefix(compression: str, data: bytes) -> bytes:
+        """What a cut compressed stream decodes to before its bytes end or turn to garbage."""
+        if compression == "bz2":
+            decomp = bz2.BZ2Decompressor()
+        elif compression == "lz4":
+            import lz4.frame
+
+            decomp = lz4.frame.LZ4FrameDecompressor()
+        else:
+            raise ValueError(f"unknown chunk compression {compression!r}")
+        out, step = [], 1 << 16
+        for at in range(0, len(data), step):      # block by block: keep what precedes a bad block
+            try:
+                out.append(decomp.decompress(data[at: at + step]))
+            except Exception:
+                break
+        return b"".join(out)
+
+    def time_span(self, connections) -> tuple[int, int] | None:
+        """First and last time (ns) of the readable messages on ``connections``."""
+        wanted = {c.id for c in connections}
+        times = [t for cid, t, *_ in self._index if cid in wanted]
+        return (min(times), max(times)) if times else None
+
     def _add_connection(self, fields, data_at, dlen, by_id, data: bytes | None) -> None:
         cid = struct.unpack("<I", fields["conn"])[0]
         if cid in by_id:
@@ -149,7 +203,7 @@ class SalvagedBag:
         if data is None:
             self._f.seek(data_at)
             data = self._f.read(dlen)
-        conn_header = _fields(data)
+        conn_header = record_fields(data)
         topic = fields.get("topic", conn_header.get("topic", b"")).decode()
         conn = SalvagedConnection(cid, topic, _ros2_name(conn_header.get("type", b"").decode()))
         by_id[cid] = conn
@@ -172,9 +226,10 @@ class SalvagedBag:
                 raw = self._f.read(dlen)
             else:
                 if self._chunk_cache is None or self._chunk_cache[0] != chunk_pos:
-                    compression, clen = self._compression[chunk_pos]
+                    compression, clen, complete = self._compression[chunk_pos]
                     self._f.seek(chunk_pos)
-                    self._chunk_cache = (chunk_pos, self._decompress(compression, self._f.read(clen)))
+                    unpack = self._decompress if complete else self._decompress_prefix
+                    self._chunk_cache = (chunk_pos, unpack(compression, self._f.read(clen)))
                 raw = self._chunk_cache[1][at: at + dlen]
             yield wanted[cid], t, raw
 
@@ -232,6 +287,12 @@ class SalvagedDb3:
         times = [t for *_, t in self._readable]
         self.start_time = min(times) if times else 0
         self.end_time = max(times) if times else 0
+
+    def time_span(self, connections) -> tuple[int, int] | None:
+        """First and last time (ns) of the readable messages on ``connections``."""
+        wanted = {c.id for c in connections}
+        times = [t for _, tid, t in self._readable if tid in wanted]
+        return (min(times), max(times)) if times else None
 
     def messages(self, connections=()) -> Iterator[tuple[SalvagedConnection, int, bytes]]:
         wanted = {c.id: c for c in (connections or self.connections)}

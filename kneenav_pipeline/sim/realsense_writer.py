@@ -20,14 +20,14 @@ import numpy as np
 
 from ..lib.atomic import atomic_path
 from ..lib.camera import Intrinsics
+from ..lib.rs_codec import typestores
 
-STREAM_INFO_MSG = """uint32 fps
-string encoding
-bool is_recommended
-"""
 STATIC_TIME_NS = 1  # librealsense TIME_MIN: static messages at 0 ns are dropped
 FIRST_FRAME_NS = 10_000_000  # frames start 10 ms after the static block
-EPOCH_S = 1_700_000_000  # header stamps: a fixed wall-clock base, so files are reproducible
+EPOCH_S = 1_700_000_000  # system_time metadata: a fixed wall-clock base, so files are reproducible
+# Frame timestamps on the camera's hardware clock (ms since the device booted), as a D435 records
+# by default (the real D435 file in ../shared/data: "Hardware Clock", 360.7 s).
+DEVICE_CLOCK_START_NS = 360_000_000_000
 
 
 @dataclass(frozen=True)
@@ -38,14 +38,6 @@ class DeviceInfo:
     product_id: str = "0B07"
     product_line: str = "D400"
     physical_port: str = "/dev/video0"
-
-
-def _typestore():
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    ts.register(get_types_from_msg(STREAM_INFO_MSG, "realsense_msgs/msg/StreamInfo"))
-    return ts
 
 
 def _rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -76,7 +68,7 @@ class RealSenseBagWriter:
         self._atomic = None
         self._writer = None
         self._conns: dict[str, object] = {}
-        self._ts = _typestore()
+        self._ts = typestores()[0]
 
     # -- plumbing
     def _conn(self, topic: str, msgtype: str):
@@ -90,7 +82,7 @@ class RealSenseBagWriter:
 
     def _stamp(self, t_ns: int):
         Time = self._ts.types["builtin_interfaces/msg/Time"]
-        total = EPOCH_S * 10**9 + t_ns
+        total = DEVICE_CLOCK_START_NS + t_ns
         return Time(sec=total // 10**9, nanosec=total % 10**9)
 
     def _kv(self, topic: str, key: str, value: str, t_ns: int = STATIC_TIME_NS):
@@ -167,9 +159,10 @@ class RealSenseBagWriter:
         extra = struct.pack("<f", self.depth_scale) if trailer else b""
         base = f"/device_0/sensor_{sensor}/{stream}"
         self._write(f"{base}/image/data", "sensor_msgs/msg/Image", msg, t_bag, extra)
-        stamp_us = (EPOCH_S * 10**9 + t_bag) // 1000
-        for k, v in [("Frame Counter", str(frame_number)), ("Frame Timestamp", str(stamp_us)),
-                     ("system_time", str(stamp_us // 1000)), ("timestamp_domain", "System Time")]:
+        stamp_us = (DEVICE_CLOCK_START_NS + t_bag) // 1000
+        system_ms = (EPOCH_S * 10**9 + t_bag) / 1e6
+        for k, v in [("system_time", f"{system_ms:.6f}"), ("timestamp_domain", "Hardware Clock"),
+                     ("Frame Counter", str(frame_number)), ("Frame Timestamp", str(stamp_us))]:
             self._kv(f"{base}/image/metadata", k, v, t_bag)
 
     def write_depth(self, frame_number: int, t_ns: int, depth_raw: np.ndarray) -> None:

@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 
 from kneenav_pipeline.lib.frames import extract_frames
-from kneenav_pipeline.lib.recording import RecordingError, TruncatedRecordingWarning, _typestores, open_recording
-from kneenav_pipeline.lib.camera import Intrinsics, make_T
-from kneenav_pipeline.sim.realsense_writer import RealSenseBagWriter
+from kneenav_pipeline.lib.recording import RecordingError, TruncatedRecordingWarning, open_recording
+from tests.recordings import rewrite_bag, tiny_bag
 from tests.sim.conftest import sim_bag, sim_db3_trailer  # noqa: F401  (session fixtures)
 
 
@@ -29,60 +28,6 @@ def test_open_recording_reads_metadata_and_frames(which, request):
         assert set(table["kind"]) == {"color", "depth"} and (table["dropped_frames"] == 0).all()
 
 
-def _tiny_bag(path, drop_depth=False, drop_color=False, drop_tf=False, encoding_color="rgb8", n=3):
-    d, c = Intrinsics.from_hfov(16, 12, 87), Intrinsics.from_hfov(16, 12, 69)
-    w = RealSenseBagWriter(path, depth=d, color=c, fps=30, T_color_depth=make_T(t=[-15, 0, 0]))
-    with w:
-        for i in range(n):
-            if not drop_depth:
-                w.write_depth(i, i * 33_333_333, np.full((12, 16), 500, np.uint16))
-            if not drop_color:
-                w.write_color(i, i * 33_333_333, np.zeros((12, 16, 3), np.uint8))
-    return path
-
-
-def _rewrite_bag(src, dst, drop=(), edit=None, add_imu=False):
-    """Copy a bag message by message, dropping topics that contain a string in ``drop``,
-    editing messages with ``edit(topic, msg)``, and optionally adding a D435i gyro stream."""
-    from rosbags.rosbag1 import Reader, Writer
-
-    ts = _typestores()[0]
-    conns = {}
-    with Reader(src) as r, Writer(dst) as w:
-        def conn(topic, msgtype):
-            if topic not in conns:
-                conns[topic] = w.add_connection(topic, msgtype, typestore=ts)
-            return conns[topic]
-
-        for c, t, raw in r.messages():
-            if any(d in c.topic for d in drop):
-                continue
-            if edit is not None:
-                msg = ts.deserialize_ros1(raw, c.msgtype)
-                msg = edit(c.topic, msg)
-                raw = ts.serialize_ros1(msg, c.msgtype)
-            w.write(conn(c.topic, c.msgtype), t, raw)
-        if add_imu:
-            T = ts.types
-            base = "/device_0/sensor_2/Gyro_0"
-            w.write(conn(f"{base}/info", "realsense_msgs/msg/StreamInfo"), 1,
-                    ts.serialize_ros1(T["realsense_msgs/msg/StreamInfo"](fps=200, encoding="xyz32f",
-                                                                         is_recommended=True),
-                                      "realsense_msgs/msg/StreamInfo"))
-            for i in range(20):
-                v = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.01 * i, z=0.0)
-                q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
-                stamp = T["builtin_interfaces/msg/Time"](sec=1, nanosec=i * 5_000_000)
-                imu = T["sensor_msgs/msg/Imu"](
-                    header=T["std_msgs/msg/Header"](seq=i, stamp=stamp, frame_id=""), orientation=q,
-                    orientation_covariance=np.zeros(9), angular_velocity=v,
-                    angular_velocity_covariance=np.zeros(9), linear_acceleration=v,
-                    linear_acceleration_covariance=np.zeros(9))
-                w.write(conn(f"{base}/imu/data", "sensor_msgs/msg/Imu"), 1_000_000 + i * 5_000_000,
-                        ts.serialize_ros1(imu, "sensor_msgs/msg/Imu"))
-    return dst
-
-
 def _set_color_encoding(encoding):
     def edit(topic, msg):
         if topic.endswith("Color_0/image/data"):
@@ -92,7 +37,7 @@ def _set_color_encoding(encoding):
 
 
 def test_recording_with_imu_streams_reads_video_and_lists_imu(tmp_path):
-    path = _rewrite_bag(_tiny_bag(tmp_path / "good.bag"), tmp_path / "imu.bag", add_imu=True)
+    path = rewrite_bag(tiny_bag(tmp_path / "good.bag"), tmp_path / "imu.bag", add_imu=True)
     with open_recording(path) as rec:
         assert {s.kind for s in rec.streams} == {"color", "depth", "gyro"}
         assert rec.stream("gyro").fps == 200
@@ -102,7 +47,7 @@ def test_recording_with_imu_streams_reads_video_and_lists_imu(tmp_path):
 
 
 def test_bgr_color_is_returned_as_rgb(tmp_path):
-    good = _tiny_bag(tmp_path / "good.bag")
+    good = tiny_bag(tmp_path / "good.bag")
 
     def edit(topic, msg):
         if topic.endswith("Color_0/image/data"):
@@ -111,7 +56,7 @@ def test_bgr_color_is_returned_as_rgb(tmp_path):
             msg.encoding, msg.data = "bgr8", data.ravel()
         return msg
 
-    with open_recording(_rewrite_bag(good, tmp_path / "bgr.bag", edit=edit)) as rec:
+    with open_recording(rewrite_bag(good, tmp_path / "bgr.bag", edit=edit)) as rec:
         rgb = next(rec.iter_color()).pixels
     assert rgb[0, 0].tolist() == [0, 0, 200]
 
@@ -141,18 +86,18 @@ def test_bad_recordings_give_one_line_errors(tmp_path):
     not_bag = tmp_path / "notes.bag"
     not_bag.write_text("hello")
     cases = [(tmp_path / "absent.bag", "does not exist"), (not_bag, "is not a RealSense .bag or .db3 file")]
-    good = _tiny_bag(tmp_path / "good.bag")
+    good = tiny_bag(tmp_path / "good.bag")
     cut = tmp_path / "cut.bag"
     cut.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     cases.append((cut, "truncated or corrupt"))
     stub = tmp_path / "stub.bag"                        # cut inside the static block: nothing usable
     stub.write_bytes(good.read_bytes()[:600])
     cases.append((stub, "nothing usable precedes the damage"))
-    cases.append((_rewrite_bag(good, tmp_path / "nocaminfo.bag", drop=["Color_0/info/camera_info"]),
+    cases.append((rewrite_bag(good, tmp_path / "nocaminfo.bag", drop=["Color_0/info/camera_info"]),
                   "has no camera_info for stream Color_0"))
-    cases.append((_rewrite_bag(good, tmp_path / "notf.bag", drop=["/tf/"]), "has no depth-to-color extrinsics"))
-    cases.append((_tiny_bag(tmp_path / "nodepth.bag", drop_depth=True), "has no depth stream"))
-    cases.append((_tiny_bag(tmp_path / "nocolor.bag", drop_color=True), "has no color stream"))
+    cases.append((rewrite_bag(good, tmp_path / "notf.bag", drop=["/tf/"]), "has no depth-to-color extrinsics"))
+    cases.append((tiny_bag(tmp_path / "nodepth.bag", drop_depth=True), "has no depth stream"))
+    cases.append((tiny_bag(tmp_path / "nocolor.bag", drop_color=True), "has no color stream"))
     for path, message in cases:
         with pytest.raises(RecordingError) as e:
             open_recording(path)
@@ -161,10 +106,38 @@ def test_bad_recordings_give_one_line_errors(tmp_path):
 
 
 def test_unknown_encoding_is_a_one_line_error_on_the_first_frame(tmp_path):
-    path = _rewrite_bag(_tiny_bag(tmp_path / "good.bag"), tmp_path / "yuyv.bag", edit=_set_color_encoding("yuyv"))
+    path = rewrite_bag(tiny_bag(tmp_path / "good.bag"), tmp_path / "bayer.bag",
+                        edit=_set_color_encoding("bayer_rggb8"))
     with open_recording(path) as rec, pytest.raises(RecordingError) as e:
         next(rec.iter_color())
-    assert str(e.value) == f"recording {path}: color stream has unknown encoding 'yuyv'"
+    assert str(e.value) == f"recording {path}: color stream has unknown encoding 'bayer_rggb8'"
+
+
+def test_a_frame_smaller_than_its_encoding_says_is_a_one_line_error(tmp_path):
+    """rgb8 pixels (3 bytes each) labelled as a 4-byte encoding: the rows are too short."""
+    path = rewrite_bag(tiny_bag(tmp_path / "good.bag"), tmp_path / "rgba.bag", edit=_set_color_encoding("rgba8"))
+    with open_recording(path) as rec, pytest.raises(RecordingError, match="step 48 < 16 px x 4 bytes"):
+        next(rec.iter_color())
+
+
+@pytest.mark.parametrize("encoding,cv_code", [("yuyv", "COLOR_RGB2YUV_YUYV"), ("yuv422", "COLOR_RGB2YUV_UYVY")])
+def test_yuv422_color_is_converted_to_rgb(tmp_path, encoding, cv_code):
+    """YUYV (rs2 YUYV, the D435 RGB sensor's native format) and yuv422 (librealsense's name for
+    UYVY) frames decode to the RGB that cv2 encoded."""
+    rgb = np.zeros((12, 16, 3), np.uint8)
+    rgb[:, :8] = (200, 40, 40)
+    rgb[:, 8:] = (30, 180, 60)
+    yuv = cv2.cvtColor(rgb, getattr(cv2, cv_code))          # (12, 16, 2): 2 bytes a pixel
+
+    def edit(topic, msg):
+        if topic.endswith("Color_0/image/data"):
+            msg.encoding, msg.step, msg.data = encoding, 32, np.ascontiguousarray(yuv).ravel()
+        return msg
+
+    with open_recording(rewrite_bag(tiny_bag(tmp_path / "good.bag"), tmp_path / "yuv.bag", edit=edit)) as rec:
+        got = next(rec.iter_color()).pixels
+    assert got.shape == (12, 16, 3)
+    assert np.abs(got.astype(int) - rgb).max() <= 3
 
 
 def test_frames_at_10fps_are_the_source_frames_with_matched_depth(sim_bag, tmp_path):

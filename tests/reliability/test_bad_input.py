@@ -21,7 +21,7 @@ import yaml
 from kneenav_pipeline.lib.camera import Intrinsics, make_T
 from kneenav_pipeline.lib.errors import KneeNavError
 from tests.conftest import manifest_dict
-from tests.lib.test_recording import _rewrite_bag, _tiny_bag
+from tests.recordings import rewrite_bag, tiny_bag
 
 CASES: dict[str, tuple] = {}
 
@@ -50,7 +50,7 @@ def _read_all(path: Path) -> str:
 
 for frac in (0.1, 0.3, 0.5, 0.7, 0.9):
     def _cut(tmp, frac=frac):
-        good = _tiny_bag(tmp / "good.bag", n=6)
+        good = tiny_bag(tmp / "good.bag", n=6)
         cut = tmp / "cut.bag"
         cut.write_bytes(good.read_bytes()[: int(good.stat().st_size * frac)])
         return _read_all(cut)
@@ -59,7 +59,7 @@ for frac in (0.1, 0.3, 0.5, 0.7, 0.9):
 
 @case("recording with flipped header bytes", r"truncated or corrupt|not a RealSense")
 def _flipped(tmp):
-    data = bytearray(_tiny_bag(tmp / "good.bag").read_bytes())
+    data = bytearray(tiny_bag(tmp / "good.bag").read_bytes())
     for k in range(13, 60):
         data[k] ^= 0x5A
     (tmp / "flipped.bag").write_bytes(bytes(data))
@@ -68,17 +68,17 @@ def _flipped(tmp):
 
 @case("recording with only color", r"has no depth stream")
 def _only_color(tmp):
-    return _read_all(_tiny_bag(tmp / "c.bag", drop_depth=True))
+    return _read_all(tiny_bag(tmp / "c.bag", drop_depth=True))
 
 
 @case("recording with only depth", r"has no color stream")
 def _only_depth(tmp):
-    return _read_all(_tiny_bag(tmp / "d.bag", drop_color=True))
+    return _read_all(tiny_bag(tmp / "d.bag", drop_color=True))
 
 
 @case("recording without intrinsics", r"has no camera_info for stream")
 def _no_intrinsics(tmp):
-    return _read_all(_rewrite_bag(_tiny_bag(tmp / "g.bag"), tmp / "noinfo.bag", drop=["info/camera_info"]))
+    return _read_all(rewrite_bag(tiny_bag(tmp / "g.bag"), tmp / "noinfo.bag", drop=["info/camera_info"]))
 
 
 @case("recording with zero focal length", r"invalid intrinsics 16x12 px, fx=0")
@@ -87,12 +87,12 @@ def _zero_focal(tmp):
 
     def edit(topic, msg):
         return dataclasses.replace(msg, K=np.zeros(9)) if "camera_info" in topic else msg
-    return _read_all(_rewrite_bag(_tiny_bag(tmp / "g.bag"), tmp / "k0.bag", edit=edit))
+    return _read_all(rewrite_bag(tiny_bag(tmp / "g.bag"), tmp / "k0.bag", edit=edit))
 
 
 @case("recording without depth-to-color extrinsics", r"has no depth-to-color extrinsics")
 def _no_tf(tmp):
-    return _read_all(_rewrite_bag(_tiny_bag(tmp / "g.bag"), tmp / "notf.bag", drop=["/tf/"]))
+    return _read_all(rewrite_bag(tiny_bag(tmp / "g.bag"), tmp / "notf.bag", drop=["/tf/"]))
 
 
 @case("recording that is an empty file", r"is not a RealSense \.bag or \.db3 file")

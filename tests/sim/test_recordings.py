@@ -10,59 +10,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.recordings import playback
 from tests.sim.conftest import tiny_params
-
-
-def _playback(path: Path):
-    """Every frame librealsense plays from the file, read through its sensor API.
-
-    Sensors stream into one frame queue that keeps every frame, with playback in non-real-time
-    mode, so a busy CI machine cannot drop frames the way the real-time pipeline does.
-    """
-    import pyrealsense2 as rs
-
-    dev = rs.context().load_device(str(path))
-    dev.as_playback().set_real_time(False)
-    queue = rs.frame_queue(100_000, keep_frames=True)
-    out = {"depth_frames": set(), "color_frames": set(), "depth_images": {}}
-    started = []
-    dev.as_playback().pause()
-    for sensor in dev.query_sensors():
-        profiles = [p for p in sensor.get_stream_profiles() if p.stream_type() in (rs.stream.depth, rs.stream.color)]
-        for p in profiles:
-            vp = p.as_video_stream_profile()
-            key = "depth" if p.stream_type() == rs.stream.depth else "color"
-            out[f"{key}_intr"], out[f"{key}_profile"] = vp.get_intrinsics(), vp
-            if key == "depth":
-                out["depth_scale"] = sensor.as_depth_sensor().get_depth_scale()
-                out["fps"] = vp.fps()
-        if profiles:
-            sensor.open(profiles)
-            sensor.start(queue)
-            started.append(sensor)
-    dev.as_playback().resume()       # paused until every sensor streams: no frame is lost at the start
-    out["t_depth_to_color_m"] = np.array(out["depth_profile"].get_extrinsics_to(out["color_profile"]).translation)
-    playback = dev.as_playback()
-    start = time.monotonic()
-    got_any = False
-    while time.monotonic() - start < 300:
-        ok, f = queue.try_wait_for_frame(500)
-        if not ok:
-            # a busy machine may start playback late: stop once playback has run and ended
-            stopped = playback.current_status() == rs.playback_status.stopped
-            if stopped and (got_any or time.monotonic() - start > 30):
-                break
-            continue
-        got_any = True
-        if f.get_profile().stream_type() == rs.stream.depth:
-            out["depth_frames"].add(f.get_frame_number())
-            out["depth_images"][f.get_frame_number()] = np.asanyarray(f.get_data()).copy()
-        else:
-            out["color_frames"].add(f.get_frame_number())
-    for sensor in started:
-        sensor.stop()
-        sensor.close()
-    return out
 
 
 def _gt(root: Path, session: str):
@@ -74,7 +23,7 @@ def _gt(root: Path, session: str):
 def test_pyrealsense2_plays_the_recording(which, request):
     root, row = request.getfixturevalue(which)
     cam, frames, _ = _gt(root, row["session"])
-    pb = _playback(Path(row["recording"]))
+    pb = playback(Path(row["recording"]))
     n = len(frames)
     assert pb["depth_scale"] == pytest.approx(0.001, rel=1e-6)
     assert (pb["depth_intr"].width, pb["depth_intr"].height) == (cam["depth"]["width"], cam["depth"]["height"])
@@ -157,7 +106,7 @@ def test_sdk_trailer_bag_has_depth_units_after_data(tmp_path):
         msg = reader.deserialize(raw[:-4], conn.msgtype)
         assert msg.header.frame_id == "1"
         assert struct.unpack("<f", raw[-4:])[0] == pytest.approx(0.001)
-    assert _playback(Path(rows[0]["recording"]))["depth_scale"] == pytest.approx(0.001, rel=1e-6)
+    assert playback(Path(rows[0]["recording"]))["depth_scale"] == pytest.approx(0.001, rel=1e-6)
 
 
 def test_ground_truth_depth_lands_on_the_model_surface(sim_bag):
@@ -172,7 +121,7 @@ def test_ground_truth_depth_lands_on_the_model_surface(sim_bag):
 
     root, row = sim_bag
     cam, frames, gt = _gt(root, row["session"])
-    pb = _playback(Path(row["recording"]))
+    pb = playback(Path(row["recording"]))
     d_intr = Intrinsics(**{**cam["depth"], "coeffs": tuple(cam["depth"]["coeffs"])})
     c_intr = Intrinsics(**{**cam["color"], "coeffs": tuple(cam["color"]["coeffs"])})
     sensor = D435.from_params(SensorParams(**cam["sensor_params"]))
