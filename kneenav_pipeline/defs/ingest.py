@@ -55,17 +55,21 @@ def recording(context: AssetExecutionContext, data_layout: DataLayoutResource) -
     return table
 
 
+def _problems_result(problems: list[str], severity: AssetCheckSeverity, **metadata) -> AssetCheckResult:
+    """A check result that passes without problems and otherwise names them (the CLI prints it)."""
+    text = "; ".join(problems)
+    return AssetCheckResult(passed=not problems, severity=severity, description=text or None,
+                            metadata={"problems": text or "none", **metadata})
+
+
 @asset_check(asset=recording, partitions_def=sessions_partitions,
              description="The streams the pipeline needs (color and depth, with intrinsics and a plausible "
                          "depth scale) are in the recording, and its duration and frame counts are plausible.")
 def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
     from ..lib.recording_checks import required_stream_problems
 
-    problems = required_stream_problems(recording)
-    return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.ERROR,
-                            description="; ".join(problems) or None,
-                            metadata={"problems": "; ".join(problems) or "none",
-                                      "streams": ", ".join(sorted(set(recording["kind"])))})
+    return _problems_result(required_stream_problems(recording), AssetCheckSeverity.ERROR,
+                            streams=", ".join(sorted(set(recording["kind"]))))
 
 
 @asset_check(asset=recording, partitions_def=sessions_partitions,
@@ -74,10 +78,7 @@ def recording_has_required_streams(recording: pd.DataFrame) -> AssetCheckResult:
 def recording_is_complete(recording: pd.DataFrame) -> AssetCheckResult:
     from ..lib.recording_checks import completeness_problems
 
-    problems = completeness_problems(recording)
-    return AssetCheckResult(passed=not problems, severity=AssetCheckSeverity.WARN,
-                            description="; ".join(problems) or None,
-                            metadata={"problems": "; ".join(problems) or "none"})
+    return _problems_result(completeness_problems(recording), AssetCheckSeverity.WARN)
 
 
 @asset(**asset_kwargs("frames"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2", deps=[recording],

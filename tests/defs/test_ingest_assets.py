@@ -26,7 +26,10 @@ def test_ingest_assets_materialize(which, request, tmp_path, monkeypatch):
                              partition_key="s01", instance=instance, resources=build_resources(str(root), "ci"))
         assert result.success
         checks = [e for e in result.all_events if e.event_type_value == "ASSET_CHECK_EVALUATION"]
-        assert len(checks) == 3 and all(e.event_specific_data.passed for e in checks)
+        assert {e.event_specific_data.check_name for e in checks} == {
+            "recording_has_required_streams", "recording_is_complete", "frames_count_matches_duration",
+            "inpainted_frames_have_no_markers"}
+        assert all(e.event_specific_data.passed for e in checks)
     frames = pd.read_parquet(root / "out" / "tables" / "frames" / "s01.parquet")
     assert len(frames) == 5 and (root / "out" / "frames" / "s01" / frames.color_path[0]).exists()
     rec = pd.read_parquet(root / "out" / "tables" / "recording" / "s01.parquet")

@@ -19,7 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from kneenav_pipeline.lib.recording import RecordingError, open_recording
-from tests.recordings import tiny_bag
+from tests.recordings import tiny_bag as write_tiny_bag
 from tests.sim.conftest import sim_db3_trailer  # noqa: F401  (session fixture)
 
 EXAMPLES = int(os.environ.get("KNEENAV_FUZZ_EXAMPLES", "60"))
@@ -90,7 +90,7 @@ def _fuzz(original: Path, work: Path, edits) -> None:
 
 @pytest.fixture(scope="module")
 def tiny_bag(tmp_path_factory) -> Path:
-    return tiny_bag(tmp_path_factory.mktemp("fuzz") / "tiny.bag", n=6)
+    return write_tiny_bag(tmp_path_factory.mktemp("fuzz") / "tiny.bag", n=6)
 
 
 def test_fuzzed_bag_reads_or_fails_with_the_reader_error(tiny_bag, tmp_path_factory):
