@@ -21,7 +21,35 @@ sensor:                # Intel RealSense D435 defaults (thesis: 1920x1080 color,
   specular_invalid: true       # no depth on specular highlights
   flying_pixels: true          # mixed depth at depth edges
   edge_invalid_px: 1
+  # --- the realistic D435 model (model: ideal keeps only the lines above, for ablations) ---
+  model: d435
+  # Disparity noise, calibrated with `kneenav sensor-quality` on a simulated wall at 1740 mm with
+  # the real D435 file's depth intrinsics (../shared/data/realsense: plane RMS 24.9-25.9 mm,
+  # correlation 0.988 at 1 px, 0.834-0.863 at 5 px, 1/e at 12-15 px). Simulated: 24.4-24.8 mm,
+  # 0.988, 0.838-0.840, 12 px over 5 devices (README, "The simulated sensor").
+  noise_subpixel_correlated: 0.16     # px RMS of the smooth field (the real frame's effective subpixel)
+  noise_correlation_px: 6.2           # Gaussian sigma: autocorrelation exp(-r^2/4s^2) = 0.85 at 5 px
+  noise_subpixel_independent: 0.012   # px RMS per pixel: keeps the 1 px correlation at 0.988
+  # Per device (fixed by sensor.device_seed, else the subject's seed):
+  flatness_pp_percent: [0.5, 1.5]     # bowl/ring flatness error, % of z peak to peak (librealsense #3210: ~1 %)
+  depth_scale_bias_percent_sd: 0.3    # depth scale bias SD, % (assumption: "a fraction of a percent";
+                                      # one measured out-of-box D435 was -2 % at 1 m, uncalibrated)
+  extrinsic_translation_sd_mm: 0.5    # true depth-to-color extrinsic vs the stored one, per axis
+  extrinsic_rotation_sd_deg: 0.1      #   (assumption: no published D435 factory tolerance)
+  color_focal_sd_percent: 0.3         # true color focal length vs the stored one (assumption)
+  color_principal_sd_percent: 0.15    # principal point, % of the image width (about 3 px at 1920)
+  # Timing: depth (global shutter) 8 ms after color (realsense-ros #3365); color rolling shutter
+  color_depth_offset_ms: 8.0
+  color_readout_ms: 20.0              # top to bottom row (assumption for the OV2740 at 30 fps)
+  imager_shadow: true                 # no depth where the right imager cannot see the background
+  specular_outlier_share: 0.3         # of specular highlights: outliers instead of holes (assumption)
+  specular_outlier_sd_mm: 10.0
+  tissue_depth_bias_mm: 1.0           # translucent tissue/fat read too far (assumption: no D4xx data)
+  cartilage_depth_bias_mm: 0.5        # articular cartilage (assumption)
+  device_seed: null
 scene:
+  kind: knee                           # knee | wall (a matte plane) | dry-femur (thesis Sec. 3.5.1)
+  wall_distance_mm: 1740.0
   camera_distance_mm: [250.0, 600.0]   # hand-held camera, 25-60 cm from the knee
   flexion_deg: [70.0, 100.0]           # knee flexion range through the session
   occluders: true

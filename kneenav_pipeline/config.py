@@ -37,15 +37,37 @@ class SensorParams(_Params):
     depth_hfov_deg: float = Field(87.0, gt=10, lt=170)
     baseline_mm: float = Field(50.0, gt=0)
     depth_to_color_mm: list[float] = Field(default=[15.0, 0.0, 0.0], min_length=3, max_length=3)
-    depth_noise_subpixel: float = Field(0.08, ge=0, description="stereo subpixel RMS (Intel z^2 formula)")
+    depth_noise_subpixel: float = Field(0.08, ge=0, description="ideal model: independent stereo subpixel RMS "
+                                                               "(Intel z^2 formula)")
     depth_bias_mm: float = 0.0
     grazing_invalid_deg: float = Field(78.0, gt=0, le=90)
     specular_invalid: bool = True
     flying_pixels: bool = True
     edge_invalid_px: int = Field(1, ge=0)
+    # The realistic model (simulate.yaml gives each value's source or assumption)
+    model: Literal["d435", "ideal"] = "d435"
+    noise_subpixel_correlated: float = Field(0.16, ge=0, description="disparity noise RMS (px), smooth part")
+    noise_correlation_px: float = Field(6.2, gt=0, description="Gaussian sigma of the smooth part (depth px)")
+    noise_subpixel_independent: float = Field(0.012, ge=0, description="disparity noise RMS (px), per pixel")
+    flatness_pp_percent: list[float] = Field(default=[0.5, 1.5], min_length=2, max_length=2)
+    depth_scale_bias_percent_sd: float = Field(0.3, ge=0)
+    extrinsic_translation_sd_mm: float = Field(0.5, ge=0)
+    extrinsic_rotation_sd_deg: float = Field(0.1, ge=0)
+    color_focal_sd_percent: float = Field(0.3, ge=0)
+    color_principal_sd_percent: float = Field(0.15, ge=0, description="of the image width")
+    color_depth_offset_ms: float = Field(8.0, ge=0)
+    color_readout_ms: float = Field(20.0, ge=0, description="rolling-shutter readout, top row to bottom row")
+    imager_shadow: bool = True
+    specular_outlier_share: float = Field(0.3, ge=0, le=1)
+    specular_outlier_sd_mm: float = Field(10.0, ge=0)
+    tissue_depth_bias_mm: float = Field(1.0, description="translucent soft tissue and fat: depth too far")
+    cartilage_depth_bias_mm: float = Field(0.5, description="articular cartilage: depth too far")
+    device_seed: int | None = Field(None, description="the simulated camera (default: from the subject)")
 
 
 class SceneParams(_Params):
+    kind: Literal["knee", "wall", "dry-femur"] = "knee"
+    wall_distance_mm: float = Field(1740.0, gt=105.0, description="wall scene: the camera's distance")
     camera_distance_mm: list[float] = Field(default=[250.0, 600.0], min_length=2, max_length=2)
     flexion_deg: list[float] = Field(default=[70.0, 100.0], min_length=2, max_length=2)
     occluders: bool = True
@@ -214,10 +236,11 @@ def _read_yaml(path: Path) -> dict:
     return data
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
+def deep_merge(base: dict, over: dict) -> dict:
+    """``base`` with ``over`` merged in, section by section (a copy; neither is changed)."""
     out = copy.deepcopy(base)
     for k, v in over.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -248,12 +271,36 @@ def load_stage_params(stage: str, preset: str | None = None, config_dir: str | P
         unknown = set(preset_data) - set(STAGES)
         if unknown:
             raise InputError(f"config {preset_path}: unknown stage {sorted(unknown)[0]!r}")
-        data = _deep_merge(data, preset_data.get(stage) or {})
+        data = deep_merge(data, preset_data.get(stage) or {})
         source = f"{path} + {preset_path}"
     if overrides:
-        data = _deep_merge(data, overrides)
+        data = deep_merge(data, overrides)
         source += " + overrides"
     return _validate(stage, data, source)
+
+
+def parse_set_overrides(items: list[str]) -> dict:
+    """``["sensor.depth_width=640", "scene.occluders=false"]`` -> a nested overrides dict (values
+    parsed as YAML); validated later with the stage's parameters like the YAML files."""
+    import yaml
+
+    out: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"--set {item!r}: give KEY=VALUE, e.g. sensor.depth_width=640")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raise InputError(f"--set {item!r}: the value is not valid YAML") from None
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise InputError(f"--set {item!r}: {part} is set to a value and used as a section")
+        node[parts[-1]] = value
+    return out
 
 
 @lru_cache(maxsize=64)

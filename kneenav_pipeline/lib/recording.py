@@ -73,6 +73,7 @@ class Recording:
     truncated: bool = False                       # True: read up to the damage only
     depth_scale_source: str = ""                  # where depth_scale_m comes from
     file_version: int | None = None               # /file_version (librealsense writes 2-4)
+    stereo_baseline_mm: float | None = None       # the depth sensor's Stereo Baseline option
     stream_spans_s: dict[str, float] = field(default_factory=dict)   # per kind: first to last frame
     _reader: object = field(repr=False, default=None)
     _topics: dict = field(repr=False, default_factory=dict)

@@ -188,6 +188,7 @@ def read_header(path: Path, fmt: str, reader) -> dict:
     if not 1e-6 < depth_scale < 1.0:
         raise RecordingError(f"recording {path}: implausible depth units {depth_scale} m")
 
+    baseline = _option_value(values, depth_s.sensor, "Stereo Baseline")
     version = values.get("/file_version") or values.get("/FILE_VERSION")
     counts = {k: sum(c.msgcount for c in v) for k, v in image_topics.items()}
     spans_ns = {k: _time_span(reader, metadata_topics.get(k) or image_topics[k]) for k in ("color", "depth")}
@@ -198,6 +199,7 @@ def read_header(path: Path, fmt: str, reader) -> dict:
                 T_color_depth=T_color_depth, depth_scale_m=depth_scale, frame_counts=counts,
                 duration_s=duration_ns / 1e9, depth_scale_source=scale_source,
                 file_version=int(version[0].data) if version else None,
+                stereo_baseline_mm=baseline[0] if baseline else None,
                 stream_spans_s={k: (b - a) / 1e9 for k, (a, b) in spans_ns.items()},
                 _topics={"color_image": image_topics["color"], "depth_image": image_topics["depth"],
                          "color_metadata": metadata_topics.get("color", []),

@@ -76,6 +76,8 @@ def simulate_cohort_cli(args) -> int:
 
     from ..lib.layout import resolve_data_root
 
+    from ..config import deep_merge, parse_set_overrides
+
     over = {"preset": args.preset}
     for key in ("subjects", "seconds", "format"):
         if getattr(args, key, None) is not None:
@@ -84,6 +86,14 @@ def simulate_cohort_cli(args) -> int:
         over["sdk_trailer"] = True
     if args.real_bones:
         over["real_bones_dir"] = args.real_bones
+    scene = {}
+    if getattr(args, "scene", None):
+        scene["kind"] = args.scene
+    if getattr(args, "distance_mm", None) is not None:
+        scene["wall_distance_mm"] = args.distance_mm
+    if scene:
+        over["scene"] = scene
+    over = deep_merge(over, parse_set_overrides(getattr(args, "set", [])))
     params = load_stage_params("simulate", None if args.preset == "full" else args.preset, overrides=over)
     root = resolve_data_root(args.out or getattr(args, "data", None))
     t0 = time.perf_counter()

@@ -57,7 +57,7 @@ class RealSenseBagWriter:
 
     def __init__(self, path: str | Path, *, depth: Intrinsics, color: Intrinsics, fps: int,
                  T_color_depth: np.ndarray, depth_scale: float = 0.001, sdk_trailer: bool = False,
-                 device: DeviceInfo = DeviceInfo(), file_version: int = 3):
+                 device: DeviceInfo = DeviceInfo(), file_version: int = 3, baseline_mm: float | None = None):
         self.path = Path(path)
         self.depth, self.color, self.fps = depth, color, int(fps)
         self.T_color_depth = np.asarray(T_color_depth, dtype=np.float64)
@@ -65,6 +65,7 @@ class RealSenseBagWriter:
         self.sdk_trailer = sdk_trailer
         self.device = device
         self.file_version = file_version
+        self.baseline_mm = baseline_mm
         self._atomic = None
         self._writer = None
         self._conns: dict[str, object] = {}
@@ -113,6 +114,8 @@ class RealSenseBagWriter:
         # Depth_Units at exactly 1 ns, else librealsense silently takes 0.01.
         self._option(0, "Depth_Units", self.depth_scale, "Number of meters represented by a single depth unit")
         self._option(0, "Emitter_Enabled", 1.0, "Emitter select, 0-disable all emitters, 1-enable laser")
+        if self.baseline_mm:
+            self._option(0, "Stereo_Baseline", self.baseline_mm, "Distance in mm between the stereo imagers")
         self._option(1, "Exposure", 156.0, "Controls exposure time of color camera")
 
     def _option(self, sensor: int, name: str, value: float, description: str):

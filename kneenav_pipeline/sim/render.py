@@ -25,6 +25,8 @@ MATERIALS = {  # albedo, specular strength, shininess
     "glove": ((0.86, 0.78, 0.58), 0.25, 15.0),
     "drape": ((0.20, 0.42, 0.55), 0.02, 5.0),
     "marker": ((1.0, 1.0, 1.0), 0.05, 10.0),
+    "matte_bone": ((0.90, 0.88, 0.82), 0.04, 6.0),     # the thesis's matt-painted dry femur
+    "wall": ((0.82, 0.82, 0.80), 0.02, 5.0),
 }
 
 
@@ -47,6 +49,19 @@ def _noise3(p: np.ndarray, seed: int, scales=(9.0, 3.5, 1.3)) -> np.ndarray:
             k *= 2 * np.pi / (s * np.linalg.norm(k))
             out += np.sin(p @ k + rng.uniform(0, 2 * np.pi)) / (3 * len(scales))
     return out * 1.6
+
+
+def _articular(obj: SceneObject, local: np.ndarray) -> np.ndarray:
+    """Bone points (object frame) under articular cartilage: distal femur, proximal tibia."""
+    anat = local @ obj.T_parent_obj[:3, :3].T + obj.T_parent_obj[:3, 3]   # anatomical frame
+    return (anat[:, 2] < 6.0) if obj.label == 1 else (anat[:, 2] > -5.0)
+
+
+def _wound_and_fat(obj: SceneObject, local: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Tissue points inside the surgical opening, and the fat among them."""
+    wound = obj.wound(local) if obj.wound else np.full(len(local), 10.0)
+    inside = np.abs(wound) < 4.0
+    return inside, (_noise3(local, seed + 3) > 0.35) & inside
 
 
 class FrameRenderer:
@@ -74,11 +89,18 @@ class FrameRenderer:
 
     @staticmethod
     def cast(rc, intr: Intrinsics, T_world_cam: np.ndarray) -> RayHits:
+        """One ray per pixel from the camera at ``T_world_cam``: (4, 4), or (H, 4, 4) for a
+        rolling shutter (each image row seen from the camera pose at that row's exposure)."""
         import open3d as o3d
 
         d_cam = intr.pixel_rays()
-        d_world = d_cam @ T_world_cam[:3, :3].T
-        o = np.broadcast_to(T_world_cam[:3, 3], d_world.shape)
+        T = np.asarray(T_world_cam, np.float64)
+        if T.ndim == 3:
+            d_world = np.einsum("hij,hwj->hwi", T[:, :3, :3], d_cam)
+            o = np.broadcast_to(T[:, None, :3, 3], d_world.shape)
+        else:
+            d_world = d_cam @ T[:3, :3].T
+            o = np.broadcast_to(T[:3, 3], d_world.shape)
         rays = np.concatenate([o, d_world], axis=-1).astype(np.float32)
         ans = rc.cast_rays(o3d.core.Tensor(rays))
         t = ans["t_hit"].numpy().astype(np.float64)
@@ -112,16 +134,13 @@ class FrameRenderer:
             tex = _noise3(local, seed)
             col = np.tile(base, (len(local), 1))
             if obj.material == "bone":
-                anat = local @ obj.T_parent_obj[:3, :3].T + obj.T_parent_obj[:3, 3]   # anatomical frame
-                artic = (anat[:, 2] < 6.0) if obj.label == 1 else (anat[:, 2] > -5.0)
+                artic = _articular(obj, local)
                 col[artic] = MATERIALS["cartilage"][0]
                 blood = _noise3(local * 0.6, seed + 7) > 0.45
                 col[blood] = col[blood] * 0.5 + np.array([0.55, 0.06, 0.05]) * 0.5
                 col *= (1.0 + 0.10 * tex)[:, None]
             elif obj.material == "tissue":
-                wound = obj.wound(local) if obj.wound else np.full(len(local), 10.0)
-                inside = np.abs(wound) < 4.0
-                fat = (_noise3(local, seed + 3) > 0.35) & inside
+                inside, fat = _wound_and_fat(obj, local, seed)
                 col[~inside] = look.skin_rgb
                 col[fat] = (0.88, 0.74, 0.42)
                 blood = (_noise3(local * 1.3, seed + 5) > 0.3) & inside
@@ -155,6 +174,25 @@ class FrameRenderer:
         rgb = np.clip(rgb, 0, 1) ** (1 / 1.2)
         rgb = rgb * 255.0 + rng.normal(0, 2.0, size=rgb.shape)
         return np.clip(rgb, 0, 255).astype(np.uint8), np.where(hit, spec, 0.0)
+
+    @staticmethod
+    def subsurface_bias_mm(hits: RayHits, active, tissue_mm: float, cartilage_mm: float) -> np.ndarray:
+        """(H, W) depth bias of translucent materials (the projected IR pattern scatters under
+        the surface, so stereo matches it too far): ``tissue_mm`` on soft tissue and fat,
+        ``cartilage_mm`` on articular cartilage, 0 elsewhere."""
+        out = np.zeros(hits.obj.shape)
+        for idx, (obj, T) in enumerate(active):
+            if obj.material not in ("bone", "tissue"):
+                continue
+            sel = hits.obj == idx
+            if not sel.any():
+                continue
+            if obj.material == "tissue":
+                out[sel] = tissue_mm
+            else:
+                local = (hits.point[sel] - T[:3, 3]) @ T[:3, :3]
+                out[sel] = np.where(_articular(obj, local), cartilage_mm, 0.0)
+        return out
 
     @staticmethod
     def _marker_color(obj: SceneObject, local: np.ndarray) -> np.ndarray:

@@ -1,6 +1,11 @@
 """The simulated TKA scene: bones in a flexed knee, soft-tissue envelope with the surgical opening,
 everted patella, ArUco markers on pins, occluders that come and go, drapes, camera path.
 
+Two more scenes characterize the sensor: ``wall`` (a matte plane filling the view, facing a
+still camera at ``wall_distance_mm``) and ``dry-femur`` (the thesis's Sec. 3.5.1 floor setup: a
+matte-painted femur with its marker on a stand before a backdrop, no tissue, no occluders, the
+camera moving around it at the session's distances).
+
 World frame = the femur's anatomical frame (RAS at the femoral knee centre, mm). Objects are
 meshes in their own frame with a pose ``T_world_obj(t)``; bones are attached to their anatomical
 frame, pins, markers and tissue to their bone, occluders move on their own.
@@ -88,7 +93,8 @@ class KneeScene:
     def __init__(self, femur: BoneModel, tibia: BoneModel, *, rng: np.random.Generator, seconds: float,
                  flexion_deg: tuple[float, float], camera_distance_mm: tuple[float, float],
                  marker_ids: dict[str, int], dictionary: str, marker_size_mm: float,
-                 occluders: bool = True, markers: bool = True):
+                 occluders: bool = True, markers: bool = True, kind: str = "knee",
+                 wall_distance_mm: float = 1740.0):
         self.femur, self.tibia = femur, tibia
         self.side = femur.side
         self.seconds = float(seconds)
@@ -99,8 +105,18 @@ class KneeScene:
         self.lateral = -1.0 if self.side == "left" else 1.0   # +x is medial on a left knee
         self._phase = rng.uniform(0, 2 * np.pi, size=8)
         self._flex_period = rng.uniform(6.0, 14.0)
+        self.kind, self.wall_distance_mm = kind, float(wall_distance_mm)
         self.objects: list[SceneObject] = []
-        self._build_bones()
+        if kind == "wall":
+            self._build_wall()
+            return
+        self._build_bones(("femur",) if kind == "dry-femur" else ("femur", "tibia"),
+                          material="matte_bone" if kind == "dry-femur" else "bone")
+        if kind == "dry-femur":
+            if markers:
+                self._build_markers({"femur": marker_ids["femur"]}, dictionary, marker_size_mm)
+            self._build_backdrop()
+            return
         self._build_tissue()
         self._build_patella()
         if markers:
@@ -150,8 +166,20 @@ class KneeScene:
         return np.array([0.0, 10.0, -22.0])
 
     def T_world_cam(self, t: float) -> np.ndarray:
-        """A hand-held camera: slow drift of distance, azimuth and elevation, plus a little shake."""
+        """A hand-held camera: slow drift of distance, azimuth and elevation, plus a little shake
+        (the wall's camera stands still; around the dry femur it sweeps wider)."""
         p = self._phase
+        if self.kind == "wall":
+            return look_at(self._wall_centre + self._wall_normal * self.wall_distance_mm, self._wall_centre,
+                           np.array([0.0, 0.0, 1.0]))
+        if self.kind == "dry-femur":
+            lo, hi = self.cam_dist
+            d = lo + (hi - lo) * (0.5 + 0.5 * np.sin(0.5 * t + p[1]))
+            az = np.radians(55.0 * np.sin(0.35 * t + p[3]))
+            el = np.radians(30.0 + 20.0 * np.sin(0.29 * t + p[4]))
+            direction = np.array([np.sin(az), np.cos(az) * np.cos(el), -np.cos(az) * np.sin(el)])
+            shake = 1.0 * np.array([np.sin(7.1 * t + p[5]), np.sin(6.3 * t + p[6]), np.sin(5.7 * t + p[7])])
+            return look_at(self.target() + d * direction + shake, self.target(), np.array([0.0, 0.0, 1.0]))
         lo, hi = self.cam_dist
         d = lo + (hi - lo) * (0.5 + 0.35 * np.sin(0.45 * t + p[1]) + 0.15 * np.sin(1.3 * t + p[2]))
         az = np.radians(18.0 * np.sin(0.3 * t + p[3]))
@@ -168,10 +196,31 @@ class KneeScene:
         self.objects.append(obj)
         return obj
 
-    def _build_bones(self):
-        for bone, model in (("femur", self.femur), ("tibia", self.tibia)):
-            self._add(name=bone, material="bone", vertices=model.vertices, faces=model.faces, parent=bone,
+    def _build_bones(self, bones=("femur", "tibia"), material: str = "bone"):
+        for bone in bones:
+            model = self.femur if bone == "femur" else self.tibia
+            self._add(name=bone, material=material, vertices=model.vertices, faces=model.faces, parent=bone,
                       T_parent_obj=model.T_anat_model, label=LABELS[bone])
+
+    def _build_wall(self):
+        """A matte plane 4 m wide facing the camera's mean direction."""
+        self._wall_normal = self.nominal_view_dir()
+        self._wall_centre = self.target()
+        v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float) * 2000.0
+        f = np.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], np.int64)
+        self._add(name="wall", material="wall", vertices=v, faces=f, parent="world",
+                  T_parent_obj=make_T(_frame_from_z(self._wall_normal), self._wall_centre))
+
+    def _build_backdrop(self):
+        """The lab behind the dry femur: a matte board 300 mm behind the stand, and the stand's post."""
+        n = self.nominal_view_dir()
+        v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float) * 1500.0
+        f = np.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], np.int64)
+        self._add(name="backdrop", material="wall", vertices=v, faces=f, parent="world",
+                  T_parent_obj=make_T(_frame_from_z(n), self.target() - n * 300.0))
+        pv, pf = shapes.cylinder(8.0, 280.0)
+        self._add(name="stand", material="metal", vertices=pv, faces=pf, parent="femur",
+                  T_parent_obj=make_T(_frame_from_z(-n), np.array([0.0, -10.0, 120.0])))
 
     def _build_tissue(self):
         """Thigh and calf envelopes (attached to femur and tibia) carved by the surgical opening,

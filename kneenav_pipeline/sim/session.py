@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import SimulateParams
 from ..lib.atomic import atomic_path, write_parquet_atomic, write_text_atomic
-from ..lib.camera import invert_T
+from ..lib.camera import Intrinsics, invert_T
 from ..lib.layout import DataLayout
 from ..lib.manifest import MarkerSpec, PreopModel, PreopModels, SessionManifest, write_manifest
 from .bones import BoneModel
@@ -81,13 +81,20 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
     """Render and write one session; returns where the recording is and how long it took."""
     t_start = time.perf_counter()
     sensor = D435.from_params(params.sensor)
+    sp = params.sensor
+    device_seed = sp.device_seed if sp.device_seed is not None else spec.seed
+    camera = sensor.device(device_seed)          # the camera's true calibration and its own errors
     rng = np.random.default_rng(spec.seed)
     scene = KneeScene(spec.femur, spec.tibia, rng=rng, seconds=params.seconds,
                       flexion_deg=tuple(params.scene.flexion_deg),
                       camera_distance_mm=tuple(params.scene.camera_distance_mm),
                       marker_ids=spec.marker_ids, dictionary=params.scene.aruco_dictionary,
                       marker_size_mm=params.scene.marker_size_mm, occluders=params.scene.occluders,
-                      markers=params.scene.markers)
+                      markers=params.scene.markers, kind=params.scene.kind,
+                      wall_distance_mm=params.scene.wall_distance_mm)
+    # depth is exposed this long after the color frame's mid-exposure (and stamped so)
+    depth_offset_ns = int(round(sp.color_depth_offset_ms * 1e6)) if sensor.realistic else DEPTH_TIME_OFFSET_NS
+    readout_s = sp.color_readout_ms / 1000.0 if sensor.realistic else 0.0
     renderer = FrameRenderer(scene)
     gt_dir = layout.sim_ground_truth_dir(session)
     masks_dir = gt_dir / "masks"
@@ -108,22 +115,31 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
     sheet = []
     with RealSenseBagWriter(tmp_bag, depth=sensor.depth, color=sensor.color, fps=sensor.fps,
                             T_color_depth=sensor.T_color_depth, sdk_trailer=params.sdk_trailer,
-                            device=device) as writer:
+                            device=device, baseline_mm=sp.baseline_mm) as writer:
         for i in range(n_frames):
             t = i / sensor.fps
             t_ns = int(round(t * 1e9))
             frame_rng = np.random.default_rng([spec.seed, i])
             rc, active = renderer.build(t)
-            T_world_cam = scene.T_world_cam(t)
-            hits = renderer.cast(rc, sensor.color, T_world_cam)
+            T_world_cam = scene.T_world_cam(t)            # the color camera at mid-exposure: the truth
+            hits = renderer.cast(rc, camera.color_true, _rolling_shutter_poses(scene, t, readout_s,
+                                                                               camera.color_true.height))
             rgb, _ = renderer.shade(hits, active, t, lamp, frame_rng, T_world_cam[:3, 3])
-            T_world_depth = T_world_cam @ sensor.T_color_depth
+            t_depth = t + depth_offset_ns / 1e9 if sensor.realistic else t
+            T_world_depth = scene.T_world_cam(t_depth) @ camera.T_color_depth_true
+            if sensor.realistic and t_depth != t:
+                rc, active_d = renderer.build(t_depth)
+            else:
+                active_d = active
             dh = renderer.cast(rc, sensor.depth, T_world_depth)
-            _, spec_d = renderer.shade(dh, active, t, lamp, frame_rng, T_world_depth[:3, 3])
+            _, spec_d = renderer.shade(dh, active_d, t_depth, lamp, frame_rng, T_world_depth[:3, 3])
             cos_inc = np.abs(np.sum(dh.normal * dh.view, axis=-1))
-            depth_raw = sensor.measure_depth(dh.z_mm, cos_inc, spec_d > 0.5, frame_rng)
+            subsurface = (renderer.subsurface_bias_mm(dh, active_d, sp.tissue_depth_bias_mm, sp.cartilage_depth_bias_mm)
+                          if sensor.realistic else None)
+            depth_raw = sensor.measure_depth(dh.z_mm, cos_inc, spec_d > 0.5, frame_rng, device=camera,
+                                             subsurface_mm=subsurface)
             writer.write_color(i, t_ns, rgb)
-            writer.write_depth(i, t_ns + DEPTH_TIME_OFFSET_NS, depth_raw)
+            writer.write_depth(i, t_ns + depth_offset_ns, depth_raw)
 
             mask = _mask_from_hits(hits.obj, active)
             if i in sheet_at:
@@ -143,7 +159,7 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
                     marker_rows.append({"frame_number": i, "marker_id": obj.marker_id, "bone": obj.parent,
                                         "T_cam_marker": (T_cam_world @ T).ravel().tolist(),
                                         "size_mm": params.scene.marker_size_mm})
-            lm_rows += _landmark_rows(i, scene, t, T_cam_world, sensor, hits, active)
+            lm_rows += _landmark_rows(i, scene, t, T_cam_world, camera.color_true, hits, active)
             if progress:
                 progress(1)
     if params.format == "db3":
@@ -160,12 +176,30 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
     write_parquet_atomic(pd.DataFrame(lm_rows), gt_dir / "landmarks.parquet")
     cam = {"color": sensor.color.to_dict(), "depth": sensor.depth.to_dict(), "fps": sensor.fps,
            "T_color_depth": sensor.T_color_depth.tolist(), "depth_scale_m": 0.001,
-           "depth_time_offset_ns": DEPTH_TIME_OFFSET_NS, "seed": spec.seed,
+           "depth_time_offset_ns": depth_offset_ns, "seed": spec.seed, "device_seed": device_seed,
+           "true_calibration": {"color": camera.color_true.to_dict(),
+                                "T_color_depth": camera.T_color_depth_true.tolist(),
+                                "depth_scale_factor": camera.depth_scale_factor,
+                                "flatness_pp_fraction": camera.flatness_pp_fraction,
+                                "color_readout_ms": readout_s * 1000.0},
            "sensor_params": params.sensor.model_dump(), "scene_params": params.scene.model_dump(),
            "femur_source": spec.femur.source, "tibia_source": spec.tibia.source}
     write_text_atomic(gt_dir / "camera.json", json.dumps(cam, indent=1))
     write_contact_sheet(gt_dir.parent / "contact_sheet.png", sheet, session)
     return SessionResult(session, rec_path, n_frames, time.perf_counter() - t_start, rec_path.stat().st_size)
+
+
+def _rolling_shutter_poses(scene: KneeScene, t: float, readout_s: float, rows: int) -> np.ndarray:
+    """The color camera's pose per image row (rows, 4, 4): row v exposed at
+    t + (v / (rows - 1) - 0.5) x readout (the camera moves; the scene is taken as still within a
+    frame); one pose when there is no readout time."""
+    if readout_s <= 0:
+        return scene.T_world_cam(t)
+    # the pose changes smoothly: 16 bands interpolate it closely and cost 16 look-ups, not ``rows``
+    band_t = t + (np.linspace(0.0, 1.0, 16) - 0.5) * readout_s
+    poses = np.stack([scene.T_world_cam(tb) for tb in band_t])
+    row_band = np.minimum((np.arange(rows) / max(rows - 1, 1) * 15.0).round().astype(int), 15)
+    return poses[row_band]
 
 
 def _annotator_noise(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -182,13 +216,14 @@ def _annotator_noise(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
-def _landmark_rows(i, scene: KneeScene, t, T_cam_world, sensor: D435, hits, active) -> list[dict]:
+def _landmark_rows(i, scene: KneeScene, t, T_cam_world, color: Intrinsics, hits, active) -> list[dict]:
+    """Ground-truth landmark rows of frame ``i``, projected with the color camera's true intrinsics."""
     rows = []
     labels = np.array([o.label for o, _ in active] + [0])
     H, W = hits.obj.shape
     for (bone, name), pts_w in scene.landmarks_world(t).items():
         pts_c = pts_w @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-        uv = sensor.color.project(pts_c)
+        uv = color.project(pts_c)
         for k, (p, q) in enumerate(zip(pts_c, uv)):
             u, v = int(round(q[0])), int(round(q[1]))
             visible = False

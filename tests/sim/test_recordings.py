@@ -35,11 +35,14 @@ def test_pyrealsense2_plays_the_recording(which, request):
     # librealsense may hold back the first frame of a stream; every number is in range
     assert len(pb["depth_frames"]) >= n - 2 and max(pb["depth_frames"]) == n - 1
     assert len(pb["color_frames"]) >= n - 2
-    # a depth value against the ground truth: the femur surface seen by the depth camera
-    k = max(pb["depth_images"])
-    z_scores = _femur_depth_residual(root, row["session"], k, pb["depth_images"][k].astype(float))
-    # Gaussian noise of the D435 model: median |r| / sigma is 0.67
-    assert 0.3 < np.median(np.abs(z_scores)) < 1.0
+    # depth against the ground truth: the femur surface seen by the depth camera, pooled over the
+    # frames (the D435 model's noise is a smooth field per frame: one frame's femur patch spans a
+    # few correlation lengths, so it is pooled over frames to have many independent draws)
+    z_scores = np.concatenate([_femur_depth_residual(root, row["session"], k, pb["depth_images"][k].astype(float))
+                               for k in sorted(pb["depth_images"])])
+    # Gaussian: median |r| / sigma = 0.67 (tissue in front of the bone within 4 sigma, cartilage's
+    # 0.5 mm and 8 ms of camera motion add a little)
+    assert 0.45 < np.median(np.abs(z_scores)) < 1.0
 
 
 def _femur_depth_residual(root, session, frame_number, depth_raw):
@@ -52,7 +55,8 @@ def _femur_depth_residual(root, session, frame_number, depth_raw):
     cam, frames, _ = _gt(root, session)
     intr = Intrinsics(**{**cam["depth"], "coeffs": tuple(cam["depth"]["coeffs"])})
     T_cam_femur = np.array(frames.set_index("frame_number").loc[frame_number, "T_cam_femur"]).reshape(4, 4)
-    T_depth_femur = invert_T(np.array(cam["T_color_depth"])) @ T_cam_femur
+    # the camera's true calibration (the recording stores the nominal one)
+    T_depth_femur = invert_T(np.array(cam["true_calibration"]["T_color_depth"])) @ T_cam_femur
     mesh = trimesh.load(root / "preop" / "sub01" / "femur.ply", force="mesh")
     v = np.asarray(mesh.vertices) @ T_depth_femur[:3, :3].T + T_depth_femur[:3, 3]
     scene = o3d.t.geometry.RaycastingScene()
@@ -62,11 +66,14 @@ def _femur_depth_residual(root, session, frame_number, depth_raw):
     from kneenav_pipeline.config import SensorParams
     from kneenav_pipeline.sim.sensor import D435
 
-    sigma = D435.from_params(SensorParams(**cam["sensor_params"])).depth_sigma_mm(z)
+    sensor = D435.from_params(SensorParams(**cam["sensor_params"]))
+    sigma = sensor.depth_sigma_mm(z)
     seen = np.isfinite(z) & (depth_raw > 0)
-    r = (depth_raw[seen] - z[seen]) / sigma[seen]
+    # the camera's own scale bias and flatness error, drawn again from its device seed
+    device = sensor.device(cam["device_seed"])
+    z_dev = np.where(seen, z, 0.0) * device.depth_scale_factor + device.flatness_mm(np.where(seen, z, 0.0), intr)
+    r = (depth_raw[seen] - z_dev[seen]) / sigma[seen]
     visible = np.abs(r) < 4.0          # the rest is occluded by tissue or tools, or a flying pixel
-    assert visible.sum() > 50
     return r[visible]
 
 
