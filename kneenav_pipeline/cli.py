@@ -19,7 +19,7 @@ from .lib.errors import KneeNavError
 from .lib.layout import resolve_data_root
 
 PROJECT_DIR = Path(__file__).resolve().parent.parent
-BENCH_ISSUES = {"ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11, "throughput": 9, "bop": 10, "confidence-scene": 11}
+BENCH_ISSUES = {"floor": 19, "ingest": 4, "segmentation": 5, "registration": 6, "landmarks": 7, "confidence": 11, "throughput": 9, "bop": 10, "confidence-scene": 11}
 
 
 def _common() -> argparse.ArgumentParser:
@@ -108,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=None, help="length of the simulated input (ingest: 3)")
     p.add_argument("--repeats", type=int, default=5, help="timed repeats of each side (default 5; confidence: views per cell)")
     p.add_argument("--results", default=None, help="RESULTS.md to update (default benchmarks/RESULTS.md)")
+    p.add_argument("--frames", type=int, default=None, help="floor: frames to register (default 40)")
+    p.add_argument("--json", default=None, metavar="PATH", help="floor: also write the medians as JSON")
 
     p = sub.add_parser("results", parents=[common], help="the result table of a data root")
     p.add_argument("--json", metavar="PATH", help="write JSON here ('-' for stdout)")
@@ -286,7 +288,7 @@ def cmd_config(args) -> int:
 
 
 BENCHES_DIR = Path(__file__).resolve().parents[1] / "benchmarks"
-BUILT_BENCHES = {"ingest", "segmentation", "registration", "landmarks", "confidence", "throughput", "bop", "confidence-scene"}
+BUILT_BENCHES = {"floor", "ingest", "segmentation", "registration", "landmarks", "confidence", "throughput", "bop", "confidence-scene"}
 
 
 def _load_bench(name: str):
@@ -311,8 +313,14 @@ def cmd_bench(args) -> int:
         kwargs["seconds"] = args.seconds
     if args.results:
         kwargs["results"] = Path(args.results)
-    if getattr(args, "data", None) and "data" in inspect.signature(bench.run).parameters:
+    accepted = inspect.signature(bench.run).parameters
+    if getattr(args, "data", None) and "data" in accepted:
         kwargs["data"] = args.data      # benches that read a materialized data root
+    for option, name in (("frames", "frames"), ("json", "json_path")):
+        if getattr(args, option, None) is not None:
+            if name not in accepted:
+                raise KneeNavError(f"kneenav bench {args.what} takes no --{option}")
+            kwargs[name] = getattr(args, option)
     md = bench.run(**kwargs, progress=lambda m: print(f"bench {args.what}: {m}", flush=True))
     print(md)
     return 0

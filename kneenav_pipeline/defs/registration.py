@@ -140,7 +140,7 @@ def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone:
     import numpy as np
 
     from ..config import SensorParams
-    from ..lib.camera import rotation_error_deg
+    from ..lib.camera import rotation_error_deg, translation_error_mm
     from ..lib.manifest import load_manifest
     from ..lib.mesh import load_preop_meshes
     from ..lib.pointcloud import clean_cloud
@@ -166,13 +166,15 @@ def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone:
             key = (int(r.frame_index), bone)
             if mask is None or key not in truth:
                 continue
-            pts = sensor_floor_cloud(mesh.vertices, mesh.faces, truth[key], sensor, mask, label, rng)
+            pts = sensor_floor_cloud(mesh.vertices, mesh.faces, truth[key], sensor, mask, label, rng,
+                                     device=sensor.device(cam.get("device_seed")))
             if len(pts) < 200:
                 continue
             p, n = clean_cloud(pts)
             reg = register(p, mesh, scene_normals=n)
+            # translation at the cloud's centroid, as every true error of the project
             errs.append((rotation_error_deg(reg.T_scene_model, truth[key]),
-                         float(np.linalg.norm(reg.T_scene_model[:3, 3] - truth[key][:3, 3]))))
+                         translation_error_mm(reg.T_scene_model, truth[key], p.mean(axis=0))))
         if errs:
             e = np.array(errs)
             out[bone] = {"floor_frames": len(e), "floor_rot_err_deg_median": float(np.median(e[:, 0])),

@@ -3,8 +3,11 @@
 A depth pixel (u, v) with raw value d becomes the depth-camera point P_d = d * scale * K_d^-1 (u, v, 1)
 (undistorted with the depth stream's model), moves into the color camera by P_c = R P_d + t
 (``T_color_depth``, mm), and lands on the color pixel K_rgb * proj(P_c) (with the color stream's
-distortion). Where several land on one color pixel the nearest wins (z-buffer). All in mm, arrays
-in, arrays out.
+distortion). Where several land on one color pixel the nearest wins (z-buffer). Points the color
+camera cannot see because a nearer surface hides them, though no nearer point lands on their very
+pixel (the band beside a foreground edge where the two cameras' parallax differs: the depth camera
+sees background that the color camera sees as the foreground), are found by a row scan like
+librealsense's occlusion removal and are not ``visible``. All in mm, arrays in, arrays out.
 """
 
 from __future__ import annotations
@@ -53,7 +56,30 @@ def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: In
     np.minimum.at(zbuf, pixel[inside], pts[inside, 2])
     visible = np.zeros(len(pts), bool)
     visible[inside] = pts[inside, 2] <= zbuf[pixel[inside]] + z_tol_mm
+    color_x_mm = float(np.linalg.solve(T_color_depth, np.array([0.0, 0.0, 0.0, 1.0]))[0])
+    visible &= ~occluded_in_color(u, v, uv[:, 0], d.shape, color_x_mm)
     return DepthInColor(pts, uv, pixel, visible)
+
+
+def occluded_in_color(u: np.ndarray, v: np.ndarray, u_color: np.ndarray, shape: tuple[int, int],
+                      color_x_mm: float, margin_px: float = 0.5) -> np.ndarray:
+    """(N,) bool: depth pixels (u, v) whose color column ``u_color`` runs back over a nearer
+    surface's. Along a depth row the color column of a visible surface grows with u; with the
+    color camera at ``color_x_mm`` > 0 (to the right of the depth origin) nearer points shift
+    further left, so a point whose color column lies right of a point to its right (by more than
+    ``margin_px``) is hidden behind it. Mirrored for a color camera on the left."""
+    grid = np.full(shape, np.nan)
+    grid[v, u] = u_color
+    if color_x_mm < 0:
+        grid = -grid[:, ::-1]                      # mirror: the same scan covers the other side
+    rev = grid[:, ::-1]                            # right to left
+    run_min = np.fmin.accumulate(rev, axis=1)
+    before = np.full_like(run_min, np.nan)
+    before[:, 1:] = run_min[:, :-1]                # the minimum over the points strictly to the right
+    hidden = (rev > before + margin_px)[:, ::-1]
+    if color_x_mm < 0:
+        hidden = hidden[:, ::-1]
+    return hidden[v, u]
 
 
 def align_depth_to_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
@@ -62,7 +88,7 @@ def align_depth_to_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Int
     the nearest point wins on each color pixel."""
     dc = depth_points_in_color(depth_raw, depth_scale_m, depth, color, T_color_depth, z_tol_mm=0.0)
     zbuf = np.full(color.width * color.height, np.inf)
-    ok = dc.pixel >= 0
+    ok = (dc.pixel >= 0) & dc.visible
     np.minimum.at(zbuf, dc.pixel[ok], dc.points_mm[ok, 2])
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(color.height, color.width).astype(np.float32)

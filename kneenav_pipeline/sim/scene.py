@@ -267,6 +267,8 @@ class KneeScene:
                 "tibia": (np.array([self.lateral * 16.0, 12.0, -38.0]), np.array([self.lateral * 0.3, 1.0, 0.1]))}
         mid = self.T_world_tibia_anat_at(float(np.mean(self.flexion)))
         for bone, (base, direction) in pins.items():
+            if bone not in marker_ids:
+                continue
             direction = direction / np.linalg.norm(direction)
             length = 62.0
             R_pin = _frame_from_z(direction)

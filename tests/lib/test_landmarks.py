@@ -163,12 +163,21 @@ def test_projection_and_visibility_agree_with_the_simulator(sim_bag):
     truth = simulator_truth(layout, row["session"])
     sim = pd.read_parquet(layout.sim_ground_truth_dir(row["session"]) / "landmarks.parquet")
     agree, total, checked = 0, 0, 0
+    # the simulated camera's true calibration (the recording stores the nominal one): the same
+    # projection as the simulator's ground truth
+    import json
+
+    from kneenav_pipeline.lib.camera import Intrinsics
+
+    true = json.loads((layout.sim_ground_truth_dir(row["session"]) / "camera.json").read_text())["true_calibration"]
+    color = Intrinsics(**{**true["color"], "coeffs": tuple(true["color"]["coeffs"])})
+    T_color_depth = np.array(true["T_color_depth"])
     with open_recording(row["recording"]) as rec:
         for frame in rec.iter_depth():
-            depth = align_depth_to_color(frame.pixels, rec.depth_scale_m, rec.depth, rec.color, rec.T_color_depth)
+            depth = align_depth_to_color(frame.pixels, rec.depth_scale_m, rec.depth, color, T_color_depth)
             poses, mask_path = truth[frame.frame_number]
             mask = cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)
-            _, views = label_frame(landmarks, paths, poses, mask, depth, rec.color, LabelParams())
+            _, views = label_frame(landmarks, paths, poses, mask, depth, color, LabelParams())
             for lm, view in views:
                 if lm.kind != "point":
                     continue

@@ -141,7 +141,11 @@ def test_yuv422_color_is_converted_to_rgb(tmp_path, encoding, cv_code):
 
 
 def test_frames_at_10fps_are_the_source_frames_with_matched_depth(sim_bag, tmp_path):
+    import json
+
     root, row = sim_bag
+    cam = json.loads((root / "sim" / row["session"] / "ground_truth" / "camera.json").read_text())
+    offset_ms = cam["depth_time_offset_ns"] / 1e6           # 8 ms on the D435 model
     with open_recording(row["recording"]) as rec:
         table = extract_frames(rec, tmp_path / "frames" / "s01", fps=10)
         color = {f.frame_number: f.pixels for f in rec.iter_color()}
@@ -153,6 +157,6 @@ def test_frames_at_10fps_are_the_source_frames_with_matched_depth(sim_bag, tmp_p
         assert np.array_equal(img, color[r.color_frame_number])        # lossless, the right frame
         d = cv2.imread(str(tmp_path / "frames" / "s01" / r.depth_path), cv2.IMREAD_UNCHANGED)
         assert d.dtype == np.uint16 and np.array_equal(d, depth[r.depth_frame_number])
-        assert r.depth_frame_number == r.color_frame_number and r.color_depth_offset_ms == pytest.approx(1.0)
+        assert r.depth_frame_number == r.color_frame_number and r.color_depth_offset_ms == pytest.approx(offset_ms)
     assert not table["depth_missing"].any()
     assert not list((tmp_path / "frames").glob(".*"))                # no temporary folder left

@@ -21,7 +21,10 @@ def sim_bag(tmp_path_factory):
 @pytest.fixture(scope="session")
 def sim_db3_trailer(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_db3")
-    rows = simulate_cohort(root, tiny_params(format="db3", sdk_trailer=True), seed=12)
+    # ci's 320x240 color makes 20 mm markers about 12 px wide, at the detector's limit, where the
+    # camera's own sub-pixel calibration decides whether one is found; 30 mm ones are found in every frame
+    rows = simulate_cohort(root, tiny_params(format="db3", sdk_trailer=True, scene={"marker_size_mm": 30.0}),
+                           seed=12)
     return root, rows[0]
 
 
