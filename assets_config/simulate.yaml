@@ -31,8 +31,13 @@ sensor:                # Intel RealSense D435 defaults (thesis: 1920x1080 color,
   noise_correlation_px: 6.2           # Gaussian sigma: autocorrelation exp(-r^2/4s^2) = 0.85 at 5 px
   noise_subpixel_independent: 0.012   # px RMS per pixel: keeps the 1 px correlation at 0.988
   # Per device (fixed by sensor.device_seed, else the subject's seed):
-  flatness_pp_percent: [0.5, 1.5]     # bowl/ring flatness error, % of z peak to peak (librealsense #3210: ~1 %)
-  depth_scale_bias_percent_sd: 0.3    # depth scale bias SD, % (assumption: "a fraction of a percent";
+  # Flatness and scale bias are the largest part of the registration floor (bench floor ablation:
+  # without them the true error fell from 2.57 deg / 2.42 mm to 1.23 / 1.43). Chosen within the
+  # published range so that the dry-femur floor lands on the thesis's (RESULTS.md, "Sensor floor"):
+  flatness_pp_percent: [0.3, 0.8]     # bowl/ring flatness error, % of z peak to peak over the image
+                                      # (librealsense #3210: about 1 % on a wall filling the view)
+  flatness_ring_cycles: [0.5, 1.0]    # ring cycles from the centre to the corners (1 = one ring)
+  depth_scale_bias_percent_sd: 0.2    # depth scale bias SD, % (assumption: "a fraction of a percent";
                                       # one measured out-of-box D435 was -2 % at 1 m, uncalibrated)
   extrinsic_translation_sd_mm: 0.5    # true depth-to-color extrinsic vs the stored one, per axis
   extrinsic_rotation_sd_deg: 0.1      #   (assumption: no published D435 factory tolerance)

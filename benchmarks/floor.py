@@ -135,34 +135,44 @@ def _wall_calibration(work: Path, devices: int, progress) -> list[dict]:
     return rows
 
 
-def _evaluate(regs: list[dict], markers: list[dict]) -> dict:
+def _evaluate(per_session: list[tuple[list[dict], list[dict]]]) -> dict:
+    """Medians and IQRs over the sessions' frames. The marker protocol runs per session (each
+    knee has its own marker-to-model transform, the median of that session's registrations)."""
     import pandas as pd
 
     from kneenav_pipeline.lib.registration.evaluation import marker_protocol
 
-    reg_df, mk_df = pd.DataFrame(regs), pd.DataFrame(markers)
-    accepted = int(reg_df["success"].sum())
-    # the thesis's protocol with the thesis's success criterion (inlier ratio): the project's success
-    # test is tuned on knee scenes, and refuses most clean dry-femur views (see the column)
-    reg_df["success"] = reg_df["thesis_success"]
-    table, summary = marker_protocol(reg_df, mk_df, len(reg_df))
+    tables, regs = [], []
+    accepted = 0
+    for session_regs, session_markers in per_session:
+        reg_df, mk_df = pd.DataFrame(session_regs), pd.DataFrame(session_markers)
+        accepted += int(reg_df["success"].sum())
+        # the thesis's protocol with the thesis's success criterion (inlier ratio): the project's
+        # success test is tuned on knee scenes, and refuses most clean dry-femur views (see the column)
+        reg_df["success"] = reg_df["thesis_success"]
+        if len(mk_df):
+            tables.append(marker_protocol(reg_df, mk_df, len(reg_df))[0])
+        regs.append(reg_df)
+    table = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=["rot_err_deg", "trans_err_mm"])
+    reg_df = pd.concat(regs, ignore_index=True)
     ok = reg_df[reg_df["success"]]
-    s = summary.set_index("bone").loc["femur"]
 
     def q(v):
         v = np.asarray(v, float)
         return [float(np.percentile(v, 25)), float(np.percentile(v, 75))] if len(v) else [None, None]
 
+    def med(v):
+        return float(np.median(v)) if len(v) else float("nan")
+
     clinical = ((ok["true_rot_err_deg"] < 3.0) & (ok["true_trans_err_mm"] < 3.0)).mean() if len(ok) else np.nan
     return {"frames": int(len(reg_df)), "successful": int(len(ok)), "with_marker": int(len(table)),
             "accepted_by_success_test": accepted,
-            "rot_err_deg_median": float(s["rot_err_deg_median"]), "rot_err_deg_iqr": q(table["rot_err_deg"]),
-            "trans_err_mm_median": float(s["trans_err_mm_median"]), "trans_err_mm_iqr": q(table["trans_err_mm"]),
-            "true_rot_err_deg_median": float(ok["true_rot_err_deg"].median()),
-            "true_rot_err_deg_iqr": q(ok["true_rot_err_deg"]),
-            "true_trans_err_mm_median": float(ok["true_trans_err_mm"].median()),
+            "rot_err_deg_median": med(table["rot_err_deg"]), "rot_err_deg_iqr": q(table["rot_err_deg"]),
+            "trans_err_mm_median": med(table["trans_err_mm"]), "trans_err_mm_iqr": q(table["trans_err_mm"]),
+            "true_rot_err_deg_median": med(ok["true_rot_err_deg"]), "true_rot_err_deg_iqr": q(ok["true_rot_err_deg"]),
+            "true_trans_err_mm_median": med(ok["true_trans_err_mm"]),
             "true_trans_err_mm_iqr": q(ok["true_trans_err_mm"]),
-            "within_3deg_3mm": float(clinical), "seconds_median": float(ok["seconds"].median()) if len(ok) else None}
+            "within_3deg_3mm": float(clinical), "seconds_median": med(ok["seconds"]) if len(ok) else None}
 
 
 def run(frames: int = 40, sessions: int = 2, repeats: int = 1, results: Path = RESULTS, json_path: str | None = None,
@@ -178,12 +188,7 @@ def run(frames: int = 40, sessions: int = 2, repeats: int = 1, results: Path = R
         for model in ("d435", "ideal"):
             progress(f"{model}: simulating {sessions} dry-femur sessions of {per_session} frames (1920x1080 / 848x480)")
             rows = _simulate(work / model, model, sessions, per_session, seed)
-            regs, markers = [], []
-            for row in rows:
-                r, m = _register_session(work / model, row, progress)
-                regs += r
-                markers += m
-            out[model] = _evaluate(regs, markers)
+            out[model] = _evaluate([_register_session(work / model, row, progress) for row in rows])
             progress(f"{model}: {out[model]}")
     finally:
         shutil.rmtree(work, ignore_errors=True)

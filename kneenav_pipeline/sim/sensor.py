@@ -107,7 +107,8 @@ class D435:
         color_true = Intrinsics(c.width, c.height, c.fx * f, c.fy * f, c.ppx + pp_px[0], c.ppy + pp_px[1],
                                 c.model, c.coeffs)
         return DeviceErrors(1.0 + rng.normal(0, p.depth_scale_bias_percent_sd / 100.0), pp,
-                            rng.uniform(0.8, 1.6), rng.uniform(0.0, 1.0), dT @ self.T_color_depth, color_true)
+                            rng.uniform(*p.flatness_ring_cycles), rng.uniform(0.0, 1.0), dT @ self.T_color_depth,
+                            color_true)
 
     # ------------------------------------------------------------------ depth
     def imager_shadow(self, z_mm: np.ndarray) -> np.ndarray:

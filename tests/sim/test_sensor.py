@@ -67,7 +67,8 @@ def test_each_device_keeps_its_own_errors():
     assert 0.0 < moved_mm < 3.0 and a.color_true.fx != sensor.color.fx
     flat = a.flatness_mm(np.full((48, 64), 1000.0), sensor.depth)
     assert np.ptp(flat) == pytest.approx(abs(a.flatness_pp_fraction) * 1000.0, rel=1e-6)
-    assert 0.5 <= 100 * abs(a.flatness_pp_fraction) <= 1.5
+    lo, hi = sensor.params.flatness_pp_percent
+    assert lo <= 100 * abs(a.flatness_pp_fraction) <= hi
     ideal = D435.from_params(SensorParams(model="ideal")).device(7)
     assert ideal.depth_scale_factor == 1.0 and ideal.flatness_pp_fraction == 0.0
 
