@@ -131,3 +131,17 @@ def test_a_failed_warn_check_is_printed_and_fails_only_with_strict(tmp_path, cap
     assert "done (1 WARN check(s) failed; --strict makes them fail the command)" in out
     assert main([*select, "--strict"]) == 3
     assert "materialized, but 1 check(s) failed" in capsys.readouterr().out
+
+
+def test_sensor_quality_on_the_real_recording(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "q.json"
+    assert main(["sensor-quality", str(real_d435_bag()), "--roi", "40,20,200,200", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "2 depth frames, ROI x 40-200 y 20-200, baseline 50.17 mm" in text and "plane-fit RMS" in text
+    res = json.loads(out.read_text())
+    assert [f["frame_number"] for f in res["frames"]] == [169, 170]
+    assert 20.0 < res["median"]["plane_rms_mm"] < 30.0 and res["median"]["corr_1px"] > 0.95
+    assert main(["sensor-quality", str(real_d435_bag()), "--roi", "600,0,700,10"]) == 2
+    assert "is not inside the 640x480 depth image" in capsys.readouterr().err

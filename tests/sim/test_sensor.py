@@ -80,3 +80,15 @@ def test_set_overrides_are_nested_and_validated():
         parse_set_overrides(["sensor.depth_width"])
     with pytest.raises(InputError, match="sensor.nope"):
         tiny_params(**parse_set_overrides(["sensor.nope=1"]))
+
+
+def test_dry_femur_scene_shows_the_femur_and_its_marker_only(tmp_path):
+    """The thesis's floor setup: no tibia, no tissue, no occluders; the femur and its marker in view."""
+    import pandas as pd
+
+    params = tiny_params(seconds=0.3, scene={"kind": "dry-femur"})
+    row = simulate_cohort(tmp_path, params, seed=4)[0]
+    gt = tmp_path / "sim" / row["session"] / "ground_truth"
+    frames = pd.read_parquet(gt / "frames.parquet")
+    assert (frames["femur_px"] > 0).all() and (frames["tibia_px"] == 0).all()
+    assert set(pd.read_parquet(gt / "markers.parquet")["bone"]) == {"femur"}
