@@ -204,6 +204,12 @@ def registration_evaluation(context: AssetExecutionContext, data_layout: DataLay
     table.insert(0, "session", s)
     out_dir = layout.asset_dir("registration_evaluation", s)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if floor:                    # simulated sessions: the result table's floor_* keys read it
+        import json
+
+        from ..lib.atomic import write_text_atomic
+
+        write_text_atomic(out_dir / "floor.json", json.dumps(floor, indent=1))
     plot = error_plot_png(table, out_dir / "errors.png", f"{s}: registration errors (marker protocol)")
     meta = {"table": MetadataValue.md(summary.to_markdown(index=False, floatfmt=".3g")),
             "plot": MetadataValue.path(str(plot))}

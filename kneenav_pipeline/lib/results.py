@@ -20,7 +20,7 @@ ROW_FIELDS = (
     "frames", "seg_iou_median", "seg_dice_median", "reg_success_rate", "reg_thesis_success_rate",
     "reg_rot_err_deg_median",
     "reg_trans_err_mm_median", "reg_true_rot_err_deg_median", "reg_true_trans_err_mm_median",
-    "reg_seconds_median",
+    "reg_seconds_median", "floor_frames", "floor_rot_err_deg_median", "floor_trans_err_mm_median",
 )
 
 
@@ -83,6 +83,12 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
             if len(sel) and bone in out:
                 out[bone]["reg_rot_err_deg_median"] = float(sel["rot_err_deg"].median())
                 out[bone]["reg_trans_err_mm_median"] = float(sel["trans_err_mm"].median())
+    # the sensor-only floor of a simulated session (registration_evaluation writes it)
+    floor_path = layout.asset_dir("registration_evaluation", session) / "floor.json"
+    if floor_path.is_file():
+        for bone, values in json.loads(floor_path.read_text()).items():
+            if bone in BONES:            # the floor stands whether or not the pipeline registered the bone
+                out.setdefault(bone, {}).update(values)
     return out
 
 

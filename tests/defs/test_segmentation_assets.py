@@ -4,8 +4,10 @@
 import cv2
 import pandas as pd
 
+from tests.conftest import copy_root
 
-def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized):
+
+def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized, tmp_path):
     """Every stage on the ci cohort (tests/conftest.py materializes it once per test session)."""
     root = ci_cohort_materialized
     tables = root / "out" / "tables"
@@ -58,6 +60,22 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized):
     evaluation = pd.read_parquet(tables / "registration_evaluation" / "s03.parquet")
     assert set(evaluation.columns) >= {"frame_index", "bone", "rot_err_deg", "trans_err_mm"}
     assert (root / "out" / "registration_evaluation" / "s03" / "errors.png").exists()
+    # the sensor-only floor of a simulated session reaches the result table (at ci's 212x120 depth
+    # the floor clouds are usually under the 200 points it needs, so the file is written here)
+    import json
+
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.results import build_result_table
+
+    floor_file = root / "out" / "registration_evaluation" / "s03" / "floor.json"
+    written = json.loads(floor_file.read_text()) if floor_file.exists() else None
+    layout = DataLayout(copy_root(root, tmp_path / "floor"))
+    floor = {"femur": {"floor_frames": 4, "floor_rot_err_deg_median": 1.2, "floor_trans_err_mm_median": 2.3}}
+    (layout.asset_dir("registration_evaluation", "s03") / "floor.json").write_text(json.dumps(floor))
+    femur = next(r for r in build_result_table(layout)["rows"] if r["bone"] == "femur")
+    assert {k: femur[k] for k in floor["femur"]} == floor["femur"]
+    if written:
+        assert set(written) <= {"femur", "tibia"} and all(v["floor_frames"] >= 1 for v in written.values())
     # landmarks: labels for every frame and landmark, 16-bit bit masks, a model per landmark seen
     # often enough, predictions by both methods scored against the simulator
     from kneenav_pipeline.lib.landmarks.definitions import FEMUR, TIBIA
