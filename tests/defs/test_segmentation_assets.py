@@ -60,8 +60,8 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized, tmp_
     evaluation = pd.read_parquet(tables / "registration_evaluation" / "s03.parquet")
     assert set(evaluation.columns) >= {"frame_index", "bone", "rot_err_deg", "trans_err_mm"}
     assert (root / "out" / "registration_evaluation" / "s03" / "errors.png").exists()
-    # the sensor-only floor of a simulated session reaches the result table (at ci's 212x120 depth
-    # the floor clouds are usually under the 200 points it needs, so the file is written here)
+    # the sensor-only floor of a simulated session reaches the result table (the ci sessions write
+    # none, so a floor file is written into a copy here)
     import json
 
     from kneenav_pipeline.lib.layout import DataLayout
