@@ -58,10 +58,10 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
     from kneenav_pipeline.lib.manifest import load_manifest
     from kneenav_pipeline.lib.markers import detect_markers, make_detector
     from kneenav_pipeline.lib.mesh import load_preop_meshes
-    from kneenav_pipeline.lib.pointcloud import align_depth_to_color, bone_clouds, clean_cloud, depth_points_in_color
+    from kneenav_pipeline.lib.pointcloud import bone_clouds, clean_cloud, depth_points_in_color, zbuffer_depth
     from kneenav_pipeline.lib.recording import open_recording
-    from kneenav_pipeline.lib.registration import RegistrationParams, register
-    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams
+    from kneenav_pipeline.lib.registration import register
+    from kneenav_pipeline.lib.registration.session import params_from_stage
 
     layout = DataLayout(root)
     session = row["session"]
@@ -70,9 +70,7 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
     gt_dir = layout.sim_ground_truth_dir(session)
     truth = pd.read_parquet(gt_dir / "frames.parquet").set_index("frame_number")
     p = stage_params("registration")
-    prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
-                             min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
-    conf = ConfidenceParams(**p.success_test.model_dump(), inlier_threshold_mm=p.inlier_threshold_mm)
+    prm, conf = params_from_stage(p)
     detector = make_detector(manifest.markers.dictionary)
     max_px = stage_params("ingest").marker_poses.max_reprojection_px
     femur_ids = set(manifest.markers.femur)
@@ -88,7 +86,7 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
                      "points": len(pts), "T_cam_model": None}
             if len(pts) >= prm.min_points:
                 pc, normals = clean_cloud(pts)
-                depth = align_depth_to_color(d.pixels, rec.depth_scale_m, rec.depth, rec.color, rec.T_color_depth)
+                depth = zbuffer_depth(dc, rec.color)
                 t0 = time.perf_counter()
                 reg = register(pc, mesh, scene_normals=normals, params=prm, depth_mm=depth, intrinsics=rec.color,
                                confidence=conf)

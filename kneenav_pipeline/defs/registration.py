@@ -83,18 +83,14 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     from ..lib.mesh import load_preop_meshes
     from ..lib.recording import stream_intrinsics
     from ..lib.pointcloud import aligned_depth
-    from ..lib.registration import RegistrationParams
-    from ..lib.registration.confidence import ConfidenceParams
-    from ..lib.registration.session import overlay_model, register_session
+    from ..lib.registration.session import overlay_model, params_from_stage, register_session
     from ..lib.segmentation.train import read_rgb
 
     layout = data_layout.layout()
     s = context.partition_key
     p = params.stage("registration")
     meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
-    prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
-                             min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
-    conf = ConfidenceParams(**p.success_test.model_dump(), inlier_threshold_mm=p.inlier_threshold_mm)
+    prm, conf = params_from_stage(p)
     depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
     frames_dir = layout.asset_dir("frames", s)
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,

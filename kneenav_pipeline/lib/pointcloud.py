@@ -86,7 +86,12 @@ def align_depth_to_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Int
                          T_color_depth: np.ndarray) -> np.ndarray:
     """(Hc,Wc) float32 z-depth in mm on the color image grid (0 where no depth point lands);
     the nearest point wins on each color pixel."""
-    dc = depth_points_in_color(depth_raw, depth_scale_m, depth, color, T_color_depth, z_tol_mm=0.0)
+    return zbuffer_depth(depth_points_in_color(depth_raw, depth_scale_m, depth, color, T_color_depth), color)
+
+
+def zbuffer_depth(dc: DepthInColor, color: Intrinsics) -> np.ndarray:
+    """(Hc,Wc) float32 z-depth in mm of already projected depth points: the nearest point the
+    color camera sees on each color pixel, 0 where none lands."""
     zbuf = np.full(color.width * color.height, np.inf)
     ok = (dc.pixel >= 0) & dc.visible
     np.minimum.at(zbuf, dc.pixel[ok], dc.points_mm[ok, 2])

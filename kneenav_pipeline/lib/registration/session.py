@@ -12,6 +12,15 @@ import numpy as np
 
 from ..camera import Intrinsics, rotation_error_deg, transform_points, translation_error_mm
 from . import Registration, RegistrationParams, register
+from .confidence import ConfidenceParams
+
+
+def params_from_stage(p) -> tuple[RegistrationParams, ConfidenceParams]:
+    """(search and refinement parameters, success-test parameters) from the ``registration``
+    stage's parameters (``config.RegistrationStageParams``: assets_config/registration.yaml)."""
+    prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
+                             min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
+    return prm, ConfidenceParams(**p.success_test.model_dump(), inlier_threshold_mm=p.inlier_threshold_mm)
 
 
 def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
