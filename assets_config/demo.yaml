@@ -4,7 +4,10 @@ simulate:
   preset: demo
   subjects: 3
   seconds: 2.0
-  sensor: {color_width: 640, color_height: 360, depth_width: 424, depth_height: 240, fps: 30}
+  # depth at the thesis's 848x480: at 424x240 the D435's stereo noise doubles (2.3 mm at 400 mm) and
+  # the sensor floor of a femur registration alone is 5 deg / 2-3 mm (RESULTS.md, "Demo"), above the
+  # clinical 3 deg / 3 mm
+  sensor: {color_width: 640, color_height: 360, depth_width: 848, depth_height: 480, fps: 30}
   scene: {manual_label_every: 2}
 segmentation:
   batch_size: 4

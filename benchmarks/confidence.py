@@ -1,8 +1,9 @@
 """`kneenav bench confidence`: which registrations to accept, the thesis rule against the free-space test.
 
 Simulated depth frames around posed bones (procedural femora and tibiae, and the real VSD meshes in
-../shared/data/bones when present; ``kneenav_pipeline.sim.views.render_depth_view``): D435-like
-noise, a soft-tissue collar, the leg and drapes behind; segmented clouds that are the whole visible
+../shared/data/bones when present; ``kneenav_pipeline.sim.views.render_depth_view``) measured by
+the simulated D435 (sim/sensor.py: correlated disparity noise, each view's own device flatness and
+scale errors, imager shadow; 848x480 and 424x240 depth), a soft-tissue collar, the leg and drapes behind; segmented clouds that are the whole visible
 bone or a 20-30 mm patch of it, with 0-40 % leaks from the collar at the mask border. Pose
 hypotheses per view: the output of ``register`` itself, robust ICP from the true pose perturbed by
 5-30 deg and up to 15 mm (local minima: wrong poses with high inlier ratios), and ICP from the true
@@ -35,6 +36,8 @@ SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
 LEAKS = (0.0, 0.1, 0.2, 0.3, 0.4)
 PATCHES = (np.inf, 30.0, 20.0)
 RIVAL_SWEEP = (0.8, 0.85, 0.9, 0.95, 1.0)
+K_SIGMAS = (1.0, 2.0, 3.0)        # free-space tolerance: tol_mm + k x the stereo noise (calibrated)
+DEPTH_SIZES = ((848, 480), (424, 240))   # the thesis's (and the full preset's) depth, and the demo's
 
 
 def _meshes(seed: int):
@@ -82,10 +85,13 @@ def _about(T_cam_model: np.ndarray, R: np.ndarray, centre_cam: np.ndarray, t=np.
 
 def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
     """Evidence rows for every hypothesis of every simulated view."""
-    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+    from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm
     from kneenav_pipeline.lib.registration import (RegistrationParams, _icp, _prepare_scene, prepare_model,
                                                    refine_with_depth, register)
-    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, mesh_raycaster, pose_evidence
+    from dataclasses import replace
+
+    from kneenav_pipeline.lib.registration.confidence import (ConfidenceParams, depth_noise_params, mesh_raycaster,
+                                                              pose_evidence)
     from kneenav_pipeline.lib.registration.rivals import strongest_rival
     from kneenav_pipeline.sim.views import render_depth_view
 
@@ -104,14 +110,17 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
         for leak in LEAKS:
             for patch in PATCHES:
                 for _ in range(views_per_cell):
+                    w, h = DEPTH_SIZES[(view_id // 2) % 2]        # both halves see both resolutions
                     v = render_depth_view(V, F, rng, distance_mm=rng.uniform(300, 500), leak_fraction=leak,
-                                          patch_radius_mm=patch, target_mm=_knee_end(V, name))
+                                          patch_radius_mm=patch, target_mm=_knee_end(V, name),
+                                          intr=Intrinsics.from_hfov(w, h, 87))
                     if len(v.points_mm) < prm.min_points:
                         continue
                     centre = v.points_mm.mean(axis=0)
+                    conf = ConfidenceParams(**depth_noise_params(v.intr.fx))
                     scene_pts, _ = _prepare_scene(v.points_mm, None, prm.voxel_mm)
                     cands = [("register", register(v.points_mm, mesh, params=prm, depth_mm=v.depth_mm,
-                                                   intrinsics=v.intr).T_scene_model)]
+                                                   intrinsics=v.intr, confidence=conf).T_scene_model)]
                     for _k in range(3):
                         R = _rot(rng.normal(size=3), rng.uniform(5, 30))
                         T0 = _about(v.T_cam_model, R, centre, rng.normal(0, 6, 3))
@@ -123,18 +132,24 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
                                                                                   v.intr, prm))
                              for src, T in cands]
                     for source, T in cands:
-                        ev = pose_evidence(T, v.points_mm, rc, bbox, model.dense_tree, depth_mm=v.depth_mm,
-                                           intr=v.intr)
+                        by_k = {k: pose_evidence(T, v.points_mm, rc, bbox, model.dense_tree, depth_mm=v.depth_mm,
+                                                 intr=v.intr, params=replace(conf, k_sigma=k)) for k in K_SIGMAS}
+                        ev = by_k[conf.k_sigma]
                         # the margin to the strongest distinct rival, for the poses the free-space test accepts
-                        rival = (strongest_rival(T, ev, v.points_mm, scene_pts, model, prm, ConfidenceParams(),
+                        rival = (strongest_rival(T, ev, v.points_mm, scene_pts, model, prm, conf,
                                                  depth_mm=v.depth_mm, intr=v.intr) if ev.accepted else None)
                         rot = rotation_error_deg(T[:3, :3], v.T_cam_model[:3, :3])
                         trans = translation_error_mm(T, v.T_cam_model, centre)
                         rows.append({"mesh": name, "view": f"{m_i}-{view_id}", "half": view_id % 2, "leak": leak,
+                                     "depth": f"{w}x{h}",
                                      "patch_mm": patch, "source": source, "rot_err_deg": rot, "trans_err_mm": trans,
                                      "correct": rot <= 3.0 and trans <= 3.0, "support": ev.support,
                                      "violation_ratio": ev.violation_ratio, "consistent_ratio": ev.consistent_ratio,
+                                     **{f"violation_ratio_k{k:g}": e.violation_ratio for k, e in by_k.items()},
+                                     **{f"consistent_ratio_k{k:g}": e.consistent_ratio for k, e in by_k.items()},
                                      "residual_mm": ev.residual_mm,
+                                     "predicted_rot_sd_deg": ev.predicted_rot_sd_deg,
+                                     "predicted_trans_sd_mm": ev.predicted_trans_sd_mm,
                                      "tested_pixels": ev.tested_pixels, "T": T.ravel().tolist(),
                                      "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
                                      "centre": centre.tolist()})
@@ -150,19 +165,26 @@ def _pr(accept: np.ndarray, correct: np.ndarray) -> tuple[float, float]:
     return precision, recall
 
 
-def accept(df, s: float, v: float, c: float, min_tested: int = 50) -> np.ndarray:
-    """The new test's decision for evidence rows (support, violations, confirmed surface)."""
-    return ((df["support"].to_numpy() >= s) & (df["violation_ratio"].to_numpy() <= v)
-            & (df["consistent_ratio"].to_numpy() >= c) & (df["tested_pixels"].to_numpy() >= min_tested))
+def accept(df, s: float, v: float, c: float, min_tested: int = 50, k: float | None = None,
+           pred: tuple[float, float] = (np.inf, np.inf)) -> np.ndarray:
+    """The new test's decision for evidence rows (support, violations, confirmed surface, the
+    predicted SD of rotation and translation ``pred``), with the free-space tolerance at ``k``
+    stereo sigmas (None: the evidence of the default)."""
+    tag = "" if k is None else f"_k{k:g}"
+    return ((df["support"].to_numpy() >= s) & (df[f"violation_ratio{tag}"].to_numpy() <= v)
+            & (df[f"consistent_ratio{tag}"].to_numpy() >= c) & (df["tested_pixels"].to_numpy() >= min_tested)
+            & (df["predicted_rot_sd_deg"].to_numpy() <= pred[0]) & (df["predicted_trans_sd_mm"].to_numpy() <= pred[1]))
 
 
-def accept_unrivalled(df, s: float, v: float, c: float, r: float) -> np.ndarray:
+def accept_unrivalled(df, s: float, v: float, c: float, r: float, k: float | None = None,
+                      pred: tuple[float, float] = (np.inf, np.inf)) -> np.ndarray:
     """:func:`accept`, and no distinct rival with ``r`` or more of the pose's confirmed pixels
-    (``rival_ratio``; NaN = not computed, counted as no rival)."""
-    return accept(df, s, v, c) & (df["rival_ratio"].fillna(0.0).to_numpy() < r)
+    (``rival_ratio``; NaN = not computed, counted as no rival; computed at the default ``k``)."""
+    return accept(df, s, v, c, k=k, pred=pred) & (df["rival_ratio"].fillna(0.0).to_numpy() < r)
 
 
-def rival_sweep(df, s: float, v: float, c: float, leaks=(0.2, None)) -> "pd.DataFrame":
+def rival_sweep(df, s: float, v: float, c: float, k: float | None = None, leaks=(0.2, None),
+                pred: tuple[float, float] = (np.inf, np.inf)) -> "pd.DataFrame":
     """Precision and recall with the rival margin at several ratios (inf = off), at each of ``leaks``
     (None = all rows)."""
     import pandas as pd
@@ -172,28 +194,41 @@ def rival_sweep(df, s: float, v: float, c: float, leaks=(0.2, None)) -> "pd.Data
         row = {"refuse when a rival has >= this share": "off" if np.isinf(r) else f"{r:.2f}"}
         for leak in leaks:
             d = df if leak is None else df[np.isclose(df["leak"], leak)]
-            p, rc = _pr(accept_unrivalled(d, s, v, c, r), d["correct"].to_numpy())
+            p, rc = _pr(accept_unrivalled(d, s, v, c, r, k, pred), d["correct"].to_numpy())
             tag = "all" if leak is None else f"{int(leak * 100)} % leaks"
             row[f"precision ({tag})"], row[f"recall ({tag})"] = p, rc
         rows.append(row)
     return pd.DataFrame(rows)
 
 
-def calibrate(df, min_precision: float = 0.98) -> tuple[float, float, float]:
-    """(min_support, max_violation_ratio, min_consistent_ratio) with the highest recall at
-    precision >= ``min_precision`` (ties: the strictest violation limit)."""
-    best = (-1.0, 0.5, 0.02, 0.5)
+PRED_ROT_DEG = (np.inf, 20.0, 15.0, 10.0, 7.0, 5.0)
+PRED_TRANS_MM = (np.inf, 10.0, 7.0, 5.0, 3.0)
+
+
+def calibrate(df, min_precision: float = 0.98) -> dict:
+    """The thresholds with the highest recall at precision >= ``min_precision`` (ties: the first
+    found, the loosest predicted-error limits and the strictest others); when none reaches it,
+    the highest precision. {s, v, c, k, pred, precision, recall} (on ``df``)."""
     correct = df["correct"].to_numpy()
-    for s in (0.4, 0.5, 0.6, 0.7):
-        for v in (0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.1):
-            for c in (0.2, 0.3, 0.4, 0.5, 0.6):
-                p, r = _pr(accept(df, s, v, c), correct)
-                if p == p and p >= min_precision and r > best[0]:
-                    best = (r, s, v, c)
-    return best[1], best[2], best[3]
+    best, fallback = None, None
+    for k in K_SIGMAS:
+        for s in (0.3, 0.4, 0.5, 0.6, 0.7):
+            for v in (0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.1):
+                for c in (0.2, 0.3, 0.4, 0.5, 0.6):
+                    for pr in PRED_ROT_DEG:
+                        for pt in PRED_TRANS_MM:
+                            p, r = _pr(accept(df, s, v, c, k=k, pred=(pr, pt)), correct)
+                            if p != p or r != r:
+                                continue
+                            cand = {"s": s, "v": v, "c": c, "k": k, "pred": (pr, pt), "precision": p, "recall": r}
+                            if p >= min_precision and (best is None or r > best["recall"]):
+                                best = cand
+                            if r >= 0.5 and (fallback is None or p > fallback["precision"]):
+                                fallback = cand
+    return best or fallback
 
 
-def roc_png(df, s: float, v: float, c: float, path: Path) -> Path:
+def roc_png(df, s: float, v: float, c: float, k: float, path: Path) -> Path:
     """Precision against recall at 20 and 40 % leaks: the thesis rule sweeping its inlier-ratio
     threshold, the free-space test sweeping its violation limit at the calibrated support and
     confirmed-surface floors, and the whole test sweeping the rival margin."""
@@ -210,9 +245,9 @@ def roc_png(df, s: float, v: float, c: float, path: Path) -> Path:
         correct = d["correct"].to_numpy()
         pts = [_pr(d["support"].to_numpy() >= t, correct) for t in np.linspace(0.3, 1.0, 36)]
         ax.plot([r for _, r in pts], [p for p, _ in pts], "o-", ms=3, label="thesis: inlier ratio >= t")
-        pts = [_pr(accept(d, s, v, c), correct) for v in np.concatenate([[0.0], np.logspace(-3, 0, 30)])]
+        pts = [_pr(accept(d, s, vv, c, k=k), correct) for vv in np.concatenate([[0.0], np.logspace(-3, 0, 30)])]
         ax.plot([r for _, r in pts], [p for p, _ in pts], "s-", ms=3, label="free space: violations <= v")
-        pts = [_pr(accept_unrivalled(d, s, v, c, r), correct) for r in np.linspace(0.5, 1.5, 21)]
+        pts = [_pr(accept_unrivalled(d, s, v, c, r, k), correct) for r in np.linspace(0.5, 1.5, 21)]
         ax.plot([r for _, r in pts], [p for p, _ in pts], "^-", ms=3,
                 label=f"free space (v = {v:.1%}) + rival share < r")
         ax.axhline(0.98, color="gray", lw=0.8, ls="--")
@@ -240,46 +275,73 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     # the raw evidence, so that other thresholds can be studied without a rerun
     df.drop(columns=["T", "centre"]).to_csv(Path(results).parent / "confidence_hypotheses.csv", index=False)
     cal, ev = df[df["half"] == 0], df[df["half"] == 1]
-    s, v, c = calibrate(cal)
+    best = calibrate(cal)
+    s, v, c, k, pred = best["s"], best["v"], best["c"], best["k"], best["pred"]
     r_max = ConfidenceParams().max_rival_ratio
     table = []
     for leak in LEAKS:
         d = ev[np.isclose(ev["leak"], leak)]
         correct = d["correct"].to_numpy()
         thesis = d["support"].to_numpy() >= 0.8
-        new = accept(d, s, v, c)
-        for rule, acc in (("thesis (>= 80 % within 2 mm)", thesis), ("free space + support", new),
-                          (f"+ rival margin (< {r_max:.0%})", accept_unrivalled(d, s, v, c, r_max))):
+        for rule, acc in (("thesis (>= 80 % within 2 mm)", thesis),
+                          ("free space + support", accept(d, s, v, c, k=k)),
+                          ("+ predicted error", accept(d, s, v, c, k=k, pred=pred)),
+                          (f"+ rival margin (< {r_max:.0%})", accept_unrivalled(d, s, v, c, r_max, k, pred))):
             p, r = _pr(acc, correct)
             table.append({"leaks": f"{int(leak * 100)} %", "rule": rule, "hypotheses": len(d),
                           "correct": int(correct.sum()), "accepted": int(acc.sum()),
                           "precision": p, "recall": r,
                           "wrong accepted": int((acc & ~correct).sum()), "correct refused": int((~acc & correct).sum())})
-    plot = roc_png(ev, s, v, c, Path(results).parent / "confidence_roc.png")
+    whole = accept_unrivalled(ev, s, v, c, r_max, k, pred)
+    p_all, r_all = _pr(whole, ev["correct"].to_numpy())
+    wrong = ev[whole & ~ev["correct"].to_numpy()]
+    plot = roc_png(ev, s, v, c, k, Path(results).parent / "confidence_roc.png")
     by_source = []
     for source, d in ev.groupby("source"):
-        p, r = _pr(accept_unrivalled(d, s, v, c, r_max), d["correct"].to_numpy())
+        p, r = _pr(accept_unrivalled(d, s, v, c, r_max, k, pred), d["correct"].to_numpy())
         pt, rt = _pr(d["support"].to_numpy() >= 0.8, d["correct"].to_numpy())
         by_source.append({"hypotheses from": source, "n": len(d), "correct": int(d["correct"].sum()),
                           "new precision": p, "new recall": r, "thesis precision": pt, "thesis recall": rt})
-    sep = ev.groupby("correct")["violation_ratio"].describe(percentiles=[0.5, 0.95])[["count", "50%", "95%", "max"]]
+    by_patch = []
+    for (depth, patch), d in ev.groupby(["depth", "patch_mm"]):
+        p, r = _pr(accept_unrivalled(d, s, v, c, r_max, k, pred), d["correct"].to_numpy())
+        by_patch.append({"depth": depth, "segmented": "all visible bone" if np.isinf(patch) else f"a {patch:.0f} mm patch",
+                         "hypotheses": len(d), "correct": int(d["correct"].sum()),
+                         "register within 3 deg / 3 mm": f"{d[d['source'] == 'register']['correct'].mean():.0%}",
+                         "precision": p, "recall": r})
+    sep = ev.groupby("correct")[f"violation_ratio_k{k:g}"].describe(percentiles=[0.5, 0.95])[["count", "50%", "95%", "max"]]
+    pred_txt = ("off" if np.isinf(pred[0]) and np.isinf(pred[1]) else
+                f"predicted SD <= {pred[0]:g} deg and <= {pred[1]:g} mm")
+    reached = "precision >= 98 %" if best["precision"] >= 0.98 else (
+        f"no setting reached precision 98 %: the most precise with recall >= 50 % ({best['precision']:.3f})")
     parts = ["## Registration success test (`kneenav bench confidence`)", "",
              f"Command: `kneenav bench confidence --repeats {max(2, repeats)}`; date {date.today()}; machine: "
              f"{platform.machine()} with {os.cpu_count()} cores; {time.perf_counter() - t0:.0f} s.", "",
              f"Inputs: {df['view'].nunique()} simulated depth views of {df['mesh'].nunique()} bone meshes "
              f"({', '.join(sorted(df['mesh'].unique()))}); leaks {', '.join(f'{int(x * 100)} %' for x in LEAKS)}; "
-             "segmentation = all visible bone, or a 30 or 20 mm patch of it; "
+             "segmentation = all visible bone, or a 30 or 20 mm patch of it; depth measured by the realistic D435 "
+             "model at 848x480 and 424x240 (87 deg: stereo noise sigma 1.15 and 2.3 mm at 400 mm; each view a "
+             "device of its own); "
              f"{len(df)} pose hypotheses (register, ICP from perturbed and flipped truth). Correct: within 3 deg "
              "and 3 mm of the truth.", "",
-             f"Calibrated on half of the views (precision >= 98 % over all leak rates, highest recall): support "
-             f">= {s}, free-space violations <= {v:.1%}, depth-confirmed surface >= {c:.0%}. Measured on the other "
-             "half:", "",
+             f"Calibrated on half of the views (over all leak rates, highest recall at precision >= 98 %; {reached}): "
+             f"support >= {s}, free-space violations <= {v:.1%} at a tolerance of 1.5 mm + {k:g} sigma(z) (the stereo "
+             f"noise of the view's depth camera), depth-confirmed surface >= {c:.0%}, predicted error (uncertainty.py): "
+             f"{pred_txt}. Measured on the other half: the whole test (with the rival margin) precision {p_all:.3f}, "
+             f"recall {r_all:.3f}; {len(wrong)} wrong poses accepted "
+             f"({(len(wrong) / max(1, int(whole.sum()))):.1%} of the accepted; their true error median "
+             f"{wrong['rot_err_deg'].median() if len(wrong) else float('nan'):.1f} deg / "
+             f"{wrong['trans_err_mm'].median() if len(wrong) else float('nan'):.1f} mm, "
+             f"{int(((wrong['rot_err_deg'] > 10) | (wrong['trans_err_mm'] > 10)).sum())} beyond 10 deg or 10 mm).", "",
              pd.DataFrame(table).to_markdown(index=False, floatfmt=".3f"), "",
              f"The rival margin (`lib/registration/rivals.py`; default {r_max:.2f}, chosen on this bench and "
              "`bench confidence-scene` together) at other ratios, evaluation half:", "",
-             rival_sweep(ev, s, v, c).to_markdown(index=False, floatfmt=".3f"), "",
+             rival_sweep(ev, s, v, c, k, pred=pred).to_markdown(index=False, floatfmt=".3f"), "",
              "By where the hypotheses come from (all leak rates, evaluation half; new = the whole test):", "",
              pd.DataFrame(by_source).to_markdown(index=False, floatfmt=".3f"), "",
+             "By depth resolution and the size of the segmented patch (the whole test, evaluation half): on the realistic sensor a small "
+             "patch does not fix the pose to 3 deg / 3 mm however it is registered:", "",
+             pd.DataFrame(by_patch).to_markdown(index=False, floatfmt=".3f"), "",
              "Free-space violation ratio of correct and wrong hypotheses (evaluation half):", "",
              sep.rename(index={True: "correct", False: "wrong"}).to_markdown(floatfmt=".3f"), "",
              f"![precision and recall]({plot.name})", ""]

@@ -39,15 +39,15 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
     from kneenav_pipeline.lib.mesh import load_preop_meshes
     from kneenav_pipeline.lib.pointcloud import aligned_depth
     from kneenav_pipeline.lib.recording import stream_intrinsics
-    from kneenav_pipeline.lib.registration import (RegistrationParams, _icp, _prepare_scene, prepare_model,
+    from kneenav_pipeline.lib.registration import (_icp, _prepare_scene, prepare_model,
                                                    refine_with_depth, register)
-    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, pose_evidence
+    from kneenav_pipeline.config import stage_params
+    from kneenav_pipeline.lib.registration.confidence import pose_evidence
     from kneenav_pipeline.lib.registration.rivals import strongest_rival
-    from kneenav_pipeline.lib.registration.session import read_ply_points
+    from kneenav_pipeline.lib.registration.session import params_from_stage, read_ply_points
 
     conf = _load_bench("confidence")
     layout = DataLayout(root)
-    prm = RegistrationParams()
     rng = np.random.default_rng(0)
     rows = []
     for s in layout.session_keys():
@@ -56,6 +56,8 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
 
         frames, rec, clouds, regs = table("frames"), table("recording"), table("bone_point_clouds"), \
             table("bone_registrations")
+        # the stage's own parameters, with the success test's noise from this recording's depth camera
+        prm, cparams = params_from_stage(stage_params("registration"), rec)
         meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
         models = {b: prepare_model(m, prm) for b, m in meshes.items()}
         truth = _truth(layout, s, frames)
@@ -76,7 +78,7 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
 
                 cands = [("bone_registrations", accepted.get((int(k), r.bone))),
                          ("register", register(pts, meshes[r.bone], scene_normals=normals, params=prm,
-                                               depth_mm=depth, intrinsics=intr).T_scene_model)]
+                                               depth_mm=depth, intrinsics=intr, confidence=cparams).T_scene_model)]
                 for _ in range(2):
                     R = conf._rot(rng.normal(size=3), rng.uniform(5, 30))
                     cands.append(("perturbed+ICP", refined(conf._about(G, R, centre, rng.normal(0, 6, 3)))))
@@ -87,14 +89,17 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
                 for source, T in cands:
                     if T is None:
                         continue
-                    ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth, intr=intr)
-                    rival = (strongest_rival(T, ev, pts, scene_pts, model, prm, ConfidenceParams(), depth_mm=depth,
+                    ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth, intr=intr,
+                                       params=cparams)
+                    rival = (strongest_rival(T, ev, pts, scene_pts, model, prm, cparams, depth_mm=depth,
                                              intr=intr) if ev.accepted else None)
                     rot, trans = rotation_error_deg(T[:3, :3], G[:3, :3]), translation_error_mm(T, G, centre)
                     rows.append({"session": s, "frame": int(k), "bone": r.bone, "source": source, "rot_err_deg": rot,
                                  "trans_err_mm": trans, "correct": rot <= 3.0 and trans <= 3.0,
                                  "support": ev.support, "violation_ratio": ev.violation_ratio,
                                  "consistent_ratio": ev.consistent_ratio, "tested_pixels": ev.tested_pixels,
+                                 "predicted_rot_sd_deg": ev.predicted_rot_sd_deg,
+                                 "predicted_trans_sd_mm": ev.predicted_trans_sd_mm,
                                  "accepted": ev.accepted,
                                  "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
                                  "rival": f"{rival.start} ({rival.rotation_deg:.0f} deg)" if rival else "",
@@ -114,19 +119,20 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
     if not (root / "out" / "tables" / "bone_registrations").is_dir():
         raise InputError(f"{root} has no bone_registrations: run kneenav demo (or materialize) there first")
-    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams
+    from kneenav_pipeline.config import stage_params
 
     conf = _load_bench("confidence")
-    dflt = ConfidenceParams()
+    dflt = stage_params("registration").success_test       # the stage's thresholds
     s, v, c, r_max = dflt.min_support, dflt.max_violation_ratio, dflt.min_consistent_ratio, dflt.max_rival_ratio
     t0 = time.perf_counter()
     df = pd.DataFrame(scene_hypotheses(root, progress=progress))
     df.to_csv(Path(results).parent / "confidence_scene_hypotheses.csv", index=False)
-    df["accepted_unrivalled"] = conf.accept_unrivalled(df, s, v, c, r_max)     # the defaults: as "accepted"
+    pred = (dflt.max_predicted_rot_deg, dflt.max_predicted_trans_mm)
+    df["accepted_unrivalled"] = conf.accept_unrivalled(df, s, v, c, r_max, pred=pred)   # the defaults: as "accepted"
     correct = df["correct"].to_numpy()
     table = []
     for rule, acc in (("thesis (>= 80 % within 2 mm)", df["support"].to_numpy() >= 0.8),
-                      ("free space + support (defaults)", df["accepted"].to_numpy()),
+                      ("free space + support + predicted error (defaults)", df["accepted"].to_numpy()),
                       (f"+ rival margin (< {r_max:.0%})", df["accepted_unrivalled"].to_numpy())):
         p, r = conf._pr(acc, correct)
         table.append({"rule": rule, "hypotheses": len(df), "correct": int(correct.sum()), "accepted": int(acc.sum()),
@@ -153,7 +159,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              "the frame's depth and the simulator's truth; hypotheses as in the module docstring.", "",
              pd.DataFrame(table).to_markdown(index=False, floatfmt=".3f"), "",
              "The rival margin at other ratios:", "",
-             conf.rival_sweep(df, s, v, c, leaks=(None,)).to_markdown(index=False, floatfmt=".3f"), "",
+             conf.rival_sweep(df, s, v, c, leaks=(None,), pred=pred).to_markdown(index=False, floatfmt=".3f"), "",
              "By where the hypotheses come from (the whole test):", "",
              pd.DataFrame(by_source).to_markdown(index=False, floatfmt=".3f"), "",
              "Wrong poses the free-space test accepts, with their strongest rival (refused when its share "

@@ -70,12 +70,12 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
     gt_dir = layout.sim_ground_truth_dir(session)
     truth = pd.read_parquet(gt_dir / "frames.parquet").set_index("frame_number")
     p = stage_params("registration")
-    prm, conf = params_from_stage(p)
     detector = make_detector(manifest.markers.dictionary)
     max_px = stage_params("ingest").marker_poses.max_reprojection_px
     femur_ids = set(manifest.markers.femur)
     regs, markers = [], []
     with open_recording(row["recording"]) as rec:
+        prm, conf = params_from_stage(p, rec.metadata_table())
         for c, d in zip(rec.iter_color(), rec.iter_depth()):
             k = int(c.frame_number)
             mask = cv2.imread(str(gt_dir / "masks" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED)
@@ -85,7 +85,7 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
             entry = {"frame_index": k, "bone": "femur", "success": False, "thesis_success": False, "mode": "none",
                      "points": len(pts), "T_cam_model": None}
             if len(pts) >= prm.min_points:
-                pc, normals = clean_cloud(pts)
+                pc, normals = clean_cloud(pts, normal_radius_mm=p.normal_radius_mm)
                 depth = zbuffer_depth(dc, rec.color)
                 t0 = time.perf_counter()
                 reg = register(pc, mesh, scene_normals=normals, params=prm, depth_mm=depth, intrinsics=rec.color,

@@ -1,11 +1,13 @@
 """`kneenav bench registration`: ours against Open3D FPFH+RANSAC and FGR on the same clouds.
 
 Clouds: partial views of the procedural femur and tibia and of the real meshes in
-../shared/data/bones (when present), at the thesis's conditions: cameras 300-500 mm away, D435
-depth noise (sigma = z^2 * 0.08 / (fx_px * 50 mm), fx of an 848 px wide 87 deg depth camera), 10-30 %
-segmentation-leak outliers. Each baseline gets the same robust refinement (Tukey point-to-plane
-ICP) as ours. Success is the thesis criterion (>= 80 % of points within 2 mm after refinement);
-errors are true errors against the known pose.
+../shared/data/bones (when present), at the thesis's conditions: cameras 300-500 mm away, an
+848x480 87 deg depth camera, 10-30 % segmentation-leak outliers; the depth measured by the realistic
+D435 model (sim/sensor.py, each view a device of its own) and, on the same camera poses, by the
+first round's ideal sensor (independent noise, subpixel 0.08), so that one run shows both. Each
+baseline gets the same robust refinement (Tukey point-to-plane ICP) as ours. Success is the thesis
+criterion (>= 80 % of points within 2 mm after refinement); errors are true errors against the
+known pose, the translation at the cloud's centroid (``camera.translation_error_mm``).
 """
 
 from __future__ import annotations
@@ -25,14 +27,16 @@ RESULTS = REPO / "benchmarks" / "RESULTS.md"
 SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
 
 
-def _clouds(n_per_bone: int, seed: int):
+def _clouds(n_per_bone: int, seed: int, sensor_model: str = "d435"):
     import trimesh
 
     from kneenav_pipeline.sim.bones import procedural_femur, procedural_tibia
     from kneenav_pipeline.sim.views import render_view
 
+    from kneenav_pipeline.lib.camera import Intrinsics
+
     rng = np.random.default_rng(seed)
-    fx = (848 / 2) / np.tan(np.radians(87) / 2)
+    intr = Intrinsics.from_hfov(848, 480, 87)
     bones = [("procedural femur", procedural_femur(np.random.default_rng(seed))),
              ("procedural tibia", procedural_tibia(np.random.default_rng(seed + 1)))]
     meshes = [(name, trimesh.Trimesh(b.vertices, b.faces)) for name, b in bones]
@@ -53,10 +57,12 @@ def _clouds(n_per_bone: int, seed: int):
         zc = V[:, 2]
         end = V[zc < zc.min() + 80] if "tibia" not in name else V[zc > zc.max() - 80]
         for _ in range(n_per_bone):
-            z = rng.uniform(300, 500)
-            sigma = z ** 2 * 0.08 / (fx * 50.0)
-            view = render_view(V, F, rng, distance_mm=z, noise_sigma_mm=sigma,
-                               outlier_fraction=rng.uniform(0.1, 0.3), target_mm=end.mean(axis=0))
+            z, leaks = rng.uniform(300, 500), rng.uniform(0.1, 0.3)
+            view_dir, view_seed = rng.normal(size=3), int(rng.integers(1 << 31))
+            view_dir[1] = abs(view_dir[1]) + 0.5           # the front hemisphere, as render_view draws it
+            view = render_view(V, F, np.random.default_rng(view_seed), distance_mm=z, intr=intr,
+                               sensor_model=sensor_model, outlier_fraction=leaks, view_dir=view_dir,
+                               target_mm=end.mean(axis=0))
             out.append((name, mesh, view))
     return out
 
@@ -101,20 +107,84 @@ def _fpfh(points, mesh, prm, method: str, seed: int):
     return np.asarray(res.transformation)
 
 
+TUKEY_SIGMAS = (1.0, 0.5, 1.0, 2.0)     # first: a fixed 1 mm (the first round); then x the stereo sigma
+NORMAL_RADII_MM = (6.0, 10.0)
+
+
+def calibration_sweep(n_views: int = 16, seed: int = 100, progress=print) -> "pd.DataFrame":
+    """The refinement's scales on the realistic sensor, chosen on calibration views only (seed
+    apart from the evaluation's): depth views at the demo's 424x240 with 20 % leaks, cleaned and
+    registered as the pipeline does (``clean_cloud`` with each normal radius, ``register`` with the
+    frame's depth image and the success test); the Tukey scale of ICP (``sensor_sigma_mm``) fixed
+    at 1 mm or set to a multiple of the stereo noise at 400 mm. One row per setting: true-error
+    medians over all views, the share within 3 deg / 3 mm, the share accepted, s per cloud."""
+    from dataclasses import replace
+
+    import pandas as pd
+    import trimesh
+
+    from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm
+    from kneenav_pipeline.lib.pointcloud import clean_cloud
+    from kneenav_pipeline.lib.registration import RegistrationParams, register
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, stereo_sigma_mm
+    from kneenav_pipeline.sim.bones import procedural_femur, procedural_tibia
+    from kneenav_pipeline.sim.views import render_depth_view
+
+    intr = Intrinsics.from_hfov(424, 240, 87)
+    sigma400 = stereo_sigma_mm(intr.fx)
+    conf = ConfidenceParams(sensor_sigma_mm=sigma400)
+    rng = np.random.default_rng(seed)
+    views = []
+    for k in range(n_views):
+        b = (procedural_femur if k % 2 == 0 else procedural_tibia)(np.random.default_rng(seed + k))
+        V = b.vertices
+        end = V[V[:, 2] < V[:, 2].min() + 80] if k % 2 == 0 else V[V[:, 2] > V[:, 2].max() - 80]
+        v = render_depth_view(V, b.faces, rng, distance_mm=rng.uniform(300, 500), intr=intr, leak_fraction=0.2,
+                              target_mm=end.mean(axis=0))
+        views.append((trimesh.Trimesh(V, b.faces), v))
+    rows = []
+    for i, m in enumerate(TUKEY_SIGMAS):
+        tukey = 1.0 if i == 0 else m * sigma400
+        label = "fixed 1 mm (first round)" if i == 0 else f"{m:g} x stereo sigma ({tukey:.2f} mm)"
+        for radius in NORMAL_RADII_MM:
+            prm = replace(RegistrationParams(), sensor_sigma_mm=tukey)
+            errs = []
+            for mesh, v in views:
+                pts, normals = clean_cloud(v.points_mm, normal_radius_mm=radius)
+                t = time.perf_counter()
+                r = register(pts, mesh, scene_normals=normals, params=prm, depth_mm=v.depth_mm, intrinsics=v.intr,
+                             confidence=conf)
+                errs.append((rotation_error_deg(r.T_scene_model, v.T_cam_model),
+                             translation_error_mm(r.T_scene_model, v.T_cam_model, pts.mean(axis=0)), r.success,
+                             time.perf_counter() - t))
+            e = pd.DataFrame(errs, columns=["rot", "trans", "success", "s"])
+            ok = (e["rot"] < 3) & (e["trans"] < 3)
+            rows.append({"ICP Tukey scale (sensor_sigma_mm)": label, "normal radius (mm)": radius,
+                         "rot median (deg)": e["rot"].median(), "trans median (mm)": e["trans"].median(),
+                         "< 3 deg and < 3 mm": f"{ok.mean():.0%}", "accepted": f"{e['success'].mean():.0%}",
+                         "wrong accepted": int((e["success"] & ~ok).sum()), "s/cloud median": e["s"].median(),
+                         "_tukey_x": 0.0 if i == 0 else m, "_score": float(ok.mean()) - 1e-3 * e["trans"].median()})
+            progress(f"calibration: {label}, normal radius {radius:g} mm: {rows[-1]['< 3 deg and < 3 mm']} within")
+    return pd.DataFrame(rows)
+
+
 def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS, data: str | None = None,
         progress=print) -> str:
     """``repeats`` views per bone model; writes the registration section of RESULTS.md."""
     import pandas as pd
 
-    from kneenav_pipeline.lib.camera import rotation_error_deg
+    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
     from kneenav_pipeline.lib.registration import RegistrationParams, register
 
+    sweep = calibration_sweep(progress=progress)
+    best = sweep.loc[sweep["_score"].idxmax()]
     prm = RegistrationParams()
-    clouds = _clouds(repeats, seed=0)
+    clouds = [(sensor, *c) for sensor in ("d435", "ideal") for c in _clouds(repeats, seed=0, sensor_model=sensor)]
     rows = []
-    for k, (name, mesh, view) in enumerate(clouds):
-        progress(f"cloud {k + 1}/{len(clouds)} ({name}, {len(view.points_mm)} points)")
+    for k, (sensor, name, mesh, view) in enumerate(clouds):
+        progress(f"cloud {k + 1}/{len(clouds)} ({sensor} sensor, {name}, {len(view.points_mm)} points)")
         G = view.T_cam_model
+        centre = view.points_mm.mean(axis=0)
         for method in ("ours (2 point+normal sets)", "Open3D FPFH + RANSAC", "Open3D FGR"):
             t = time.perf_counter()
             if method.startswith("ours"):
@@ -124,8 +194,8 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
                 T0 = _fpfh(view.points_mm, mesh, prm, "ransac" if "RANSAC" in method else "fgr", seed=k)
                 T, ratio = _refine(view.points_mm, mesh, T0, prm)
             secs = time.perf_counter() - t
-            rows.append({"method": method, "bone": name, "success": ratio >= prm.min_inlier_ratio,
-                         "rot": rotation_error_deg(T, G), "trans": float(np.linalg.norm(T[:3, 3] - G[:3, 3])),
+            rows.append({"sensor": sensor, "method": method, "bone": name, "success": ratio >= prm.min_inlier_ratio,
+                         "rot": rotation_error_deg(T, G), "trans": translation_error_mm(T, G, centre),
                          "seconds": secs, "outliers": view.outlier_fraction})
     df = pd.DataFrame(rows)
 
@@ -136,22 +206,32 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
                           "rot median (deg)": q(ok["rot"], 50), "rot p90": q(ok["rot"], 90),
                           "trans median (mm)": q(ok["trans"], 50), "trans p90": q(ok["trans"], 90),
                           "all clouds: rot median": q(g["rot"], 50),
+                          "all clouds: < 3 deg and < 3 mm": f"{((g['rot'] < 3) & (g['trans'] < 3)).mean():.0%}",
                           "s/cloud median (IQR)": f"{q(g['seconds'], 50):.2f} ({q(g['seconds'], 25):.2f}-"
                                                   f"{q(g['seconds'], 75):.2f})"})
 
-    overall = df.groupby("method").apply(summary, include_groups=False).reset_index()
-    per_bone = df.groupby(["bone", "method"]).apply(summary, include_groups=False).reset_index()
+    overall = df.groupby(["sensor", "method"]).apply(summary, include_groups=False).reset_index()
+    per_bone = df[df["sensor"] == "d435"].groupby(["bone", "method"]).apply(summary, include_groups=False).reset_index()
+    overall["sensor"] = overall["sensor"].map({"d435": "d435 (realistic)", "ideal": "ideal (first round)"})
     md = "\n".join([
         "## Registration (`kneenav bench registration`)", "",
         f"Command: `kneenav bench registration --repeats {repeats}`; date {date.today()}; machine: "
         f"{platform.machine()} with {os.cpu_count()} cores.",
-        f"Input: {len(clouds)} partial views ({repeats} per bone model: "
-        f"{', '.join(sorted(set(df['bone'])))}), camera 300-500 mm from the knee end, D435 depth noise, "
-        "10-30 % leak outliers. Every method gets the same Tukey point-to-plane ICP; success = >= 80 % of "
+        f"Input: {len(clouds) // 2} partial views ({repeats} per bone model: "
+        f"{', '.join(sorted(set(df['bone'])))}), camera 300-500 mm from the knee end, 848x480 depth, "
+        "10-30 % leak outliers, each measured by the realistic D435 model and, on the same camera poses, by the "
+        "ideal sensor of the first round. Every method gets the same Tukey point-to-plane ICP; success = >= 80 % of "
         "points within 2 mm (counted over all points, outliers included, so a cloud with 30 % leaks cannot "
         "pass even when the pose is right: see 'all clouds: rot median'); errors are true errors (median "
-        "and 90th percentile over successful clouds).",
+        "and 90th percentile over successful clouds; translation at the cloud's centroid).",
         "", "### All clouds", "", overall.to_markdown(index=False, floatfmt=".3g"),
-        "", "### Per bone model", "", per_bone.to_markdown(index=False, floatfmt=".3g"), ""])
+        "", "### Per bone model (realistic sensor)", "", per_bone.to_markdown(index=False, floatfmt=".3g"),
+        "", "### The refinement's scales on the realistic sensor (calibration views)", "",
+        "16 depth views (procedural femora and tibiae, seeds apart from the views above) at the demo's 424x240 "
+        "with 20 % leaks, cleaned and registered as the pipeline does (normal radius of `clean_cloud`; the ICP "
+        "Tukey scale; the frame's depth image and the success test). Best (most views within 3 deg / 3 mm, then "
+        f"the lowest translation median): {best['ICP Tukey scale (sensor_sigma_mm)']}, normal radius "
+        f"{best['normal radius (mm)']:g} mm.", "",
+        sweep.drop(columns=["_tukey_x", "_score"]).to_markdown(index=False, floatfmt=".3g"), ""])
     write_results_section(results, "registration", md)
     return md

@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", parents=[common],
                        help="simulate a small cohort, materialize everything, print results (default --data data/demo)")
     p.add_argument("--json", metavar="PATH", help="also write the result table as JSON")
+    p.add_argument("--results", metavar="PATH", help="also write the run as the demo section of this RESULTS.md")
     p.add_argument("--subjects", type=int, default=None)
     p.add_argument("--seconds", type=float, default=None)
     p.add_argument("--seed", type=int, default=0)

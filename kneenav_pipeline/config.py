@@ -155,12 +155,20 @@ class SegmentationParams(_Params):
 class SuccessTestParams(_Params):
     """The registration success test (lib/registration/confidence.py), calibrated by
     `kneenav bench confidence`."""
-    min_support: float = Field(0.4, gt=0, le=1, description="scene points within the inlier threshold")
-    max_violation_ratio: float = Field(0.01, ge=0, le=1, description="posed-model pixels the sensor sees through")
+    min_support: float = Field(0.5, gt=0, le=1, description="scene points within the inlier threshold")
+    max_violation_ratio: float = Field(0.005, ge=0, le=1, description="posed-model pixels the sensor sees through")
     max_violation_ratio_cloud_only: float = Field(0.05, ge=0, le=1, description="the same for a frame without depth")
-    min_consistent_ratio: float = Field(0.2, ge=0, le=1, description="posed-model pixels the depth image confirms")
+    min_consistent_ratio: float = Field(0.5, ge=0, le=1, description="posed-model pixels the depth image confirms")
     min_tested_pixels: int = Field(50, ge=1)
     tol_mm: float = Field(1.5, gt=0)
+    k_sigma: float = Field(1.0, ge=0, description="+ k_sigma x the stereo depth noise at the pixel's depth")
+    subpixel_rms: float = Field(0.16, gt=0, description="the depth sensor's disparity noise (px): with the "
+                                "recording's depth focal length and baseline, the noise the tolerance allows")
+    noise_correlation_px: float = Field(12.0, gt=0, description="1/e distance of the depth error in depth pixels "
+                                        "(the real D435 frame: 12)")
+    max_predicted_rot_deg: float = Field(7.0, gt=0, description="refuse when the confirmed surface pins "
+                                         "the rotation only to this SD (lib/registration/uncertainty.py)")
+    max_predicted_trans_mm: float = Field(float("inf"), gt=0, description="the same for the translation")
     silhouette_margin_px: int = Field(2, ge=0)
     max_incidence_deg: float = Field(70.0, gt=0, le=90)
     max_rival_ratio: float = Field(0.9, gt=0, description="refuse when a distinct pose (lib/registration/rivals.py) "
@@ -176,6 +184,10 @@ class RegistrationParams(_Params):
     thesis_min_inlier_ratio: float = Field(0.8, gt=0, le=1)
     min_points: int = Field(200, ge=10)
     depth_range_mm: list[float] = Field(default=[150.0, 1000.0], min_length=2, max_length=2)
+    normal_radius_mm: float = Field(10.0, gt=0, description="bone_point_clouds: the cloud's normals over this "
+                                    "radius (kneenav bench registration calibrates it)")
+    icp_tukey_sigmas: float = Field(2.0, ge=0, description="ICP's Tukey scale: this many stereo sigmas of the "
+                                    "recording's depth camera at 400 mm (0: a fixed 1 mm, the first round's)")
     tracking: bool = True
     seed: int = 0
     success_test: SuccessTestParams = SuccessTestParams()

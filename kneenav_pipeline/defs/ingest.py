@@ -24,7 +24,7 @@ def _manifest(data_layout: DataLayoutResource, session: str):
     return layout, load_manifest(layout.manifest_path(session))
 
 
-@asset(**asset_kwargs("recording"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
+@asset(**asset_kwargs("recording"), partitions_def=sessions_partitions, group_name=GROUP, code_version="3",
        description="Metadata of the session's RealSense recording: one row per stream (resolution, fps, "
                    "encoding, intrinsics with distortion, depth-to-color extrinsics, depth scale, frame "
                    "counts, dropped frames, duration, device).")

@@ -13,7 +13,7 @@ from .resources import DataLayoutResource, ParamsResource
 GROUP = "registration"
 ISSUE = 6
 
-@asset(**asset_kwargs("bone_point_clouds"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("bone_point_clouds"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="One femur and one tibia point cloud per frame (color camera frame, mm): depth aligned to "
                    "color (thesis eqs 3.5-3.7, z-buffered), masked by bone_masks, depth range, statistical "
                    "outlier removal, normals toward the camera; PLY under out/bone_point_clouds/{session}/"
@@ -35,6 +35,7 @@ def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutRes
     table = extract_bone_clouds(layout.asset_dir("frames", s), frames, layout.asset_dir("bone_masks", s), bone_masks,
                                 depth, color, T_color_depth, scale, gen.dir,
                                 depth_range_mm=tuple(p.depth_range_mm), min_points=p.min_points,
+                                normal_radius_mm=p.normal_radius_mm,
                                 progress=progress_logger(context, "bone_point_clouds", total, every=50))
     # the femur/ and tibia/ folders of the layout before generations go once nothing lists them
     gen.commit(table, "path", legacy=("femur", "tibia"))
@@ -65,7 +66,7 @@ def _truth(layout, session: str, frames: pd.DataFrame) -> dict | None:
     return out
 
 
-@asset(**asset_kwargs("bone_registrations"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("bone_registrations"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="T_cam_model per frame and bone: the 2 point+normal-sets global search and robust ICP, "
                    "tracked from the previous frame's pose when it succeeded. Table: success (the free-space "
                    "test against the frame's depth image), thesis_success (>= 80 % within 2 mm), the evidence, "
@@ -90,7 +91,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     s = context.partition_key
     p = params.stage("registration")
     meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
-    prm, conf = params_from_stage(p)
+    prm, conf = params_from_stage(p, recording)
     depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
     frames_dir = layout.asset_dir("frames", s)
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,
@@ -127,7 +128,8 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     return table
 
 
-def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone: int = 6) -> dict:
+def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, prm, normal_radius_mm: float,
+                  per_bone: int = 6) -> dict:
     """Simulated sessions only: register noise-only clouds of the true visible surface of a few
     spread frames per bone; {bone: {floor_frames, floor_rot_err_deg_median, ...}}."""
     import json
@@ -166,8 +168,8 @@ def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone:
                                      device=sensor.device(cam.get("device_seed")))
             if len(pts) < 200:
                 continue
-            p, n = clean_cloud(pts)
-            reg = register(p, mesh, scene_normals=n)
+            p, n = clean_cloud(pts, normal_radius_mm=normal_radius_mm)
+            reg = register(p, mesh, scene_normals=n, params=prm)
             # translation at the cloud's centroid, as every true error of the project
             errs.append((rotation_error_deg(reg.T_scene_model, truth[key]),
                          translation_error_mm(reg.T_scene_model, truth[key], p.mean(axis=0))))
@@ -179,21 +181,26 @@ def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, per_bone:
     return out
 
 
-@asset(**asset_kwargs("registration_evaluation"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("registration_evaluation"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="Registration accuracy by the thesis protocol: successful registrations in the bone "
                    "marker's frame, T_gt = their median transform, per-frame rotation/translation error, "
                    "medians per bone (a Table 3.8-like summary in metadata) and a distribution plot; the "
                    "true error against the simulator's pose and the sensor-only floor (noise-only clouds of "
                    "the true visible surface) where the session is simulated.")
 def registration_evaluation(context: AssetExecutionContext, data_layout: DataLayoutResource,
-                            frames: pd.DataFrame, marker_poses: pd.DataFrame,
+                            params: ParamsResource, recording: pd.DataFrame, frames: pd.DataFrame,
+                            marker_poses: pd.DataFrame,
                             bone_registrations: pd.DataFrame) -> pd.DataFrame:
     from ..lib.registration.evaluation import error_plot_png, marker_protocol
 
     layout = data_layout.layout()
     s = context.partition_key
     table, summary = marker_protocol(bone_registrations, marker_poses, len(frames))
-    floor = _sensor_floor(layout, s, frames, context)
+    from ..lib.registration.session import params_from_stage
+
+    stage = params.stage("registration")
+    floor = _sensor_floor(layout, s, frames, context, params_from_stage(stage, recording)[0],
+                          stage.normal_radius_mm)
     if floor:
         for key in ("floor_frames", "floor_rot_err_deg_median", "floor_trans_err_mm_median"):
             summary[key] = summary["bone"].map(lambda b: floor.get(b, {}).get(key))

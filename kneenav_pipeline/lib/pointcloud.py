@@ -113,7 +113,7 @@ def bone_clouds(dc: DepthInColor, mask: np.ndarray, *, labels: dict[str, int] | 
 
 
 def clean_cloud(points_mm: np.ndarray, *, nb_neighbors: int = 20, std_ratio: float = 2.0,
-                normal_radius_mm: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+                normal_radius_mm: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
     """Statistical outlier removal, then normals (radius ``normal_radius_mm``, 30 neighbours at
     most) oriented toward the camera at the origin. Returns (points (M,3) mm, normals (M,3))."""
     import open3d as o3d
@@ -150,7 +150,7 @@ def write_ply(path, points_mm: np.ndarray, normals: np.ndarray | None = None) ->
 def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth: Intrinsics, color: Intrinsics,
                         T_color_depth: np.ndarray, depth_scale_m: float, out_dir, *,
                         depth_range_mm: tuple[float, float] = (150.0, 1000.0), min_points: int = 200,
-                        progress=None):
+                        normal_radius_mm: float = 10.0, progress=None):
     """One cleaned cloud per frame and bone (color camera frame, mm) as PLY under
     ``out_dir/<bone>/NNNNNN.ply``; returns one row per frame and bone: frame_index, bone,
     mask_px, points (after cleaning), path ("" when none), reason (why no cloud was kept)."""
@@ -184,7 +184,7 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
             elif row["mask_px"] == 0:
                 row["reason"] = "bone not in the mask"
             else:
-                pts, normals = clean_cloud(clouds[bone])
+                pts, normals = clean_cloud(clouds[bone], normal_radius_mm=normal_radius_mm)
                 row["points"] = len(pts)
                 if len(pts) < min_points:
                     row["reason"] = f"{len(pts)} points, fewer than {min_points}"

@@ -180,6 +180,7 @@ class Recording:
                          "coeffs": list(intr.coeffs) if intr else None,
                          "T_color_depth": self.T_color_depth.ravel().tolist(),
                          "depth_scale_m": self.depth_scale_m, "depth_scale_source": self.depth_scale_source,
+                         "stereo_baseline_mm": self.stereo_baseline_mm,
                          "duration_s": self.duration_s, "file_version": self.file_version,
                          "format": self.format, "truncated": self.truncated, "device": self.device.get("Name", ""),
                          "serial": self.device.get("Serial Number", ""), "path": str(self.path)})

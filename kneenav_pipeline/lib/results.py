@@ -20,8 +20,10 @@ ROW_FIELDS = (
     "frames", "seg_iou_median", "seg_dice_median", "reg_success_rate", "reg_thesis_success_rate",
     "reg_rot_err_deg_median",
     "reg_trans_err_mm_median", "reg_true_rot_err_deg_median", "reg_true_trans_err_mm_median",
-    "reg_seconds_median", "floor_frames", "floor_rot_err_deg_median", "floor_trans_err_mm_median",
+    "reg_seconds_median", "reg_clinical_rate", "floor_frames", "floor_rot_err_deg_median",
+    "floor_trans_err_mm_median", "reg_true_rot_to_floor", "reg_true_trans_to_floor",
 )
+CLINICAL_DEG, CLINICAL_MM = 3.0, 3.0      # the clinical requirement on a registration's true error
 
 
 def _frame_count(layout: DataLayout, session: str) -> int | None:
@@ -58,7 +60,10 @@ def _segmentation_scores(layout: DataLayout, session: str) -> dict[str, dict]:
 
 def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
     """{bone: reg_* fields} from the bone_registrations table, when it exists (true errors and
-    time over the successful registrations, success rate over the attempted ones)."""
+    time over the successful registrations, success rate over the attempted ones;
+    ``reg_clinical_rate``: attempted frames whose accepted pose is within the clinical requirement,
+    < 3 deg and < 3 mm true error; ``reg_true_*_to_floor``: the median true error over the
+    session's sensor-only floor)."""
     table = read_asset_table(layout, "bone_registrations", session)
     if table is None:
         return {}
@@ -75,6 +80,9 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
         if "true_rot_err_deg" in ok and len(ok):
             row["reg_true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
             row["reg_true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
+        if "true_rot_err_deg" in tried:
+            clinical = tried["success"] & (tried["true_rot_err_deg"] < CLINICAL_DEG) & (tried["true_trans_err_mm"] < CLINICAL_MM)
+            row["reg_clinical_rate"] = float(clinical.mean())
         out[bone] = row
     evaluation = read_asset_table(layout, "registration_evaluation", session)
     if evaluation is not None:
@@ -89,6 +97,12 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
         for bone, values in json.loads(floor_path.read_text()).items():
             if bone in BONES:            # the floor stands whether or not the pipeline registered the bone
                 out.setdefault(bone, {}).update(values)
+    for row in out.values():
+        for err, floor, key in (("reg_true_rot_err_deg_median", "floor_rot_err_deg_median", "reg_true_rot_to_floor"),
+                                ("reg_true_trans_err_mm_median", "floor_trans_err_mm_median",
+                                 "reg_true_trans_to_floor")):
+            if row.get(err) is not None and row.get(floor):
+                row[key] = float(row[err] / row[floor])
     return out
 
 
@@ -144,6 +158,29 @@ def write_result_json(table: dict, path: str | Path) -> Path:
     return write_text_atomic(path, json.dumps(table, indent=2) + "\n")
 
 
+def result_table_markdown(table: dict) -> str:
+    """The rows as a Markdown table: segmentation, registration (success, clinical share, true
+    error and its ratio to the sensor floor) and the median landmark errors per bone."""
+    import pandas as pd
+
+    cols = {"session": "session", "bone": "bone", "frames": "frames", "seg_iou_median": "IoU",
+            "seg_dice_median": "Dice", "reg_success_rate": "success test", "reg_thesis_success_rate": "thesis rule",
+            "reg_clinical_rate": "accepted and < 3 deg, < 3 mm", "reg_true_rot_err_deg_median": "true rot (deg)",
+            "reg_true_trans_err_mm_median": "true trans (mm)", "floor_rot_err_deg_median": "floor rot (deg)",
+            "floor_trans_err_mm_median": "floor trans (mm)", "reg_true_rot_to_floor": "rot / floor",
+            "reg_true_trans_to_floor": "trans / floor"}
+    df = pd.DataFrame([{label: row.get(key) for key, label in cols.items()} for row in table["rows"]])
+    for method in ("dl", "geo"):
+        df[f"landmarks {method} px (median)"] = [
+            _median([e.get(f"{method}_err_px_median") for e in row.get("landmarks", {}).values()]) for row in table["rows"]]
+    return df.to_markdown(index=False, floatfmt=".3g")
+
+
+def _median(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(statistics.median(values)) if values else None
+
+
 def format_result_table(table: dict) -> str:
     """A fixed-width text rendering of the rows for the terminal."""
     cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 6),
@@ -157,9 +194,7 @@ def format_result_table(table: dict) -> str:
         cells = []
         for key, w in cols:
             if key.startswith("lm_"):   # median over the bone's landmarks of their median errors
-                errs = [e.get(f"{key[3:]}_err_px_median") for e in row.get("landmarks", {}).values()]
-                errs = [e for e in errs if e is not None]
-                v = float(statistics.median(errs)) if errs else None
+                v = _median([e.get(f"{key[3:]}_err_px_median") for e in row.get("landmarks", {}).values()])
             else:
                 v = row.get(key)
             text = "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))

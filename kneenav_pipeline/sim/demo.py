@@ -56,4 +56,31 @@ def run_demo(args) -> int:
     print(f"{table['seconds']} s, peak RSS {table['peak_rss_mb']} MB")
     if args.json:
         print(f"wrote {write_result_json(table, args.json)}")
+    if getattr(args, "results", None):
+        print(f"wrote the demo section of {write_demo_section(args.results, table, params)}")
     return 0
+
+
+def write_demo_section(results: Path, table: dict, params) -> Path:
+    """The ``demo`` section of benchmarks/RESULTS.md: the command, machine, time and the result
+    table of the run (the README quotes the demo's numbers from here)."""
+    import os
+    import platform
+    from datetime import date
+
+    from ..lib.results import result_table_markdown, write_results_section
+
+    md = "\n".join([
+        "## Demo (`kneenav demo --results benchmarks/RESULTS.md`)", "",
+        f"Command: `kneenav demo --data DIR --results benchmarks/RESULTS.md` into an empty DIR; date {date.today()}; "
+        f"machine: {platform.machine()} with {os.cpu_count()} cores, Python {platform.python_version()}; "
+        f"{table['seconds']:.0f} s wall time, peak RSS {table['peak_rss_mb']:.0f} MB.",
+        f"Input: {params.subjects} simulated demo-preset sessions of {params.seconds} s (sensor model "
+        f"`{params.sensor.model}`); rows: the test sessions. Registration columns: `success test` and "
+        "`thesis rule` are shares of the attempted frames; `accepted and < 3 deg, < 3 mm` the share whose accepted "
+        "pose is within the clinical requirement (true error); true errors are medians over accepted poses, "
+        "translation at the cloud's centroid; `floor` the session's sensor-only floor (6 spread frames per "
+        "bone: the true visible surface under the ground-truth mask, measured by the session's sensor without tissue "
+        "or occluders, registered alike) and `/ floor` the ratio of the two medians.", "",
+        result_table_markdown(table), ""])
+    return write_results_section(results, "demo", md)

@@ -5,11 +5,14 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm
 from kneenav_pipeline.lib.registration import RegistrationParams, _icp, _prepare_scene, prepare_model, register
-from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, pose_evidence, rasterize_depth, virtual_camera
+from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence, rasterize_depth, virtual_camera
 from kneenav_pipeline.sim.bones import procedural_femur
 from kneenav_pipeline.sim.views import render_depth_view
+
+# the success test with the noise of the views' depth camera (render_depth_view: 424x240, 87 deg)
+CONF = ConfidenceParams(**depth_noise_params(Intrinsics.from_hfov(424, 240, 87).fx))
 
 
 @pytest.fixture(scope="module")
@@ -29,17 +32,17 @@ def _about(T, R, c):
 
 def _evidence(T, view, model):
     return pose_evidence(T, view.points_mm, model.raycaster, model.bbox, model.dense_tree, depth_mm=view.depth_mm,
-                         intr=view.intr, params=ConfidenceParams())
+                         intr=view.intr, params=CONF)
 
 
 def test_correct_pose_with_30_percent_leaks_is_accepted_where_the_thesis_rule_refuses(femur):
     mesh, knee, model = femur
     view = render_depth_view(mesh.vertices, mesh.faces, np.random.default_rng(11), leak_fraction=0.3,
                              target_mm=knee, view_dir=np.array([0.2, 1.0, -0.3]))
-    reg = register(view.points_mm, mesh, depth_mm=view.depth_mm, intrinsics=view.intr)
+    reg = register(view.points_mm, mesh, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=CONF)
     rot = rotation_error_deg(reg.T_scene_model, view.T_cam_model)
     trans = translation_error_mm(reg.T_scene_model, view.T_cam_model, view.points_mm.mean(axis=0))
-    assert rot < 1.0 and trans < 1.0
+    assert rot < 3.0 and trans < 3.0            # the clinical requirement (the sensor costs about 1-2 deg)
     assert reg.success and not reg.thesis_success and reg.inlier_ratio < 0.8
     assert reg.evidence.violation_ratio < 0.01 and reg.evidence.consistent_ratio > 0.5
 

@@ -1,15 +1,23 @@
 """register(): the 2 point+normal-sets global search with robust ICP, on synthetic partial views
-of the procedural bones (true pose known), whole bones and knee crops, tracking, determinism."""
+of the procedural bones (true pose known), whole bones and knee crops, tracking, determinism.
+
+The algorithm's own accuracy is tested on the ideal sensor (independent noise: a correct search
+lands within a degree and a millimetre); what the realistic D435 allows, on its own test."""
+
+from functools import partial
 
 import numpy as np
 import pytest
 import trimesh
 
-from kneenav_pipeline.lib.camera import make_T, rotation_error_deg
+from kneenav_pipeline.lib.camera import Intrinsics, make_T, rotation_error_deg, translation_error_mm
 from kneenav_pipeline.lib.errors import InputError
 from kneenav_pipeline.lib.registration import RegistrationParams, register
 from kneenav_pipeline.sim.bones import procedural_femur, procedural_tibia
-from kneenav_pipeline.sim.views import render_view
+from kneenav_pipeline.sim import views
+
+# the first round's sensor on a 320x240, 60 deg camera: per-pixel noise 0.9 mm at 400 mm
+render_view = partial(views.render_view, intr=Intrinsics.from_hfov(320, 240, 60), sensor_model="ideal")
 
 
 def _err(T, G):
@@ -26,11 +34,34 @@ def test_global_registration_of_noisy_partial_views_with_outliers(femur):
     b, mesh = femur
     rng = np.random.default_rng(5)
     for _ in range(3):
-        view = render_view(b.vertices, b.faces, rng, noise_sigma_mm=1.0, outlier_fraction=0.2)
+        view = render_view(b.vertices, b.faces, rng, outlier_fraction=0.2)
         r = register(view.points_mm, mesh)
         rot, trans = _err(r.T_scene_model, view.T_cam_model)
         assert r.success and r.mode == "global" and rot < 1.0 and trans < 1.0
         assert 0.75 < r.inlier_ratio <= 1.0 and r.rmse_mm < 2.0 and r.seconds > 0
+
+
+def test_realistic_sensor_views_register_within_the_clinical_requirement(femur):
+    """The D435 model (correlated noise, the device's flatness and scale errors) costs accuracy
+    that no search can recover, but registrations with the frame's depth image, as the pipeline
+    runs them, are accepted and within 3 deg and 3 mm."""
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, stereo_sigma_mm
+
+    b, mesh = femur
+    rng = np.random.default_rng(5)
+    intr = Intrinsics.from_hfov(848, 480, 87)
+    knee = b.vertices[b.vertices[:, 2] < b.vertices[:, 2].min() + 80].mean(axis=0)
+    conf = ConfidenceParams(sensor_sigma_mm=stereo_sigma_mm(intr.fx))
+    errors = []
+    for _ in range(3):
+        view = views.render_depth_view(b.vertices, b.faces, rng, intr=intr, leak_fraction=0.2, target_mm=knee,
+                                       distance_mm=350.0)
+        r = register(view.points_mm, mesh, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=conf)
+        errors.append((r.success, rotation_error_deg(r.T_scene_model, view.T_cam_model),
+                       translation_error_mm(r.T_scene_model, view.T_cam_model, view.points_mm.mean(axis=0))))
+    ok, rot, trans = np.array(errors).T
+    assert ok.all() and (rot < 3.0).all() and (trans < 3.0).all(), errors
+    assert np.median(trans) > 0.5           # above what an ideal sensor gives: the device's errors are in
 
 
 def test_whole_bone_model_with_only_the_knee_in_view():

@@ -5,12 +5,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm, turn_about
+from dataclasses import replace
+
+from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm, turn_about
 from kneenav_pipeline.lib.registration import RegistrationParams, _prepare_scene, prepare_model, register
-from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, pose_evidence
+from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence
 from kneenav_pipeline.lib.registration.rivals import rival_starts, strongest_rival
 from kneenav_pipeline.sim.bones import procedural_femur
 from kneenav_pipeline.sim.views import render_depth_view
+
+# the success test with the noise of the views' depth camera (render_depth_view: 424x240, 87 deg)
+CONF = ConfidenceParams(**depth_noise_params(Intrinsics.from_hfov(424, 240, 87).fx))
 
 
 def test_rival_starts_turn_about_the_ray_the_long_axis_and_their_normal():
@@ -38,18 +43,20 @@ def test_register_refuses_a_pose_that_a_symmetric_bone_makes_ambiguous():
                              max_occluded=0.0)
     model = prepare_model(ell, RegistrationParams())
     truth = pose_evidence(view.T_cam_model, view.points_mm, model.raycaster, model.bbox, model.dense_tree,
-                          depth_mm=view.depth_mm, intr=view.intr)
+                          depth_mm=view.depth_mm, intr=view.intr, params=CONF)
     assert truth.accepted                   # free space and support alone accept the true pose ...
-    reg = register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr)
+    reg = register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=CONF)
     assert not reg.success and "ambiguous" in reg.reason, reg.reason     # ... but a distinct pose fits as well
-    assert reg.evidence.rival_ratio >= ConfidenceParams().max_rival_ratio
-    off = ConfidenceParams(max_rival_ratio=np.inf)   # without the margin the pose passes
+    assert reg.evidence.rival_ratio >= CONF.max_rival_ratio
+    off = replace(CONF, max_rival_ratio=np.inf)   # without the margin the pose passes
     assert register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=off).success
     # tracking: the previous frame's pose rules out the 180 deg counterpart (a bone does not turn
     # that far in a frame), so the tracked pose is accepted, and is the true one
-    tracked = register(view.points_mm, ell, init=view.T_cam_model, depth_mm=view.depth_mm, intrinsics=view.intr)
+    tracked = register(view.points_mm, ell, init=view.T_cam_model, depth_mm=view.depth_mm, intrinsics=view.intr,
+                       confidence=CONF)
     assert tracked.success and tracked.mode == "tracked", tracked.reason
-    assert rotation_error_deg(tracked.T_scene_model, view.T_cam_model) < 2.0
+    # (a smooth ellipsoid under the realistic sensor's correlated noise: a few degrees loose)
+    assert rotation_error_deg(tracked.T_scene_model, view.T_cam_model) < 5.0
 
 
 def test_the_rival_search_finds_the_true_pose_from_a_pose_ten_degrees_off():
@@ -62,19 +69,23 @@ def test_the_rival_search_finds_the_true_pose_from_a_pose_ten_degrees_off():
     view = render_depth_view(mesh.vertices, mesh.faces, np.random.default_rng(21), leak_fraction=0.2,
                              target_mm=knee, view_dir=np.array([0.2, 1.0, -0.3]), max_occluded=0.0)
     c = view.points_mm.mean(axis=0)
-    conf = ConfidenceParams()
+    conf = CONF
     off = turn_about(view.T_cam_model, view.T_cam_model[:3, 2], 10.0, c)         # 10 deg about the femur's long axis
     ev = pose_evidence(off, view.points_mm, model.raycaster, model.bbox, model.dense_tree, depth_mm=view.depth_mm,
-                       intr=view.intr)
+                       intr=view.intr, params=CONF)
     scene_pts, _ = _prepare_scene(view.points_mm, None, prm.voxel_mm)
     rival = strongest_rival(off, ev, view.points_mm, scene_pts, model, prm, conf, depth_mm=view.depth_mm,
                             intr=view.intr)
     assert rival is not None and rival.ratio > 1.0                          # it explains the depth better
-    assert rotation_error_deg(rival.T_scene_model, view.T_cam_model) < 2.0
-    assert translation_error_mm(rival.T_scene_model, view.T_cam_model, c) < 2.0
-    # and the true pose itself has no rival that comes close
+    # back in the true pose's basin, within what the realistic sensor allows (half the 10 deg offset)
+    assert rotation_error_deg(rival.T_scene_model, view.T_cam_model) < 5.0
+    assert translation_error_mm(rival.T_scene_model, view.T_cam_model, c) < 5.0
+    # and the true pose itself: no rival in another basin comes close. (Under the realistic sensor
+    # the pose that best explains the measured depth lies a few degrees off the truth, in its basin.)
     ev_true = pose_evidence(view.T_cam_model, view.points_mm, model.raycaster, model.bbox, model.dense_tree,
-                            depth_mm=view.depth_mm, intr=view.intr)
+                            depth_mm=view.depth_mm, intr=view.intr, params=CONF)
     r_true = strongest_rival(view.T_cam_model, ev_true, view.points_mm, scene_pts, model, prm, conf,
                              depth_mm=view.depth_mm, intr=view.intr)
-    assert r_true is None or r_true.ratio < conf.max_rival_ratio
+    assert r_true is None or r_true.ratio < conf.max_rival_ratio or (
+        rotation_error_deg(r_true.T_scene_model, view.T_cam_model) < 5.0
+        and translation_error_mm(r_true.T_scene_model, view.T_cam_model, c) < 5.0)

@@ -253,12 +253,16 @@ def test_black_and_overexposed_frames_pass_markers_inpainting_and_segmentation(v
 # ---- registration -----------------------------------------------------------------------------
 
 def _view():
-    """The procedural femur (mm) and a camera-frame view of it with its true pose."""
+    """The procedural femur (mm) and a camera-frame view of it with its true pose (the ideal
+    sensor on a 320x240 camera: these tests are about inputs, not the sensor)."""
+    from kneenav_pipeline.lib.camera import Intrinsics
     from kneenav_pipeline.sim.bones import procedural_femur
     from kneenav_pipeline.sim.views import render_view
 
     b = procedural_femur(np.random.default_rng(1))
-    return trimesh.Trimesh(b.vertices, b.faces), render_view(b.vertices, b.faces, np.random.default_rng(9))
+    return trimesh.Trimesh(b.vertices, b.faces), render_view(b.vertices, b.faces, np.random.default_rng(9),
+                                                             intr=Intrinsics.from_hfov(320, 240, 60),
+                                                             sensor_model="ideal")
 
 
 def _register(points, mesh, truth=None) -> str:

@@ -121,7 +121,7 @@ def register_kneenav(points: np.ndarray, model: ObjectModel, depth_mm: np.ndarra
     prm = registration_params()
     # BOP scores every pose, accepted or not: the rival margin (a success decision) would only cost
     # time (LM-O image 3: AR 0.727 either way, 8.6-9.3 s an image with it against 5.2-5.4 s)
-    conf = ConfidenceParams(inlier_threshold_mm=BOP_INLIER_MM, tol_mm=6.0, sensor_sigma_mm=3.0,
+    conf = ConfidenceParams(inlier_threshold_mm=BOP_INLIER_MM, tol_mm=6.0, sensor_sigma_mm=1.0,
                             max_rival_ratio=float("inf"))
     reg = register(pts, model.mesh, scene_normals=normals, params=prm, depth_mm=depth_mm, intrinsics=intr,
                    confidence=conf)

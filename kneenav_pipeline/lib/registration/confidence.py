@@ -14,10 +14,15 @@ model, not only what the segmented points say:
 
 The comparison uses the median of the valid depths in a 5x5 window around each pixel (which also
 bridges the holes of a depth image aligned to a larger color grid), with a tolerance at depth z of
-``tol_mm + k_sigma sigma(z) / 3`` (the D435-like per-pixel noise sigma(z) = sensor_sigma_mm
-(z / 400 mm)^2, about a third of it after the median). A correct pose must also be confirmed by the
+``tol_mm + k_sigma sigma(z)``: sigma(z) = sensor_sigma_mm (z / 400 mm)^2 is the stereo depth noise
+(Intel's z^2 formula, :func:`stereo_sigma_mm`, from the recording's depth focal length and
+baseline). A real D435's noise is correlated over about 12 px, so the 5x5 median does not reduce
+it; on an idealized independent-noise sensor it would, and the tolerance is then loose. A correct pose must also be confirmed by the
 depth image on part of its visible surface (``consistent_ratio``), so that a pose hidden behind
-everything (all occluded, nothing violated) is not accepted. Without a depth image, the scene points themselves are rasterized into a virtual
+everything (all occluded, nothing violated) is not accepted, and that confirmed surface must pin
+the pose down: its predicted error (:mod:`.uncertainty`, from its shape and the sensor's
+correlated noise) must be within ``max_predicted_rot_deg`` and ``max_predicted_trans_mm``, so that
+a small or flat patch whose pose the sensor's noise leaves several degrees loose is not accepted. Without a depth image, the scene points themselves are rasterized into a virtual
 camera (evidence then covers only the segmented footprint, and is noisier: its violation limit is
 ``max_violation_ratio_cloud_only``). Thresholds are calibrated by
 ``kneenav bench confidence`` (benchmarks/RESULTS.md).
@@ -31,6 +36,7 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..pointcloud import depth_at
+from .uncertainty import pose_uncertainty
 
 
 @dataclass(frozen=True)
@@ -38,16 +44,19 @@ class ConfidenceParams:
     """Thresholds of the test; the defaults are the ones `kneenav bench confidence` calibrated
     (benchmarks/RESULTS.md), also in assets_config/registration.yaml."""
 
-    min_support: float = 0.4              # scene points within inlier_threshold_mm of the model
-    max_violation_ratio: float = 0.01     # model pixels the depth image sees through
+    min_support: float = 0.5              # scene points within inlier_threshold_mm of the model
+    max_violation_ratio: float = 0.005    # model pixels the depth image sees through
     max_violation_ratio_cloud_only: float = 0.05  # the same without a depth image (sparse, noisier evidence)
     min_tested_pixels: int = 50           # fewer: not enough evidence to accept
-    min_consistent_ratio: float = 0.2     # model pixels whose measured depth agrees (not all occluded)
+    min_consistent_ratio: float = 0.5     # model pixels whose measured depth agrees (not all occluded)
     silhouette_margin_px: int = 2         # model pixels this close to its silhouette are not tested
     max_incidence_deg: float = 70.0       # nor where the model is seen obliquely (depth changes fast there)
     tol_mm: float = 1.5
-    k_sigma: float = 2.0
-    sensor_sigma_mm: float = 1.0          # per-pixel depth noise at 400 mm (before the 5x5 median)
+    k_sigma: float = 1.0
+    sensor_sigma_mm: float = 1.15         # depth noise RMS at 400 mm (stereo_sigma_mm: D435, 848 px, 87 deg)
+    noise_correlation_mm: float = 10.7    # 1/e distance of the depth error at 400 mm (12 px of that camera)
+    max_predicted_rot_deg: float = 7.0             # the confirmed surface's predicted rotation SD ...
+    max_predicted_trans_mm: float = float("inf")   # ... and translation SD (uncertainty.py)
     inlier_threshold_mm: float = 2.0
     # the margin to the strongest distinct rival (:mod:`.rivals`); inf turns the check off
     max_rival_ratio: float = 0.9          # a rival with this share of the pose's confirmed pixels: ambiguous
@@ -68,8 +77,27 @@ class PoseEvidence:
     accepted: bool
     reason: str = ""
     residual_mm: float = float("nan")   # median |measured - model| depth where they are within 10 mm
+    predicted_rot_sd_deg: float = float("inf")    # the pose's predicted error from the confirmed surface
+    predicted_trans_sd_mm: float = float("inf")   # (.uncertainty; inf: too little or degenerate)
     rival_ratio: float = float("nan")   # strongest distinct rival's confirmed pixels / this pose's (.rivals)
     rival: str = ""                     # how that rival was found, and how far it lies
+
+
+def stereo_sigma_mm(depth_fx_px: float, baseline_mm: float = 50.0, subpixel_rms: float = 0.16,
+                    z_mm: float = 400.0) -> float:
+    """Depth noise RMS (mm) of a stereo camera at ``z_mm``: z^2 subpixel / (f B) (Intel's formula;
+    ``subpixel_rms`` in px of disparity, 0.16 measured on a real D435 frame, README "The simulated
+    sensor"; ``depth_fx_px`` the depth camera's focal length in px, ``baseline_mm`` its baseline)."""
+    return float(z_mm ** 2 * subpixel_rms / (depth_fx_px * baseline_mm))
+
+
+def depth_noise_params(depth_fx_px: float, baseline_mm: float = 50.0, subpixel_rms: float = 0.16,
+                       correlation_px: float = 12.0) -> dict:
+    """The :class:`ConfidenceParams` noise fields of a stereo depth camera: ``sensor_sigma_mm``
+    (:func:`stereo_sigma_mm` at 400 mm) and ``noise_correlation_mm`` (the 1/e distance of its
+    error, ``correlation_px`` pixels of that camera: 12 on the real D435 frame, at 400 mm)."""
+    return {"sensor_sigma_mm": stereo_sigma_mm(depth_fx_px, baseline_mm, subpixel_rms),
+            "noise_correlation_mm": float(correlation_px * 400.0 / depth_fx_px)}
 
 
 def virtual_camera(points_mm: np.ndarray, pixel_mm: float = 1.5) -> Intrinsics:
@@ -108,26 +136,32 @@ def mesh_raycaster(vertices: np.ndarray, faces: np.ndarray):
 
 
 def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model: np.ndarray,
-                max_incidence_deg: float = 90.0) -> np.ndarray:
+                max_incidence_deg: float = 90.0, with_normals: bool = False):
     """(H,W) z-depth (mm; 0 = no model) of the posed model seen from the camera: rays through the
     pixels of the model's projected bounding box cast on the mesh. ``bbox_model``: (8,3) corners.
-    Pixels where the surface is seen more obliquely than ``max_incidence_deg`` are left 0."""
+    Pixels where the surface is seen more obliquely than ``max_incidence_deg`` are left 0. With
+    ``with_normals``: (depth, (H,W,3) unit surface normals in the camera frame, 0 off the model)."""
     import open3d as o3d
 
     H, W = intr.height, intr.width
     out = np.zeros((H, W), np.float32)
+    normals_cam = np.zeros((H, W, 3), np.float32)
+
+    def result():
+        return (out, normals_cam) if with_normals else out
+
     c = bbox_model @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
     if (c[:, 2] <= 1.0).any():
         c = c[c[:, 2] > 1.0]
         if not len(c):
-            return out
+            return result()
         u0, v0, u1, v1 = 0, 0, W - 1, H - 1
     else:
         uv = intr.project(c)
         u0, v0 = np.maximum(np.floor(uv.min(0)).astype(int), 0)
         u1, v1 = np.minimum(np.ceil(uv.max(0)).astype(int), [W - 1, H - 1])
     if u1 < u0 or v1 < v0:
-        return out
+        return result()
     u, v = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
     rays = np.stack([(u - intr.ppx) / intr.fx, (v - intr.ppy) / intr.fy, np.ones_like(u)], -1)
     T_model_cam = np.linalg.inv(T_cam_model)
@@ -136,12 +170,14 @@ def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model
     hit = raycaster.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))
     t = hit["t_hit"].numpy()
     ok = np.isfinite(t)
-    if max_incidence_deg < 90.0:
+    if max_incidence_deg < 90.0 or with_normals:
         n = hit["primitive_normals"].numpy()
         cos = np.abs(np.einsum("...i,...i->...", n, d)) / np.linalg.norm(d, axis=-1)
         ok &= cos >= np.cos(np.radians(max_incidence_deg))
+        if with_normals:        # the mesh's normals are in the model frame
+            normals_cam[v0:v1 + 1, u0:u1 + 1] = np.where(ok[..., None], n @ T_cam_model[:3, :3].T, 0.0)
     out[v0:v1 + 1, u0:u1 + 1] = np.where(ok, t, 0.0)    # rays have z = 1: t is the depth
-    return out
+    return result()
 
 
 def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaster, bbox_model: np.ndarray,
@@ -163,26 +199,35 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
         intr = virtual_camera(pts)
         depth_mm = rasterize_depth(pts, intr)
         limit = params.max_violation_ratio_cloud_only
-    zm = model_depth(raycaster, T_cam_model, intr, bbox_model, params.max_incidence_deg)
+    zm, normals = model_depth(raycaster, T_cam_model, intr, bbox_model, params.max_incidence_deg, with_normals=True)
     if params.silhouette_margin_px:
         # the silhouette is where a sub-degree error or a flying pixel flips foreground to background
         import cv2
 
         k = 2 * params.silhouette_margin_px + 1
         zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
-    # the median of the valid depths in a 5x5 window: it cuts the per-pixel noise about 3x, and
-    # it fills the holes of a depth image aligned to a larger color grid
-    z, meas = _model_and_measured(zm, depth_mm)
+    # the median of the valid depths in a 5x5 window: it fills the holes of a depth image aligned to
+    # a larger color grid (and cuts independent noise about 3x; a real D435's correlated noise, not)
+    v, u = np.nonzero(zm > 0)
+    z, meas = zm[v, u].astype(float), depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
     tested = np.isfinite(meas)
-    z, meas = z[tested], meas[tested]
-    tol = params.tol_mm + params.k_sigma * params.sensor_sigma_mm / 3.0 * (z / 400.0) ** 2
+    z, meas, u, v = z[tested], meas[tested], u[tested], v[tested]
+    sigma = params.sensor_sigma_mm * (z / 400.0) ** 2
+    tol = params.tol_mm + params.k_sigma * sigma
     n = int(tested.sum())
     viol = int((meas > z + tol).sum())
     occl = int((meas < z - tol).sum())
     ratio = viol / n if n else 1.0
     near = np.abs(meas - z) <= 10.0
+    ok = np.abs(meas - z) <= tol
+    # the pixels of one correlation area share their error (uncertainty.py): at any depth, pi
+    # (noise_correlation_mm fx / 400 mm)^2 pixels of this image
+    unc = pose_uncertainty(np.stack([(u[ok] - intr.ppx) / intr.fx * z[ok], (v[ok] - intr.ppy) / intr.fy * z[ok], z[ok]],
+                                    axis=1), normals[v[ok], u[ok]], sigma[ok],
+                           np.pi * (params.noise_correlation_mm * intr.fx / 400.0) ** 2)
     ev = PoseEvidence(support, ratio, (n - viol - occl) / n if n else 0.0, occl / n if n else 0.0, n, False,
-                      residual_mm=float(np.median(np.abs(meas - z)[near])) if near.any() else float("nan"))
+                      residual_mm=float(np.median(np.abs(meas - z)[near])) if near.any() else float("nan"),
+                      predicted_rot_sd_deg=unc.rot_sd_deg, predicted_trans_sd_mm=unc.trans_sd_mm)
     if n < params.min_tested_pixels:
         ev.reason = f"{n} model pixels with a depth measurement, fewer than {params.min_tested_pixels}"
     elif support < params.min_support:
@@ -192,16 +237,12 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
                      f"(at least {params.min_consistent_ratio:.0%} needed)")
     elif ratio > limit:
         ev.reason = f"the sensor sees through {ratio:.1%} of the posed model (limit {limit:.1%})"
+    elif unc.rot_sd_deg > params.max_predicted_rot_deg or unc.trans_sd_mm > params.max_predicted_trans_mm:
+        ev.reason = (f"the confirmed surface pins the pose only to {unc.rot_sd_deg:.1f} deg / {unc.trans_sd_mm:.1f} mm "
+                     f"(predicted SD; limits {params.max_predicted_rot_deg:g} deg / {params.max_predicted_trans_mm:g} mm)")
     else:
         ev.accepted = True
     return ev
-
-
-def _model_and_measured(zm: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(model depth, measured depth: 5x5 median of the valid depths, NaN without any) at every
-    pixel the posed model covers."""
-    v, u = np.nonzero(zm > 0)
-    return zm[v, u].astype(float), depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
 
 
 def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndarray, depth_mm: np.ndarray,

@@ -6,21 +6,35 @@ its pose and falls back to the global search when the refinement fails the succe
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from ..camera import Intrinsics, rotation_error_deg, transform_points, translation_error_mm
 from . import Registration, RegistrationParams, register
-from .confidence import ConfidenceParams
+from .confidence import ConfidenceParams, depth_noise_params
 
 
-def params_from_stage(p) -> tuple[RegistrationParams, ConfidenceParams]:
+def params_from_stage(p, recording=None) -> tuple[RegistrationParams, ConfidenceParams]:
     """(search and refinement parameters, success-test parameters) from the ``registration``
-    stage's parameters (``config.RegistrationStageParams``: assets_config/registration.yaml)."""
+    stage's parameters (``config.RegistrationStageParams``: assets_config/registration.yaml) and
+    the ``recording`` asset table's depth camera (focal length, Stereo Baseline; without it a
+    D435 at 848x480 and 50 mm), which set the depth noise the success test tolerates."""
     prm = RegistrationParams(voxel_mm=p.voxel_mm, inlier_threshold_mm=p.inlier_threshold_mm,
                              min_inlier_ratio=p.thesis_min_inlier_ratio, min_points=p.min_points, seed=p.seed)
-    return prm, ConfidenceParams(**p.success_test.model_dump(), inlier_threshold_mm=p.inlier_threshold_mm)
+    test = p.success_test.model_dump()
+    fx, baseline = 447.0, 50.0
+    if recording is not None:
+        from ..recording import stream_intrinsics
+
+        fx = stream_intrinsics(recording, "depth").fx
+        b = recording["stereo_baseline_mm"].iloc[0] if "stereo_baseline_mm" in recording else None
+        baseline = float(b) if b is not None and np.isfinite(b) and b > 0 else baseline
+    noise = depth_noise_params(fx, baseline, test.pop("subpixel_rms"), test.pop("noise_correlation_px"))
+    if p.icp_tukey_sigmas > 0:          # ICP's robust scale follows the sensor's noise
+        prm = replace(prm, sensor_sigma_mm=p.icp_tukey_sigmas * noise["sensor_sigma_mm"])
+    return prm, ConfidenceParams(**test, **noise, inlier_threshold_mm=p.inlier_threshold_mm)
 
 
 def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
