@@ -4,9 +4,10 @@ simulate:
   preset: demo
   subjects: 3
   seconds: 2.0
-  # depth at the thesis's 848x480: at 424x240 the D435's stereo noise doubles (2.3 mm at 400 mm) and
-  # the sensor floor of a femur registration alone is 5 deg / 2-3 mm (RESULTS.md, "Demo"), above the
-  # clinical 3 deg / 3 mm
+  # depth at the thesis's 848x480: at 424x240 the D435's stereo noise doubles (2.3 mm at 400 mm); a
+  # demo run there (2026-12-15) had a sensor floor of 4.7-5.9 deg / 2.2-3.4 mm per session, above the
+  # clinical 3 deg / 3 mm, and bench confidence registers whole visible bones within it 64 % of the
+  # time at 424x240 against 84 % at 848x480 (RESULTS.md)
   sensor: {color_width: 640, color_height: 360, depth_width: 848, depth_height: 480, fps: 30}
   scene: {manual_label_every: 2}
 segmentation:

@@ -22,7 +22,7 @@ success_test:                    # Registration.success (the thesis rule stays a
   noise_correlation_px: 12.0     # 1/e distance of the depth error, depth px (the real frame)
   max_predicted_rot_deg: 7.0     # the confirmed surface must pin the rotation to this SD (uncertainty.py)
   max_predicted_trans_mm: .inf
-  silhouette_margin_px: 2
+  silhouette_margin_mm: 2.0      # at least 2 px (was 2 px on every grid: too thin at 1920x1080, 7 px there)
   max_incidence_deg: 70.0
   max_rival_ratio: 0.9           # refuse when a distinct pose has 90 % of the pose's depth-confirmed pixels (rivals.py)
   max_motion_deg: 20.0           # tracking: only rivals this close to the previous frame's pose compete

@@ -162,7 +162,12 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              conf.rival_sweep(df, s, v, c, leaks=(None,), pred=pred).to_markdown(index=False, floatfmt=".3f"), "",
              "By where the hypotheses come from (the whole test):", "",
              pd.DataFrame(by_source).to_markdown(index=False, floatfmt=".3f"), "",
-             "Wrong poses the free-space test accepts, with their strongest rival (refused when its share "
+             f"Wrong poses the test accepts: {len(wrong)}; {int(((wrong['rot_err_deg'] > 5) | (wrong['trans_err_mm'] > 5)).sum())} "
+             f"beyond 5 deg or 5 mm, {int(((wrong['rot_err_deg'] > 10) | (wrong['trans_err_mm'] > 10)).sum())} beyond 10 deg or "
+             "10 mm (a wrong basin). Per session, median true error of those accepted wrongly:", "",
+             wrong.groupby("session")[["rot_err_deg", "trans_err_mm"]].median().reset_index()
+             .to_markdown(index=False, floatfmt=".2f") if len(wrong) else "none", "",
+             "Each, with its strongest rival (refused when its share "
              f">= {r_max:.2f}):", "", wrong_tab.to_markdown(index=False, floatfmt=".3f")
              if len(wrong_tab) else "none", ""]
     md = "\n".join(lines)

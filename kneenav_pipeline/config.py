@@ -169,7 +169,8 @@ class SuccessTestParams(_Params):
     max_predicted_rot_deg: float = Field(7.0, gt=0, description="refuse when the confirmed surface pins "
                                          "the rotation only to this SD (lib/registration/uncertainty.py)")
     max_predicted_trans_mm: float = Field(float("inf"), gt=0, description="the same for the translation")
-    silhouette_margin_px: int = Field(2, ge=0)
+    silhouette_margin_mm: float = Field(2.0, ge=0, description="posed-model pixels this close to its silhouette "
+                                        "(mm at the model's depth) are not tested")
     max_incidence_deg: float = Field(70.0, gt=0, le=90)
     max_rival_ratio: float = Field(0.9, gt=0, description="refuse when a distinct pose (lib/registration/rivals.py) "
                                    "has this share of the pose's depth-confirmed pixels; a large value turns it off")

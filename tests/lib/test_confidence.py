@@ -1,5 +1,7 @@
 """The registration success test: correct poses under leaks accepted, wrong ones refused."""
 
+from functools import partial
+
 import numpy as np
 import pytest
 import trimesh
@@ -9,10 +11,12 @@ from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translat
 from kneenav_pipeline.lib.registration import RegistrationParams, _icp, _prepare_scene, prepare_model, register
 from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence, rasterize_depth, virtual_camera
 from kneenav_pipeline.sim.bones import procedural_femur
-from kneenav_pipeline.sim.views import render_depth_view
+from kneenav_pipeline.sim import views
 
-# the success test with the noise of the views' depth camera (render_depth_view: 424x240, 87 deg)
-CONF = ConfidenceParams(**depth_noise_params(Intrinsics.from_hfov(424, 240, 87).fx))
+# depth views at the thesis's (and the demo's) 848x480, and the success test with that camera's noise
+INTR = Intrinsics.from_hfov(848, 480, 87)
+render_depth_view = partial(views.render_depth_view, intr=INTR)
+CONF = ConfidenceParams(**depth_noise_params(INTR.fx))
 
 
 @pytest.fixture(scope="module")
@@ -52,14 +56,19 @@ def test_ten_degrees_off_on_a_smooth_patch_with_a_high_inlier_ratio_is_refused(f
     view = render_depth_view(mesh.vertices, mesh.faces, np.random.default_rng(12), leak_fraction=0.0,
                              patch_radius_mm=20.0, target_mm=knee, view_dir=np.array([0.0, 1.0, -0.6]))
     c = view.points_mm.mean(axis=0)
-    # spin the pose 10 deg about the patch's own normal: the smooth patch still lies on the surface
+    # the correct pose is the one that fits this camera's depth: the truth refined by register()
+    # (the device's own flatness and scale error put the measured surface a millimetre or two off
+    # the true one, so the truth itself sees through it in places)
+    correct = register(view.points_mm, mesh, init=view.T_cam_model, depth_mm=view.depth_mm, intrinsics=view.intr,
+                       confidence=CONF)
+    assert correct.success and rotation_error_deg(correct.T_scene_model, view.T_cam_model) < 3.0, correct.reason
+    # spin it 10 deg about the patch's own normal: the smooth patch still lies on the surface
     _, _, vt = np.linalg.svd(view.points_mm - c)
-    T = _about(view.T_cam_model, Rotation.from_rotvec(vt[2] * np.radians(10)).as_matrix(), c)
-    assert rotation_error_deg(T, view.T_cam_model) == pytest.approx(10.0, abs=1e-6)
+    T = _about(correct.T_scene_model, Rotation.from_rotvec(vt[2] * np.radians(10)).as_matrix(), c)
+    assert rotation_error_deg(T, correct.T_scene_model) == pytest.approx(10.0, abs=1e-6)
     ev = _evidence(T, view, model)
     assert ev.support >= 0.8                      # the thesis rule would accept this pose
     assert not ev.accepted and ("sees through" in ev.reason or "confirms" in ev.reason), ev
-    assert _evidence(view.T_cam_model, view, model).accepted      # the true pose on the same patch is
 
 
 def test_flipped_symmetric_pose_is_refused(femur):

@@ -1,6 +1,8 @@
 """The rival margin: a pose that a distinct pose fits about as well is refused, unless tracking
 rules the rival out; a better rival is found."""
 
+from functools import partial
+
 import numpy as np
 import pytest
 import trimesh
@@ -12,10 +14,12 @@ from kneenav_pipeline.lib.registration import RegistrationParams, _prepare_scene
 from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence
 from kneenav_pipeline.lib.registration.rivals import rival_starts, strongest_rival
 from kneenav_pipeline.sim.bones import procedural_femur
-from kneenav_pipeline.sim.views import render_depth_view
+from kneenav_pipeline.sim import views
 
-# the success test with the noise of the views' depth camera (render_depth_view: 424x240, 87 deg)
-CONF = ConfidenceParams(**depth_noise_params(Intrinsics.from_hfov(424, 240, 87).fx))
+# depth views at the thesis's (and the demo's) 848x480, and the success test with that camera's noise
+INTR = Intrinsics.from_hfov(848, 480, 87)
+render_depth_view = partial(views.render_depth_view, intr=INTR)
+CONF = ConfidenceParams(**depth_noise_params(INTR.fx))
 
 
 def test_rival_starts_turn_about_the_ray_the_long_axis_and_their_normal():
@@ -35,28 +39,31 @@ def test_rival_starts_turn_about_the_ray_the_long_axis_and_their_normal():
 
 
 def test_register_refuses_a_pose_that_a_symmetric_bone_makes_ambiguous():
+    """The rival margin on its own: the ideal sensor (no device error to shift the true pose) and
+    no predicted-error limit (which refuses this smooth ellipsoid's loose rotation anyway)."""
     # an ellipsoid of bone size, seen along its middle axis: 180 deg about the ray maps it onto itself
     ell = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
     ell.apply_scale([25.0, 35.0, 60.0])
     view = render_depth_view(ell.vertices, ell.faces, np.random.default_rng(5), distance_mm=300.0,
                              leak_fraction=0.1, view_dir=np.array([0.0, 1.0, 0.0]), target_mm=np.zeros(3),
-                             max_occluded=0.0)
+                             max_occluded=0.0, sensor_model="ideal")
+    conf = replace(CONF, max_predicted_rot_deg=np.inf)
     model = prepare_model(ell, RegistrationParams())
     truth = pose_evidence(view.T_cam_model, view.points_mm, model.raycaster, model.bbox, model.dense_tree,
-                          depth_mm=view.depth_mm, intr=view.intr, params=CONF)
+                          depth_mm=view.depth_mm, intr=view.intr, params=conf)
     assert truth.accepted                   # free space and support alone accept the true pose ...
-    reg = register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=CONF)
+    reg = register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=conf)
     assert not reg.success and "ambiguous" in reg.reason, reg.reason     # ... but a distinct pose fits as well
-    assert reg.evidence.rival_ratio >= CONF.max_rival_ratio
-    off = replace(CONF, max_rival_ratio=np.inf)   # without the margin the pose passes
+    assert reg.evidence.rival_ratio >= conf.max_rival_ratio
+    off = replace(conf, max_rival_ratio=np.inf)   # without the margin the pose passes
     assert register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=off).success
     # tracking: the previous frame's pose rules out the 180 deg counterpart (a bone does not turn
-    # that far in a frame), so the tracked pose is accepted, and is the true one
+    # that far in a frame): the tracked pose stays the true one, and no 180 deg rival competes.
+    # (Rivals within a few degrees still do: this smooth ellipsoid's rotation about the ray is loose.)
     tracked = register(view.points_mm, ell, init=view.T_cam_model, depth_mm=view.depth_mm, intrinsics=view.intr,
-                       confidence=CONF)
-    assert tracked.success and tracked.mode == "tracked", tracked.reason
-    # (a smooth ellipsoid under the realistic sensor's correlated noise: a few degrees loose)
-    assert rotation_error_deg(tracked.T_scene_model, view.T_cam_model) < 5.0
+                       confidence=conf)
+    assert tracked.mode == "tracked" and "180 deg" not in tracked.reason, tracked.reason
+    assert rotation_error_deg(tracked.T_scene_model, view.T_cam_model) < 3.0
 
 
 def test_the_rival_search_finds_the_true_pose_from_a_pose_ten_degrees_off():

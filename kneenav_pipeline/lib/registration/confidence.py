@@ -49,7 +49,7 @@ class ConfidenceParams:
     max_violation_ratio_cloud_only: float = 0.05  # the same without a depth image (sparse, noisier evidence)
     min_tested_pixels: int = 50           # fewer: not enough evidence to accept
     min_consistent_ratio: float = 0.5     # model pixels whose measured depth agrees (not all occluded)
-    silhouette_margin_px: int = 2         # model pixels this close to its silhouette are not tested
+    silhouette_margin_mm: float = 2.0     # model pixels this close to its silhouette (mm at the model's depth, >= 2 px) are not tested
     max_incidence_deg: float = 70.0       # nor where the model is seen obliquely (depth changes fast there)
     tol_mm: float = 1.5
     k_sigma: float = 1.0
@@ -200,11 +200,15 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
         depth_mm = rasterize_depth(pts, intr)
         limit = params.max_violation_ratio_cloud_only
     zm, normals = model_depth(raycaster, T_cam_model, intr, bbox_model, params.max_incidence_deg, with_normals=True)
-    if params.silhouette_margin_px:
-        # the silhouette is where a sub-degree error or a flying pixel flips foreground to background
+    if params.silhouette_margin_mm > 0 and (zm > 0).any():
+        # the silhouette is where a sub-degree error or a flying pixel flips foreground to background;
+        # the band is physical (a pose within the sensor's error shifts it by a millimetre or two),
+        # so it is wider in pixels on a finer grid (7 px at 1920x1080 and 400 mm); at least the 2 px
+        # that bench confidence calibrated the test with on 848x480 and 424x240 depth
         import cv2
 
-        k = 2 * params.silhouette_margin_px + 1
+        margin_px = max(2, int(round(params.silhouette_margin_mm * intr.fx / float(np.median(zm[zm > 0])))))
+        k = 2 * margin_px + 1
         zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
     # the median of the valid depths in a 5x5 window: it fills the holes of a depth image aligned to
     # a larger color grid (and cuts independent noise about 3x; a real D435's correlated noise, not)
