@@ -113,7 +113,7 @@ NORMAL_RADII_MM = (6.0, 10.0)
 
 def calibration_sweep(n_views: int = 16, seed: int = 100, progress=print) -> "pd.DataFrame":
     """The refinement's scales on the realistic sensor, chosen on calibration views only (seed
-    apart from the evaluation's): depth views at the demo's 424x240 with 20 % leaks, cleaned and
+    apart from the evaluation's): depth views at 424x240 with 20 % leaks, cleaned and
     registered as the pipeline does (``clean_cloud`` with each normal radius, ``register`` with the
     frame's depth image and the success test); the Tukey scale of ICP (``sensor_sigma_mm``) fixed
     at 1 mm or set to a multiple of the stereo noise at 400 mm. One row per setting: true-error
@@ -227,7 +227,7 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         "", "### All clouds", "", overall.to_markdown(index=False, floatfmt=".3g"),
         "", "### Per bone model (realistic sensor)", "", per_bone.to_markdown(index=False, floatfmt=".3g"),
         "", "### The refinement's scales on the realistic sensor (calibration views)", "",
-        "16 depth views (procedural femora and tibiae, seeds apart from the views above) at the demo's 424x240 "
+        "16 depth views (procedural femora and tibiae, seeds apart from the views above) at 424x240 "
         "with 20 % leaks, cleaned and registered as the pipeline does (normal radius of `clean_cloud`; the ICP "
         "Tukey scale; the frame's depth image and the success test). Best (most views within 3 deg / 3 mm, then "
         f"the lowest translation median): {best['ICP Tukey scale (sensor_sigma_mm)']}, normal radius "

@@ -22,6 +22,7 @@ ROW_FIELDS = (
     "reg_trans_err_mm_median", "reg_true_rot_err_deg_median", "reg_true_trans_err_mm_median",
     "reg_seconds_median", "reg_clinical_rate", "floor_frames", "floor_rot_err_deg_median",
     "floor_trans_err_mm_median", "reg_true_rot_to_floor", "reg_true_trans_to_floor",
+    "seg_scored_frames", "seg_predicted_frames", "reg_attempted", "reg_skip_reason",
 )
 CLINICAL_DEG, CLINICAL_MM = 3.0, 3.0      # the clinical requirement on a registration's true error
 
@@ -46,15 +47,24 @@ def read_asset_table(layout: DataLayout, asset: str, session: str):
 
 
 def _segmentation_scores(layout: DataLayout, session: str) -> dict[str, dict]:
-    """{bone: {seg_iou_median, seg_dice_median}} from the bone_masks table, when it exists."""
+    """{bone: {seg_iou_median, seg_dice_median, seg_scored_frames (frames with a reference that
+    scores the bone), seg_predicted_frames (frames where the model predicts any pixel of it)}}
+    from the bone_masks table, when it exists."""
     table = read_asset_table(layout, "bone_masks", session)
     if table is None:
         return {}
     out = {}
     for bone in BONES:
-        if f"iou_{bone}" in table and table[f"iou_{bone}"].notna().any():
-            out[bone] = {"seg_iou_median": float(table[f"iou_{bone}"].median()),
-                         "seg_dice_median": float(table[f"dice_{bone}"].median())}
+        row = {}
+        if f"{bone}_px" in table:
+            row["seg_predicted_frames"] = int((table[f"{bone}_px"] > 0).sum())
+        if f"iou_{bone}" in table:
+            row["seg_scored_frames"] = int(table[f"iou_{bone}"].notna().sum())
+            if table[f"iou_{bone}"].notna().any():
+                row["seg_iou_median"] = float(table[f"iou_{bone}"].median())
+                row["seg_dice_median"] = float(table[f"dice_{bone}"].median())
+        if row:
+            out[bone] = row
     return out
 
 
@@ -71,9 +81,13 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
     for bone in BONES:
         tried = table[(table["bone"] == bone) & (table["mode"] != "none")]
         if tried.empty:
+            skipped = table.loc[table["bone"] == bone, "reason"] if "reason" in table else None
+            out[bone] = {"reg_attempted": 0,
+                         "reg_skip_reason": str(skipped.mode().iloc[0]) if skipped is not None and
+                         len(skipped) and skipped.astype(bool).any() else "no cloud of this bone"}
             continue
         ok = tried[tried["success"]]
-        row = {"reg_success_rate": float(tried["success"].mean()),
+        row = {"reg_attempted": len(tried), "reg_success_rate": float(tried["success"].mean()),
                "reg_seconds_median": float(tried["seconds"].median())}
         if "thesis_success" in tried:
             row["reg_thesis_success_rate"] = float(tried["thesis_success"].mean())
@@ -173,6 +187,7 @@ def result_table_markdown(table: dict) -> str:
     for method in ("dl", "geo"):
         df[f"landmarks {method} px (median)"] = [
             _median([e.get(f"{method}_err_px_median") for e in row.get("landmarks", {}).values()]) for row in table["rows"]]
+    df["note"] = [row_notes(row) for row in table["rows"]]
     return df.to_markdown(index=False, floatfmt=".3g")
 
 
@@ -181,8 +196,25 @@ def _median(values) -> float | None:
     return float(statistics.median(values)) if values else None
 
 
+def row_notes(row: dict) -> str:
+    """What a row's empty or zero cells mean, in words ("" when every stage scored the bone)."""
+    notes = []
+    if row.get("seg_scored_frames") == 0:
+        notes.append("segmentation: no frame's reference shows this bone")
+    elif row.get("seg_predicted_frames") == 0:
+        notes.append("segmentation: the model predicts no pixel of this bone in any frame (IoU 0)")
+    if row.get("reg_attempted") == 0:
+        notes.append(f"registration: none attempted ({row.get('reg_skip_reason') or 'no cloud'})")
+    if row.get("reg_attempted") and not row.get("reg_success_rate"):
+        notes.append("registration: no frame passed the success test")
+    if row.get("reg_attempted") is not None and not row.get("landmarks"):
+        notes.append("landmarks: none scored (none visible on bone, or no model)")
+    return "; ".join(notes)
+
+
 def format_result_table(table: dict) -> str:
-    """A fixed-width text rendering of the rows for the terminal."""
+    """A fixed-width text rendering of the rows for the terminal, each bone's row followed by what
+    its empty or zero cells mean."""
     cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 6),
             ("seg_dice_median", 6), ("reg_success_rate", 8), ("reg_thesis_success_rate", 9), ("reg_true_rot_err_deg_median", 9),
             ("reg_true_trans_err_mm_median", 9),
@@ -200,6 +232,9 @@ def format_result_table(table: dict) -> str:
             text = "-" if v is None else (f"{v:.3g}" if isinstance(v, float) else str(v))
             cells.append(text.ljust(w))
         lines.append("  ".join(cells))
+        note = row_notes(row)
+        if note:
+            lines.append(f"    ({row['bone']}: {note})")
     return "\n".join(lines)
 
 
