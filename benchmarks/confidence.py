@@ -20,6 +20,7 @@ half. The plot (benchmarks/confidence_roc.png) sweeps each rule's threshold on t
 
 from __future__ import annotations
 
+import itertools
 import os
 import platform
 import time
@@ -211,20 +212,17 @@ def calibrate(df, min_precision: float = 0.98) -> dict:
     the highest precision. {s, v, c, k, pred, precision, recall} (on ``df``)."""
     correct = df["correct"].to_numpy()
     best, fallback = None, None
-    for k in K_SIGMAS:
-        for s in (0.3, 0.4, 0.5, 0.6, 0.7):
-            for v in (0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.1):
-                for c in (0.2, 0.3, 0.4, 0.5, 0.6):
-                    for pr in PRED_ROT_DEG:
-                        for pt in PRED_TRANS_MM:
-                            p, r = _pr(accept(df, s, v, c, k=k, pred=(pr, pt)), correct)
-                            if p != p or r != r:
-                                continue
-                            cand = {"s": s, "v": v, "c": c, "k": k, "pred": (pr, pt), "precision": p, "recall": r}
-                            if p >= min_precision and (best is None or r > best["recall"]):
-                                best = cand
-                            if r >= 0.5 and (fallback is None or p > fallback["precision"]):
-                                fallback = cand
+    grid = itertools.product(K_SIGMAS, (0.3, 0.4, 0.5, 0.6, 0.7), (0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.1),
+                             (0.2, 0.3, 0.4, 0.5, 0.6), PRED_ROT_DEG, PRED_TRANS_MM)
+    for k, s, v, c, pr, pt in grid:
+        p, r = _pr(accept(df, s, v, c, k=k, pred=(pr, pt)), correct)
+        if p != p or r != r:
+            continue
+        cand = {"s": s, "v": v, "c": c, "k": k, "pred": (pr, pt), "precision": p, "recall": r}
+        if p >= min_precision and (best is None or r > best["recall"]):
+            best = cand
+        if r >= 0.5 and (fallback is None or p > fallback["precision"]):
+            fallback = cand
     return best or fallback
 
 

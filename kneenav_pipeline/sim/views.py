@@ -21,11 +21,11 @@ def view_sensor(intr: Intrinsics, model: str = "d435") -> D435:
 
 
 def _measured_depth(sensor: D435, z_true_mm: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator,
-                    device_seed: int | None) -> np.ndarray:
+                    device_seed: int | None, subsurface_mm: np.ndarray | None = None) -> np.ndarray:
     """(H,W) float64 depth in mm (0 = no return) of the true z-depth image through ``sensor``, in
     the 1 mm units of a D435 recording, with the errors of the device ``device_seed``."""
     raw = sensor.measure_depth(z_true_mm, cos_incidence, np.zeros(z_true_mm.shape, bool), rng,
-                               device=sensor.device(device_seed))
+                               device=sensor.device(device_seed), subsurface_mm=subsurface_mm)
     return raw.astype(np.float64)
 
 
@@ -159,10 +159,8 @@ def render_depth_view(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Ge
     tissue = ~bone | covered
     if device_seed is None:
         device_seed = int(rng.integers(1 << 31))
-    raw = sensor.measure_depth(scene_z, np.where(tissue, 1.0, cos), np.zeros(bone.shape, bool), rng,
-                               device=sensor.device(device_seed),
-                               subsurface_mm=np.where(tissue, sensor.params.tissue_depth_bias_mm, 0.0))
-    depth = raw.astype(np.float64)
+    depth = _measured_depth(sensor, scene_z, np.where(tissue, 1.0, cos), rng, device_seed,
+                            subsurface_mm=np.where(tissue, sensor.params.tissue_depth_bias_mm, 0.0))
     # a few missing returns, as a real sensor has
     depth[rng.random(depth.shape) < 0.03] = 0.0
     pts_img = rays * depth[..., None]
