@@ -21,3 +21,11 @@ propagation:            # the thesis's semi-supervised labels, one model per bon
   decoder_filters: 16
   input_size: [256, 320]
 overlays: 6             # bone_masks: prediction-vs-label overlay PNGs per session
+# The knee region of interest (lib/segmentation/roi.py): this share of the training images are crops
+# around the bones; prediction segments the whole frame, then the crop around the bones it found
+# (grown roi_margin of their extent each side) at the input size. bench segmentation measures it
+# against whole frames (benchmarks/RESULTS.md).
+roi_share: 0.75
+roi_margin: 0.35
+class_weights: inverse_sqrt   # CE weighted by 1/sqrt(class pixel share): without it a crop-trained model
+                              # found no bone on whole frames (IoU 0 on the held-out subject)

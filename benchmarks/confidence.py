@@ -84,19 +84,70 @@ def _about(T_cam_model: np.ndarray, R: np.ndarray, centre_cam: np.ndarray, t=np.
     return M @ T_cam_model
 
 
-def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
-    """Evidence rows for every hypothesis of every simulated view."""
-    from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm
-    from kneenav_pipeline.lib.registration import (RegistrationParams, _icp, _prepare_scene, prepare_model,
-                                                   refine_with_depth, register)
+def view_hypotheses(v, mesh, model, rc, bbox, prm, rng) -> list[dict]:
+    """Evidence rows of one depth view (``sim.views.DepthView``): the pose ``register`` gives, ICP
+    from the truth perturbed by 5-30 deg (three times) and turned 180 deg about the viewing ray,
+    each refined with depth as ``register`` does; evidence at every k of ``K_SIGMAS``."""
     from dataclasses import replace
 
-    from kneenav_pipeline.lib.registration.confidence import (ConfidenceParams, depth_noise_params, mesh_raycaster,
-                                                              pose_evidence)
+    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+    from kneenav_pipeline.lib.registration import _icp, _prepare_scene, refine_with_depth, register
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence
     from kneenav_pipeline.lib.registration.rivals import strongest_rival
-    from kneenav_pipeline.sim.views import render_depth_view
 
+    centre = v.points_mm.mean(axis=0)
+    conf = ConfidenceParams(**depth_noise_params(v.intr.fx))
+    scene_pts, _ = _prepare_scene(v.points_mm, None, prm.voxel_mm)
+    cands = [("register", register(v.points_mm, mesh, params=prm, depth_mm=v.depth_mm,
+                                   intrinsics=v.intr, confidence=conf).T_scene_model)]
+    for _k in range(3):
+        R = _rot(rng.normal(size=3), rng.uniform(5, 30))
+        T0 = _about(v.T_cam_model, R, centre, rng.normal(0, 6, 3))
+        cands.append(("perturbed+ICP", _icp(scene_pts, model, T0, prm)))
+    cands.append(("flipped+ICP", _icp(scene_pts, model, _about(v.T_cam_model, _rot(centre, 180), centre), prm)))
+    # every hypothesis gets the depth refinement that register() applies
+    cands = [(src, T if src == "register" else refine_with_depth(T, v.points_mm, model, v.depth_mm, v.intr, prm))
+             for src, T in cands]
+    rows = []
+    for source, T in cands:
+        by_k = {k: pose_evidence(T, v.points_mm, rc, bbox, model.dense_tree, depth_mm=v.depth_mm,
+                                 intr=v.intr, params=replace(conf, k_sigma=k)) for k in K_SIGMAS}
+        ev = by_k[conf.k_sigma]
+        # the margin to the strongest distinct rival, for the poses the free-space test accepts
+        rival = (strongest_rival(T, ev, v.points_mm, scene_pts, model, prm, conf,
+                                 depth_mm=v.depth_mm, intr=v.intr) if ev.accepted else None)
+        rot = rotation_error_deg(T[:3, :3], v.T_cam_model[:3, :3])
+        trans = translation_error_mm(T, v.T_cam_model, centre)
+        rows.append({"depth": f"{v.intr.width}x{v.intr.height}", "source": source, "rot_err_deg": rot,
+                     "trans_err_mm": trans, "correct": rot <= 3.0 and trans <= 3.0, "support": ev.support,
+                     "violation_ratio": ev.violation_ratio, "consistent_ratio": ev.consistent_ratio,
+                     **{f"violation_ratio_k{k:g}": e.violation_ratio for k, e in by_k.items()},
+                     **{f"consistent_ratio_k{k:g}": e.consistent_ratio for k, e in by_k.items()},
+                     "residual_mm": ev.residual_mm,
+                     "predicted_rot_sd_deg": ev.predicted_rot_sd_deg,
+                     "predicted_trans_sd_mm": ev.predicted_trans_sd_mm,
+                     "tested_pixels": ev.tested_pixels, "T": T.ravel().tolist(),
+                     "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
+                     "centre": centre.tolist()})
+    return rows
+
+
+def _prepared(mesh, prm):
+    """(model, ray caster, bounding-box corners) of a mesh, as the success test needs them."""
     import trimesh
+
+    from kneenav_pipeline.lib.registration import prepare_model
+    from kneenav_pipeline.lib.registration.confidence import mesh_raycaster
+
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    return prepare_model(mesh, prm), mesh_raycaster(V, F), trimesh.bounds.corners(mesh.bounds)
+
+
+def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
+    """Evidence rows for every hypothesis of every simulated view."""
+    from kneenav_pipeline.lib.camera import Intrinsics
+    from kneenav_pipeline.lib.registration import RegistrationParams
+    from kneenav_pipeline.sim.views import render_depth_view
 
     rng = np.random.default_rng(seed)
     prm = RegistrationParams()
@@ -104,9 +155,7 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
     meshes = _meshes(seed)
     for m_i, (name, mesh) in enumerate(meshes):
         V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-        model = prepare_model(mesh, prm)
-        rc = mesh_raycaster(V, F)
-        bbox = trimesh.bounds.corners(mesh.bounds)
+        model, rc, bbox = _prepared(mesh, prm)
         view_id = 0
         for leak in LEAKS:
             for patch in PATCHES:
@@ -117,45 +166,39 @@ def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
                                           intr=Intrinsics.from_hfov(w, h, 87))
                     if len(v.points_mm) < prm.min_points:
                         continue
-                    centre = v.points_mm.mean(axis=0)
-                    conf = ConfidenceParams(**depth_noise_params(v.intr.fx))
-                    scene_pts, _ = _prepare_scene(v.points_mm, None, prm.voxel_mm)
-                    cands = [("register", register(v.points_mm, mesh, params=prm, depth_mm=v.depth_mm,
-                                                   intrinsics=v.intr, confidence=conf).T_scene_model)]
-                    for _k in range(3):
-                        R = _rot(rng.normal(size=3), rng.uniform(5, 30))
-                        T0 = _about(v.T_cam_model, R, centre, rng.normal(0, 6, 3))
-                        cands.append(("perturbed+ICP", _icp(scene_pts, model, T0, prm)))
-                    cands.append(("flipped+ICP", _icp(scene_pts, model, _about(v.T_cam_model, _rot(centre, 180), centre),
-                                                      prm)))
-                    # every hypothesis gets the depth refinement that register() applies
-                    cands = [(src, T if src == "register" else refine_with_depth(T, v.points_mm, model, v.depth_mm,
-                                                                                  v.intr, prm))
-                             for src, T in cands]
-                    for source, T in cands:
-                        by_k = {k: pose_evidence(T, v.points_mm, rc, bbox, model.dense_tree, depth_mm=v.depth_mm,
-                                                 intr=v.intr, params=replace(conf, k_sigma=k)) for k in K_SIGMAS}
-                        ev = by_k[conf.k_sigma]
-                        # the margin to the strongest distinct rival, for the poses the free-space test accepts
-                        rival = (strongest_rival(T, ev, v.points_mm, scene_pts, model, prm, conf,
-                                                 depth_mm=v.depth_mm, intr=v.intr) if ev.accepted else None)
-                        rot = rotation_error_deg(T[:3, :3], v.T_cam_model[:3, :3])
-                        trans = translation_error_mm(T, v.T_cam_model, centre)
+                    for row in view_hypotheses(v, mesh, model, rc, bbox, prm, rng):
                         rows.append({"mesh": name, "view": f"{m_i}-{view_id}", "half": view_id % 2, "leak": leak,
-                                     "depth": f"{w}x{h}",
-                                     "patch_mm": patch, "source": source, "rot_err_deg": rot, "trans_err_mm": trans,
-                                     "correct": rot <= 3.0 and trans <= 3.0, "support": ev.support,
-                                     "violation_ratio": ev.violation_ratio, "consistent_ratio": ev.consistent_ratio,
-                                     **{f"violation_ratio_k{k:g}": e.violation_ratio for k, e in by_k.items()},
-                                     **{f"consistent_ratio_k{k:g}": e.consistent_ratio for k, e in by_k.items()},
-                                     "residual_mm": ev.residual_mm,
-                                     "predicted_rot_sd_deg": ev.predicted_rot_sd_deg,
-                                     "predicted_trans_sd_mm": ev.predicted_trans_sd_mm,
-                                     "tested_pixels": ev.tested_pixels, "T": T.ravel().tolist(),
-                                     "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
-                                     "centre": centre.tolist()})
+                                     "patch_mm": patch, **row})
                     view_id += 1
         progress(f"{name}: {view_id} views, {len(rows)} hypotheses so far")
+    return rows
+
+
+def tibia_exposure_hypotheses(n_subjects: int, views_per_subject: int, seed: int = 11, progress=print) -> list[dict]:
+    """Evidence rows for tibiae as a TKA exposes them (``sim.knee_views``: frames of the whole
+    surgical scene, the tibia's true mask with 10-20 % border leaks, 848x480 depth): held out from
+    the calibration, the thesis's failure mode (small local clouds that ICP fits wrongly)."""
+    import trimesh
+
+    from kneenav_pipeline.lib.registration import RegistrationParams
+    from kneenav_pipeline.sim.bones import procedural_knee
+    from kneenav_pipeline.sim.knee_views import knee_depth_views
+
+    rng = np.random.default_rng(seed)
+    prm = RegistrationParams()
+    rows = []
+    for k in range(n_subjects):
+        femur, tibia = procedural_knee(seed + k, "left" if k % 2 else "right", "F" if k % 3 == 1 else "M")
+        mesh = trimesh.Trimesh(tibia.vertices, tibia.faces)
+        model, rc, bbox = _prepared(mesh, prm)
+        leak = float(rng.choice([0.1, 0.2]))
+        for i, v in enumerate(knee_depth_views(femur, tibia, "tibia", views_per_subject, seed + k, leak_fraction=leak)):
+            if len(v.points_mm) < prm.min_points:
+                continue
+            for row in view_hypotheses(v, mesh, model, rc, bbox, prm, rng):
+                rows.append({"mesh": "procedural tibia (knee scene)", "view": f"tibia{k}-{i}", "leak": leak,
+                             "points": len(v.points_mm), **row})
+        progress(f"tibia exposures: subject {k + 1}/{n_subjects}, {len(rows)} hypotheses so far")
     return rows
 
 
@@ -307,6 +350,20 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
                          "hypotheses": len(d), "correct": int(d["correct"].sum()),
                          "register within 3 deg / 3 mm": f"{d[d['source'] == 'register']['correct'].mean():.0%}",
                          "precision": p, "recall": r})
+    tib = pd.DataFrame(tibia_exposure_hypotheses(max(3, 2 * repeats), 6, progress=progress))
+    tib.drop(columns=["T", "centre"]).to_csv(Path(results).parent / "confidence_tibia_hypotheses.csv", index=False)
+    tib_table = []
+    for source in ("all", "register"):
+        d = tib if source == "all" else tib[tib["source"] == "register"]
+        correct = d["correct"].to_numpy()
+        for rule, acc in (("thesis (>= 80 % within 2 mm)", d["support"].to_numpy() >= 0.8),
+                          ("the whole test (calibrated above)", accept_unrivalled(d, s, v, c, r_max, k, pred))):
+            p, r = _pr(acc, correct)
+            tib_table.append({"hypotheses": "all" if source == "all" else "register only", "rule": rule, "n": len(d),
+                              "correct": int(correct.sum()), "accepted": int(acc.sum()),
+                              "wrong accepted": int((acc & ~correct).sum()),
+                              "false success (of wrong)": float((acc & ~correct).sum() / max(1, (~correct).sum())),
+                              "precision": p, "recall (correct accepted)": r})
     sep = ev.groupby("correct")[f"violation_ratio_k{k:g}"].describe(percentiles=[0.5, 0.95])[["count", "50%", "95%", "max"]]
     pred_txt = ("off" if np.isinf(pred[0]) and np.isinf(pred[1]) else
                 f"predicted SD <= {pred[0]:g} deg and <= {pred[1]:g} mm")
@@ -342,7 +399,15 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              pd.DataFrame(by_patch).to_markdown(index=False, floatfmt=".3f"), "",
              "Free-space violation ratio of correct and wrong hypotheses (evaluation half):", "",
              sep.rename(index={True: "correct", False: "wrong"}).to_markdown(floatfmt=".3f"), "",
-             f"![precision and recall]({plot.name})", ""]
+             f"![precision and recall]({plot.name})", "",
+             "### Tibia only: the exposures of a TKA (held out)", "",
+             f"{tib['view'].nunique()} views of {tib['view'].str.split('-').str[0].nunique()} procedural knees "
+             "(`sim.knee_views.knee_depth_views`: frames of the whole simulated surgical scene; the tibia's true "
+             "mask, its anterior plateau and rim, with 10 or 20 % border leaks onto tissue, menisci and the femur; "
+             f"848x480 depth; median {tib.groupby('view')['points'].first().median():.0f} points), hypotheses as "
+             "above, judged with the thresholds calibrated above (none of these views took part). False success = "
+             "wrong poses accepted / wrong poses. Rows in `benchmarks/confidence_tibia_hypotheses.csv`.", "",
+             pd.DataFrame(tib_table).to_markdown(index=False, floatfmt=".3f"), ""]
     md = "\n".join(parts) + "\n"
     write_results_section(results, "confidence", md)
     return md

@@ -148,6 +148,14 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         p, r = conf._pr(d["accepted_unrivalled"].to_numpy(), d["correct"].to_numpy())
         by_source.append({"hypotheses from": source, "n": len(d), "correct": int(d["correct"].sum()),
                           "accepted": int(d["accepted_unrivalled"].sum()), "precision": p, "recall": r})
+    by_bone = []
+    for bone, d in df.groupby("bone"):
+        acc, ok = d["accepted_unrivalled"].to_numpy(), d["correct"].to_numpy()
+        p, r = conf._pr(acc, ok)
+        by_bone.append({"bone": bone, "hypotheses": len(d), "correct": int(ok.sum()), "accepted": int(acc.sum()),
+                        "wrong accepted": int((acc & ~ok).sum()),
+                        "false success (of wrong)": float((acc & ~ok).sum() / max(1, (~ok).sum())),
+                        "precision": p, "recall (correct accepted)": r})
     wrong = df[df["accepted"] & ~df["correct"]]
     wrong_tab = wrong[["session", "frame", "source", "rot_err_deg", "trans_err_mm", "support", "violation_ratio",
                        "consistent_ratio", "rival_ratio", "rival"]]
@@ -160,6 +168,8 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
              pd.DataFrame(table).to_markdown(index=False, floatfmt=".3f"), "",
              "The rival margin at other ratios:", "",
              conf.rival_sweep(df, s, v, c, leaks=(None,), pred=pred).to_markdown(index=False, floatfmt=".3f"), "",
+             "By bone (the whole test; false success = wrong poses accepted / wrong poses):", "",
+             pd.DataFrame(by_bone).to_markdown(index=False, floatfmt=".3f"), "",
              "By where the hypotheses come from (the whole test):", "",
              pd.DataFrame(by_source).to_markdown(index=False, floatfmt=".3f"), "",
              f"Wrong poses the test accepts: {len(wrong)}; {int(((wrong['rot_err_deg'] > 5) | (wrong['trans_err_mm'] > 5)).sum())} "

@@ -107,6 +107,82 @@ def _fpfh(points, mesh, prm, method: str, seed: int):
     return np.asarray(res.transformation)
 
 
+def tibia_exposure_rows(n_subjects: int, views_per_subject: int, seed: int = 7, progress=print) -> "pd.DataFrame":
+    """The tibia as a TKA exposes it (``sim.knee_views``: the plateau's anterior half and rim through
+    the arthrotomy, under menisci, fat pad, the femur and the hands), 848x480 depth, 10-20 % border
+    leaks: small local clouds, the thesis's failure mode. Ours registers as the pipeline does
+    (``clean_cloud``, ``register`` with the frame's depth and the success test); FPFH + RANSAC gets
+    the same ICP and the thesis rule. One row per cloud and method."""
+    import pandas as pd
+    import trimesh
+
+    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+    from kneenav_pipeline.lib.pointcloud import clean_cloud
+    from kneenav_pipeline.lib.registration import RegistrationParams, register
+    from kneenav_pipeline.sim.bones import procedural_knee
+    from kneenav_pipeline.sim.knee_views import knee_depth_views
+
+    from kneenav_pipeline.config import stage_params
+    from kneenav_pipeline.lib.registration.session import params_from_stage
+
+    prm, conf = params_from_stage(stage_params("registration"))    # a D435 at 848x480, the stage's test
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(n_subjects):
+        femur, tibia = procedural_knee(seed + k, "left" if k % 2 else "right", "F" if k % 3 == 1 else "M")
+        mesh = trimesh.Trimesh(tibia.vertices, tibia.faces)
+        views = knee_depth_views(femur, tibia, "tibia", views_per_subject, seed + k,
+                                 leak_fraction=float(rng.uniform(0.1, 0.2)))
+        for i, v in enumerate(views):
+            pts, normals = clean_cloud(v.points_mm, normal_radius_mm=10.0)
+            if len(pts) < prm.min_points:
+                continue
+            centre = pts.mean(axis=0)
+            G = v.T_cam_model
+            t = time.perf_counter()
+            r = register(pts, mesh, scene_normals=normals, params=prm, depth_mm=v.depth_mm, intrinsics=v.intr,
+                         confidence=conf)
+            t_ours = time.perf_counter() - t
+            t = time.perf_counter()
+            T0 = _fpfh(pts, mesh, prm, "ransac", seed=k * 100 + i)
+            T_f, ratio_f = _refine(pts, mesh, T0, prm)
+            t_f = time.perf_counter() - t
+            for method, T, thesis, test, secs in (
+                    ("ours (2 point+normal sets)", r.T_scene_model, r.inlier_ratio >= prm.min_inlier_ratio,
+                     bool(r.success), t_ours),
+                    ("Open3D FPFH + RANSAC", T_f, ratio_f >= prm.min_inlier_ratio, None, t_f)):
+                rot, trans = rotation_error_deg(T, G), translation_error_mm(T, G, centre)
+                rows.append({"subject": k, "view": i, "points": len(pts), "method": method, "rot": rot,
+                             "trans": trans, "correct": rot < 3 and trans < 3, "thesis_rule": thesis,
+                             "success_test": test, "seconds": secs})
+        progress(f"tibia exposures: subject {k + 1}/{n_subjects}, {len(rows) // 2} clouds")
+    return pd.DataFrame(rows)
+
+
+def tibia_exposure_summary(df: "pd.DataFrame") -> "pd.DataFrame":  # noqa: F821
+    """Per method and rule: how many poses are correct (< 3 deg and < 3 mm, true error), how many
+    each rule accepts, the wrong ones it accepts (as a share of the wrong poses: the false success
+    rate; and of those it accepts) and the correct ones it accepts (recall)."""
+    import pandas as pd
+
+    out = []
+    for method, g in df.groupby("method", sort=False):
+        for rule in ("thesis_rule", "success_test"):
+            if g[rule].isna().all():
+                continue
+            acc = g[rule].astype(bool)
+            ok = g["correct"].astype(bool)
+            out.append({"method": method, "rule": "thesis (>= 80 % within 2 mm)" if rule == "thesis_rule"
+                        else "success test (defaults)", "clouds": len(g), "correct": int(ok.sum()),
+                        "accepted": int(acc.sum()), "wrong accepted": int((acc & ~ok).sum()),
+                        "false success (of wrong)": float((acc & ~ok).sum() / max(1, (~ok).sum())),
+                        "wrong share of accepted": float((acc & ~ok).sum() / max(1, acc.sum())),
+                        "correct accepted (recall)": float((acc & ok).sum() / max(1, ok.sum())),
+                        "rot median (deg)": float(g["rot"].median()), "trans median (mm)": float(g["trans"].median()),
+                        "points median": float(g["points"].median()), "s/cloud median": float(g["seconds"].median())})
+    return pd.DataFrame(out)
+
+
 TUKEY_SIGMAS = (1.0, 0.5, 1.0, 2.0)     # first: a fixed 1 mm (the first round); then x the stereo sigma
 NORMAL_RADII_MM = (6.0, 10.0)
 
@@ -178,6 +254,8 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
 
     sweep = calibration_sweep(progress=progress)
     best = sweep.loc[sweep["_score"].idxmax()]
+    tib = tibia_exposure_rows(max(2, repeats), 6, progress=progress)
+    tib.to_csv(Path(results).parent / "registration_tibia_exposures.csv", index=False)
     prm = RegistrationParams()
     clouds = [(sensor, *c) for sensor in ("d435", "ideal") for c in _clouds(repeats, seed=0, sensor_model=sensor)]
     rows = []
@@ -232,6 +310,14 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         "Tukey scale; the frame's depth image and the success test). Best (most views within 3 deg / 3 mm, then "
         f"the lowest translation median): {best['ICP Tukey scale (sensor_sigma_mm)']}, normal radius "
         f"{best['normal radius (mm)']:g} mm.", "",
-        sweep.drop(columns=["_tukey_x", "_score"]).to_markdown(index=False, floatfmt=".3g"), ""])
+        sweep.drop(columns=["_tukey_x", "_score"]).to_markdown(index=False, floatfmt=".3g"), "",
+        "### Tibia only: the exposures of a TKA (the thesis's failure mode)", "",
+        f"{tib['view'].groupby(tib['subject']).nunique().sum()} clouds of {tib['subject'].nunique()} procedural "
+        "knees (`sim.knee_views.knee_depth_views`): frames of the full simulated surgical scene (arthrotomy, "
+        "everted patella, menisci, fat pad, hands, retractors, saw), the tibia's ground-truth mask with 10-20 % "
+        "border leaks (tissue, meniscus, femur), 848x480 depth by the realistic D435, 250-600 mm. Correct = "
+        "true error < 3 deg and < 3 mm (translation at the cloud's centroid); per-cloud rows in "
+        "`benchmarks/registration_tibia_exposures.csv`.", "",
+        tibia_exposure_summary(tib).to_markdown(index=False, floatfmt=".3g"), ""])
     write_results_section(results, "registration", md)
     return md

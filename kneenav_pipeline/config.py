@@ -149,6 +149,11 @@ class SegmentationParams(_Params):
     vgg11_weights: str | None = Field(None, description="torchvision-format VGG11 state dict file")
     propagation: PropagationParams = PropagationParams()
     overlays: int = Field(6, ge=0, description="bone_masks: overlay PNGs per session")
+    roi_share: float = Field(0.75, ge=0, le=1, description="training images cropped to the knee region; > 0: "
+                             "prediction segments the whole frame, then the crop around the bones it found")
+    roi_margin: float = Field(0.35, ge=0, description="the crop grows this share of the bones' extent each side")
+    class_weights: Literal["none", "inverse_sqrt"] = Field("inverse_sqrt", description="CE weighting of the classes: "
+                                                            "inverse_sqrt = 1/sqrt(class pixel share)")
 
 
 # ---------------------------------------------------------------- registration

@@ -21,6 +21,8 @@ MATERIALS = {  # albedo, specular strength, shininess
     "cartilage": ((0.84, 0.86, 0.90), 0.8, 60.0),
     "tissue": ((0.62, 0.20, 0.17), 0.35, 25.0),
     "patella": ((0.84, 0.82, 0.74), 0.5, 40.0),
+    "meniscus": ((0.86, 0.80, 0.74), 0.7, 50.0),       # white-pink fibrocartilage, wet
+    "fat": ((0.88, 0.74, 0.42), 0.45, 30.0),           # the infrapatellar fat pad
     "metal": ((0.66, 0.67, 0.70), 1.2, 80.0),
     "glove": ((0.86, 0.78, 0.58), 0.25, 15.0),
     "drape": ((0.20, 0.42, 0.55), 0.02, 5.0),
@@ -62,6 +64,13 @@ def _wound_and_fat(obj: SceneObject, local: np.ndarray, seed: int) -> tuple[np.n
     wound = obj.wound(local) if obj.wound else np.full(len(local), 10.0)
     inside = np.abs(wound) < 4.0
     return inside, (_noise3(local, seed + 3) > 0.35) & inside
+
+
+def labels_from_hits(obj_index: np.ndarray, active) -> np.ndarray:
+    """(H,W) uint8 ground-truth classes (0 background, 1 femur, 2 tibia) of the objects the rays
+    hit (``RayHits.obj``, indices into the frame's ``active`` objects)."""
+    lut = np.array([o.label for o, _ in active] + [0], dtype=np.uint8)
+    return lut[np.where(obj_index >= 0, obj_index, len(active))]
 
 
 class FrameRenderer:
@@ -182,12 +191,12 @@ class FrameRenderer:
         ``cartilage_mm`` on articular cartilage, 0 elsewhere."""
         out = np.zeros(hits.obj.shape)
         for idx, (obj, T) in enumerate(active):
-            if obj.material not in ("bone", "tissue"):
+            if obj.material not in ("bone", "tissue", "meniscus", "fat"):
                 continue
             sel = hits.obj == idx
             if not sel.any():
                 continue
-            if obj.material == "tissue":
+            if obj.material != "bone":
                 out[sel] = tissue_mm
             else:
                 local = (hits.point[sel] - T[:3, 3]) @ T[:3, :3]

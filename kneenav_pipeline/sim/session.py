@@ -18,7 +18,7 @@ from ..lib.layout import DataLayout
 from ..lib.manifest import MarkerSpec, PreopModel, PreopModels, SessionManifest, write_manifest
 from .bones import BoneModel
 from .realsense_writer import DeviceInfo, RealSenseBagWriter, convert_bag_to_db3
-from .render import FrameRenderer
+from .render import FrameRenderer, labels_from_hits
 from .scene import KneeScene
 from .sensor import D435
 
@@ -59,11 +59,6 @@ def write_preop(layout: DataLayout, spec: SubjectSpec) -> dict[str, Path]:
           "femur": spec.femur.landmarks_json(), "tibia": spec.tibia.landmarks_json()}
     out["landmarks"] = write_text_atomic(d / "landmarks.json", json.dumps(lm, indent=1))
     return out
-
-
-def _mask_from_hits(obj_index: np.ndarray, active) -> np.ndarray:
-    lut = np.array([o.label for o, _ in active] + [0], dtype=np.uint8)
-    return lut[np.where(obj_index >= 0, obj_index, len(active))]
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
@@ -141,7 +136,7 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
             writer.write_color(i, t_ns, rgb)
             writer.write_depth(i, t_ns + depth_offset_ns, depth_raw)
 
-            mask = _mask_from_hits(hits.obj, active)
+            mask = labels_from_hits(hits.obj, active)
             if i in sheet_at:
                 sheet.append((i, rgb, depth_raw, mask))
             _write_png(masks_dir / f"{i:06d}.png", mask)

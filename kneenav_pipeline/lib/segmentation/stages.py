@@ -88,10 +88,13 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     gen = Generation.for_table(out_dir, read_asset_table(layout, "propagated_labels", session), "label_path")
     rows = []
     order = sorted(path_of)
+    # boxes from the training frames' labels only: a held-out frame's box comes from a neighbour
+    near_box = _nearest_label_boxes(order, {i: labelled[i] for i in train_idx}, cfg)
     for start in range(0, len(order), 16):
         chunk = order[start: start + 16]
         imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
-        for i, pred in zip(chunk, predict(result.model, imgs, cfg.input_size)):
+        preds = predict(result.model, imgs, cfg.input_size, roi=cfg.roi(), boxes=[near_box.get(i) for i in chunk])
+        for i, pred in zip(chunk, preds):
             manual_mask = load_label(labelled[i]) if i in labelled else None
             final = manual_mask if manual_mask is not None else pred
             name = f"{i:06d}.png"
@@ -111,6 +114,21 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
         sel = table[col] if col.startswith("agree_") else table.loc[table["source"] == "propagated", col]
         summary[f"{col}_median"] = float(sel.median()) if sel.notna().any() else None
     return table, summary
+
+
+def _nearest_label_boxes(frames: list[int], labelled: dict, cfg: TrainConfig) -> dict[int, tuple]:
+    """{frame index: the knee ROI box of the nearest labelled frame} for a model with a region of
+    interest (the session's own labels a few frames away say where the bones are better than a
+    coarse pass of a model fitted to a handful of frames); empty without one."""
+    from .roi import mask_box
+
+    roi = cfg.roi()
+    if roi is None or not labelled:
+        return {}
+    h, w = cfg.input_size
+    keys = np.array(sorted(labelled))
+    box_of = {int(k): mask_box(load_label(labelled[int(k)]), w / h, roi) for k in keys}
+    return {i: box_of[int(keys[np.argmin(np.abs(keys - i))])] for i in frames}
 
 
 def session_samples(layout: DataLayout, session: str, labels_table, inpainted) -> list[Sample]:
@@ -148,7 +166,7 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
     for start in range(0, len(order), 16):
         chunk = order[start: start + 16]
         imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
-        for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size))):
+        for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size, roi=cfg.roi()))):
             name = f"{i:06d}.png"
             write_mask_png(gen.dir / name, pred)
             n = number_of.get(i, -1)

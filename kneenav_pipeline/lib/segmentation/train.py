@@ -1,10 +1,13 @@
 """Training, prediction and checkpoints of the bone segmentation and landmark networks.
 
 Two heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes, the
-thesis's) and "sigmoid" (one binary landmark channel; loss BCE + (1 - soft Dice)). Adam, albumentations
-augmentation, deterministic for a seed (torch, numpy and albumentations seeded; one process).
-Images are resized to the configured input size (H, W; multiples of 32) and normalised with the
-ImageNet statistics the VGG11 encoder expects; predictions are resized back to the frame.
+thesis's, optionally with class-weighted CE) and "sigmoid" (one binary landmark channel; loss BCE +
+(1 - soft Dice)). Adam, albumentations augmentation, deterministic for a seed (torch, numpy and
+albumentations seeded; one process). Images are resized to the configured input size (H, W;
+multiples of 32) and normalised with the ImageNet statistics the VGG11 encoder expects; predictions
+are resized back to the frame. With ``roi_share > 0`` a share of the training images are crops of
+the knee region (:mod:`.roi`) and prediction runs twice: the whole frame, then the crop around the
+bones it found, pasted back.
 """
 
 from __future__ import annotations
@@ -33,14 +36,28 @@ class TrainConfig:
     augment: bool = True
     num_classes: int = 3
     head: str = "softmax"                        # "softmax" (bones) | "sigmoid" (a landmark, num_classes 1)
+    roi_share: float = 0.0                       # share of training crops of the knee ROI; > 0: two-pass prediction
+    roi_margin: float = 0.35                     # ROI box growth each side, share of the bones' extent
+    class_weights: str = "none"                  # "none" | "inverse_sqrt": CE weighted by 1/sqrt(class share)
 
     def __post_init__(self):
         if self.head not in ("softmax", "sigmoid"):
             raise InputError(f"head must be softmax or sigmoid, got {self.head!r}")
+        if self.class_weights not in ("none", "inverse_sqrt"):
+            raise InputError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
+        if not 0.0 <= self.roi_share <= 1.0:
+            raise InputError(f"roi_share must be in [0, 1], got {self.roi_share}")
         h, w = self.input_size
         if h % 32 or w % 32 or h <= 0 or w <= 0:
             raise InputError(f"input size {self.input_size} must be positive multiples of 32")
         object.__setattr__(self, "input_size", (int(h), int(w)))
+
+    def roi(self):
+        """The region-of-interest rule of prediction (:class:`.roi.RoiParams`), None when the model
+        segments whole frames."""
+        from .roi import RoiParams
+
+        return RoiParams(margin=self.roi_margin) if self.roi_share > 0 else None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -137,6 +154,23 @@ class _Dataset:
     def __init__(self, samples: list[Sample], cfg: TrainConfig, augment: bool):
         self.samples, self.cfg = samples, cfg
         self.aug = _augmenter(cfg) if augment else None
+        self.rng = np.random.default_rng(cfg.seed)     # ROI crops (one process: deterministic order)
+        self.roi = cfg.roi()
+
+    def _crop(self, rgb: np.ndarray, label: np.ndarray):
+        """A jittered knee-ROI crop for ``roi_share`` of the samples (drawn for every sample, so the
+        stream does not depend on which frames have bone)."""
+        from .roi import jitter_box, mask_box
+
+        u = self.rng.random()
+        if self.roi is None or u >= self.cfg.roi_share:
+            return rgb, label
+        h, w = self.cfg.input_size
+        box = mask_box(label, w / h, self.roi)
+        if box is None:
+            return rgb, label
+        x0, y0, x1, y1 = jitter_box(box, label.shape[:2], self.rng)
+        return rgb[y0:y1, x0:x1], label[y0:y1, x0:x1]
 
     def __len__(self):
         return len(self.samples)
@@ -149,6 +183,7 @@ class _Dataset:
         rgb, label = read_rgb(s.image), _label_array(s.label)
         if label.shape != rgb.shape[:2]:
             label = cv2.resize(label, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
+        rgb, label = self._crop(rgb, label)
         h, w = self.cfg.input_size
         rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
         if self.cfg.head == "sigmoid":
@@ -162,11 +197,19 @@ class _Dataset:
         return to_tensor(rgb, (h, w)), torch.from_numpy(label.astype(np.int64))
 
 
-def dice_ce_loss(logits, target, num_classes: int):
-    """CE + (1 - mean soft Dice over classes), the thesis's loss."""
+def dice_ce_loss(logits, target, num_classes: int, class_weights: str = "none"):
+    """CE + (1 - mean soft Dice over classes), the thesis's loss. ``class_weights="inverse_sqrt"``
+    weights the CE by 1/sqrt of each class's pixel share in the batch (normalised to mean 1 over
+    the classes present), so a class covering 1 % of the pixels counts ~10x, not 100x."""
+    import torch
     import torch.nn.functional as F
 
-    ce = F.cross_entropy(logits, target)
+    weight = None
+    if class_weights == "inverse_sqrt":
+        share = torch.bincount(target.flatten(), minlength=num_classes).to(logits.dtype) / target.numel()
+        w = torch.where(share > 0, share.clamp(min=1e-6).rsqrt(), torch.zeros_like(share))
+        weight = (w * (share > 0).sum() / w.sum()).detach()
+    ce = F.cross_entropy(logits, target, weight=weight)
     prob = logits.softmax(1)
     onehot = F.one_hot(target, num_classes).permute(0, 3, 1, 2).to(prob.dtype)
     inter = (prob * onehot).sum((0, 2, 3))
@@ -194,7 +237,9 @@ def bce_dice_loss(logits, target, max_pos_weight: float = 50.0):
 
 
 def _loss(logits, target, cfg: TrainConfig):
-    return bce_dice_loss(logits, target) if cfg.head == "sigmoid" else dice_ce_loss(logits, target, cfg.num_classes)
+    if cfg.head == "sigmoid":
+        return bce_dice_loss(logits, target)
+    return dice_ce_loss(logits, target, cfg.num_classes, cfg.class_weights)
 
 
 def build_model(cfg: TrainConfig, vgg11_weights: str | None = None):
@@ -253,14 +298,12 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
     return result
 
 
-def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int, int], *,
-                          device: str | None = None, batch_size: int = 8) -> list[np.ndarray]:
-    """(C,H,W) float32 probabilities for RGB frames, resized back to each frame's size (bilinear)."""
+def _probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[int, int], dev,
+                            batch_size: int) -> list[np.ndarray]:
+    """One pass of the network: (C,H,W) probabilities resized back to each image (bilinear)."""
     import cv2
     import torch
 
-    dev = device or next(model.parameters()).device
-    model.eval()
     out = []
     with torch.inference_mode():
         for i in range(0, len(images), batch_size):
@@ -273,11 +316,43 @@ def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int
     return out
 
 
+def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int, int], *,
+                          device: str | None = None, batch_size: int = 8, roi=None,
+                          boxes: list | None = None) -> list[np.ndarray]:
+    """(C,H,W) float32 probabilities for RGB frames, resized back to each frame's size (bilinear).
+
+    With ``roi`` (:class:`.roi.RoiParams`, a softmax model) each frame is segmented whole, then
+    the box around the bones found is segmented at the input size and pasted back, ``roi.passes``
+    times (each box around the previous pass's bones). ``boxes`` (one per image, a
+    ``(x0, y0, x1, y1)`` or None) replace the first pass's boxes where given: the region of
+    interest known from elsewhere (a neighbouring frame's label)."""
+    from .roi import paste_probabilities, probability_box
+
+    dev = device or next(model.parameters()).device
+    model.eval()
+    coarse = _probabilities_at_input(model, images, input_size, dev, batch_size)
+    if roi is None:
+        return coarse
+    h, w = input_size
+    given = boxes
+    for n in range(roi.passes):
+        boxes = [given[k] if n == 0 and given is not None and given[k] is not None
+                 else probability_box(p, w / h, roi) for k, p in enumerate(coarse)]
+        todo = [k for k, b in enumerate(boxes)
+                if b is not None and b != (0, 0, images[k].shape[1], images[k].shape[0])]
+        crops = [images[k][boxes[k][1]:boxes[k][3], boxes[k][0]:boxes[k][2]] for k in todo]
+        for k, fine in zip(todo, _probabilities_at_input(model, crops, input_size, dev, batch_size)):
+            coarse[k] = paste_probabilities(coarse[k], fine, boxes[k])
+    return coarse
+
+
 def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, device: str | None = None,
-            batch_size: int = 8) -> list[np.ndarray]:
+            batch_size: int = 8, roi=None, boxes: list | None = None) -> list[np.ndarray]:
     """(H,W) uint8 class masks for RGB frames (softmax head: argmax of the resized probabilities,
-    smoother borders than resizing labels; sigmoid head: probability >= 0.5)."""
-    probs = predict_probabilities(model, images, input_size, device=device, batch_size=batch_size)
+    smoother borders than resizing labels; sigmoid head: probability >= 0.5); ``roi`` as in
+    :func:`predict_probabilities`."""
+    probs = predict_probabilities(model, images, input_size, device=device, batch_size=batch_size, roi=roi,
+                                  boxes=boxes)
     if getattr(model, "head", "softmax") == "sigmoid":
         return [(p[0] >= 0.5).astype(np.uint8) for p in probs]
     return [p.argmax(0).astype(np.uint8) for p in probs]
@@ -291,7 +366,7 @@ def evaluate(model, samples: list[Sample], cfg: TrainConfig, device=None) -> dic
     from .metrics import iou_dice, metric_rows
 
     imgs = [read_rgb(s.image) for s in samples]
-    preds = predict(model, imgs, cfg.input_size, device=device)
+    preds = predict(model, imgs, cfg.input_size, device=device, roi=cfg.roi())
     if cfg.head == "sigmoid":
         scores = np.array([iou_dice(p, _label_array(s.label), classes=(1,))[1] for p, s in zip(preds, samples)])
         ok = ~np.isnan(scores[:, 0]) if len(scores) else np.zeros(0, bool)
