@@ -13,12 +13,12 @@ simulate:
 segmentation:
   batch_size: 4
   trials: 1
-  # 24 epochs: on the unseen subject of a demo run (2026-12-15) 16 gave femur / tibia IoU 0.73 / 0.50,
-  # 24 gave 0.92 / 0.58 (about 30 s more per training)
-  search_space: {epochs: [24], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
-  # 120 steps: at 40 the instance models labelled the femur at IoU 0.13-0.37 against the truth
-  # (s01 of a demo run, 2026-12-15); at 120, 0.90 (tibia 0.58), about 60 s a session
-  propagation: {epochs: 6, min_steps: 120, input_size: [96, 128]}
+  # 20 epochs: on the unseen subject of a demo run (2026-12-15) 16 gave femur / tibia IoU 0.73 / 0.50,
+  # 24 gave 0.92 / 0.58 but took the demo to 1058 s with the tibia's registrations and landmark model
+  search_space: {epochs: [20], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [5.0e-4, 1.5e-3], freeze_encoder: [false]}
+  # 100 steps: at 40 the instance models labelled the femur at IoU 0.13-0.37 against the truth
+  # (s01 of a demo run, 2026-12-15); at 120, 0.90 (tibia 0.58-0.62), about 60 s a session
+  propagation: {epochs: 6, min_steps: 100, input_size: [96, 128]}
 landmarks:
   trials: 1
   # at 96x128 input (a fifth of 640x360) a 6 px disc shrinks to ~1 px and the point models never
@@ -26,4 +26,5 @@ landmarks:
   band_width_px: 9
   disc_radius_px: 12
   batch_size: 4
-  search_space: {epochs: [8], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
+  # 4 epochs (8 until 2026-12-15): the tibia's A-P axis is now visible and trains a model too
+  search_space: {epochs: [4], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}

@@ -356,8 +356,16 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     for source in ("all", "register"):
         d = tib if source == "all" else tib[tib["source"] == "register"]
         correct = d["correct"].to_numpy()
+        # analysis, not adopted: confirmed share of the surface the sensor can see (occluded pixels
+        # left out), the tibia being mostly behind the femur, menisci and fat pad
+        seen = d.copy()
+        for col in [x for x in d.columns if x.startswith("consistent_ratio")]:
+            viol = d[col.replace("consistent", "violation")]
+            seen[col] = d[col] / (d[col] + viol).clip(lower=1e-9)
         for rule, acc in (("thesis (>= 80 % within 2 mm)", d["support"].to_numpy() >= 0.8),
-                          ("the whole test (calibrated above)", accept_unrivalled(d, s, v, c, r_max, k, pred))):
+                          ("the whole test (calibrated above)", accept_unrivalled(d, s, v, c, r_max, k, pred)),
+                          ("analysis: confirmed share of the unoccluded surface", accept_unrivalled(seen, s, v, c, r_max,
+                                                                                                   k, pred))):
             p, r = _pr(acc, correct)
             tib_table.append({"hypotheses": "all" if source == "all" else "register only", "rule": rule, "n": len(d),
                               "correct": int(correct.sum()), "accepted": int(acc.sum()),

@@ -101,7 +101,7 @@ VARIANTS = (("whole frame, CE + Dice (thesis)", (96, 128), {}),
             ("knee ROI, class-weighted CE + Dice", (256, 320), {"roi_share": 0.75, "class_weights": "inverse_sqrt"}))
 
 
-def variant_rows(frames_per_subject: int = 20, epochs: int = 12, frame_hw: tuple[int, int] = (360, 640),
+def variant_rows(frames_per_subject: int = 12, epochs: int = 12, frame_hw: tuple[int, int] = (360, 640),
                  work: Path | None = None, progress=print) -> list[dict]:
     """Train every variant of ``VARIANTS`` on subjects 1-3 of a procedural cohort and test it on
     subject 4 (held out): ``frames_per_subject`` frames spread over a 10 s session at ``frame_hw``
@@ -215,7 +215,7 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         "",
         "### Per bone, by training variant (held-out subject)",
         "",
-        f"Procedural subjects 1-3 train, subject 4 tests (never seen): 20 frames each over a 10 s simulated "
+        f"Procedural subjects 1-3 train, subject 4 tests (never seen): 12 frames each over a 10 s simulated "
         f"session at 640x360 (the demo's color size; the full preset's 1920x1080 would take hours to render and "
         f"train here), simulator ground-truth labels; 12 epochs, batch 4, learning rate 1e-3, 16 decoder "
         f"filters, random initialisation, seed 0; {variants_s / 60:.0f} min for all. Input 256x320 is the full "
