@@ -8,8 +8,8 @@ bone or a 20-30 mm patch of it, with 0-40 % leaks from the collar at the mask bo
 hypotheses per view: the output of ``register`` itself, robust ICP from the true pose perturbed by
 5-30 deg and up to 15 mm (local minima: wrong poses with high inlier ratios), and ICP from the true
 pose flipped 180 deg about the viewing axis; each refined with the depth image as ``register``
-does (``refine_with_depth``). A hypothesis is correct within 3 deg and 3 mm (translation at the
-cloud's centroid). For every hypothesis the free-space test accepts, the strongest distinct rival
+does (``refine_with_depth``); :mod:`benchmarks.confidence_hypotheses` makes them. A hypothesis is
+correct within 3 deg and 3 mm (translation at the bone's knee centre). For every hypothesis the free-space test accepts, the strongest distinct rival
 (``lib/registration/rivals.py``) gives the margin ``rival_ratio``.
 
 The views are split in two: the thresholds of the new test (support floor, free-space violation
@@ -29,180 +29,17 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.confidence_hypotheses import K_SIGMAS, LEAKS, hypotheses, tibia_exposure_hypotheses
 from kneenav_pipeline.lib.results import write_results_section
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
 SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
-LEAKS = (0.0, 0.1, 0.2, 0.3, 0.4)
-PATCHES = (np.inf, 30.0, 20.0)
 RIVAL_SWEEP = (0.8, 0.85, 0.9, 0.95, 1.0)
-K_SIGMAS = (1.0, 2.0, 3.0)        # free-space tolerance: tol_mm + k x the stereo noise (calibrated)
-DEPTH_SIZES = ((848, 480), (424, 240))   # the thesis's (and the full preset's) depth, and the demo's
 
 
-def _meshes(seed: int):
-    import trimesh
-
-    from kneenav_pipeline.sim.bones import procedural_femur, procedural_tibia
-
-    out = []
-    for k in range(2):
-        out.append(("procedural femur", trimesh.Trimesh(*_vf(procedural_femur(np.random.default_rng(seed + k))))))
-        out.append(("procedural tibia", trimesh.Trimesh(*_vf(procedural_tibia(np.random.default_rng(seed + 10 + k))))))
-    if SHARED_BONES.is_dir():
-        from kneenav_pipeline.lib.mesh import load_mesh_mm
-
-        for sub in ("vsd_z013", "vsd_z027"):
-            for bone in ("Femur_L", "Tibia_L"):
-                p = SHARED_BONES / sub / f"{bone}.ply"
-                if p.exists():
-                    out.append((f"real {sub} {bone}", load_mesh_mm(p)))
-    return out
-
-
-def _vf(b):
-    return b.vertices, b.faces
-
-
-def _knee_end(V: np.ndarray, name: str) -> np.ndarray:
-    z = V[:, 2]
-    return (V[z < z.min() + 80] if "tibia" not in name.lower() else V[z > z.max() - 80]).mean(axis=0)
-
-
-def _rot(axis, deg):
-    from kneenav_pipeline.lib.camera import rotation_about
-
-    return rotation_about(axis, deg)
-
-
-def _about(T_cam_model: np.ndarray, R: np.ndarray, centre_cam: np.ndarray, t=np.zeros(3)) -> np.ndarray:
-    """T_cam_model rotated by R about a camera-frame point, then shifted by t."""
-    M = np.eye(4)
-    M[:3, :3] = R
-    M[:3, 3] = centre_cam - R @ centre_cam + t
-    return M @ T_cam_model
-
-
-def view_hypotheses(v, mesh, model, rc, bbox, prm, rng) -> list[dict]:
-    """Evidence rows of one depth view (``sim.views.DepthView``): the pose ``register`` gives, ICP
-    from the truth perturbed by 5-30 deg (three times) and turned 180 deg about the viewing ray,
-    each refined with depth as ``register`` does; evidence at every k of ``K_SIGMAS``."""
-    from dataclasses import replace
-
-    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
-    from kneenav_pipeline.lib.registration import _icp, _prepare_scene, refine_with_depth, register
-    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence
-    from kneenav_pipeline.lib.registration.rivals import strongest_rival
-
-    centre = v.points_mm.mean(axis=0)
-    conf = ConfidenceParams(**depth_noise_params(v.intr.fx))
-    scene_pts, _ = _prepare_scene(v.points_mm, None, prm.voxel_mm)
-    cands = [("register", register(v.points_mm, mesh, params=prm, depth_mm=v.depth_mm,
-                                   intrinsics=v.intr, confidence=conf).T_scene_model)]
-    for _k in range(3):
-        R = _rot(rng.normal(size=3), rng.uniform(5, 30))
-        T0 = _about(v.T_cam_model, R, centre, rng.normal(0, 6, 3))
-        cands.append(("perturbed+ICP", _icp(scene_pts, model, T0, prm)))
-    cands.append(("flipped+ICP", _icp(scene_pts, model, _about(v.T_cam_model, _rot(centre, 180), centre), prm)))
-    # every hypothesis gets the depth refinement that register() applies
-    cands = [(src, T if src == "register" else refine_with_depth(T, v.points_mm, model, v.depth_mm, v.intr, prm))
-             for src, T in cands]
-    rows = []
-    for source, T in cands:
-        by_k = {k: pose_evidence(T, v.points_mm, rc, bbox, model.dense_tree, depth_mm=v.depth_mm,
-                                 intr=v.intr, params=replace(conf, k_sigma=k)) for k in K_SIGMAS}
-        ev = by_k[conf.k_sigma]
-        # the margin to the strongest distinct rival, for the poses the free-space test accepts
-        rival = (strongest_rival(T, ev, v.points_mm, scene_pts, model, prm, conf,
-                                 depth_mm=v.depth_mm, intr=v.intr) if ev.accepted else None)
-        rot = rotation_error_deg(T[:3, :3], v.T_cam_model[:3, :3])
-        trans = translation_error_mm(T, v.T_cam_model, centre)
-        rows.append({"depth": f"{v.intr.width}x{v.intr.height}", "source": source, "rot_err_deg": rot,
-                     "trans_err_mm": trans, "correct": rot <= 3.0 and trans <= 3.0, "support": ev.support,
-                     "violation_ratio": ev.violation_ratio, "consistent_ratio": ev.consistent_ratio,
-                     **{f"violation_ratio_k{k:g}": e.violation_ratio for k, e in by_k.items()},
-                     **{f"consistent_ratio_k{k:g}": e.consistent_ratio for k, e in by_k.items()},
-                     "residual_mm": ev.residual_mm,
-                     "predicted_rot_sd_deg": ev.predicted_rot_sd_deg,
-                     "predicted_trans_sd_mm": ev.predicted_trans_sd_mm,
-                     "tested_pixels": ev.tested_pixels, "T": T.ravel().tolist(),
-                     "rival_ratio": (rival.ratio if rival else 0.0) if ev.accepted else np.nan,
-                     "centre": centre.tolist()})
-    return rows
-
-
-def _prepared(mesh, prm):
-    """(model, ray caster, bounding-box corners) of a mesh, as the success test needs them."""
-    import trimesh
-
-    from kneenav_pipeline.lib.registration import prepare_model
-    from kneenav_pipeline.lib.registration.confidence import mesh_raycaster
-
-    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    return prepare_model(mesh, prm), mesh_raycaster(V, F), trimesh.bounds.corners(mesh.bounds)
-
-
-def hypotheses(views_per_cell: int, seed: int, progress=print) -> list[dict]:
-    """Evidence rows for every hypothesis of every simulated view."""
-    from kneenav_pipeline.lib.camera import Intrinsics
-    from kneenav_pipeline.lib.registration import RegistrationParams
-    from kneenav_pipeline.sim.views import render_depth_view
-
-    rng = np.random.default_rng(seed)
-    prm = RegistrationParams()
-    rows = []
-    meshes = _meshes(seed)
-    for m_i, (name, mesh) in enumerate(meshes):
-        V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-        model, rc, bbox = _prepared(mesh, prm)
-        view_id = 0
-        for leak in LEAKS:
-            for patch in PATCHES:
-                for _ in range(views_per_cell):
-                    w, h = DEPTH_SIZES[(view_id // 2) % 2]        # both halves see both resolutions
-                    v = render_depth_view(V, F, rng, distance_mm=rng.uniform(300, 500), leak_fraction=leak,
-                                          patch_radius_mm=patch, target_mm=_knee_end(V, name),
-                                          intr=Intrinsics.from_hfov(w, h, 87))
-                    if len(v.points_mm) < prm.min_points:
-                        continue
-                    for row in view_hypotheses(v, mesh, model, rc, bbox, prm, rng):
-                        rows.append({"mesh": name, "view": f"{m_i}-{view_id}", "half": view_id % 2, "leak": leak,
-                                     "patch_mm": patch, **row})
-                    view_id += 1
-        progress(f"{name}: {view_id} views, {len(rows)} hypotheses so far")
-    return rows
-
-
-def tibia_exposure_hypotheses(n_subjects: int, views_per_subject: int, seed: int = 11, progress=print) -> list[dict]:
-    """Evidence rows for tibiae as a TKA exposes them (``sim.knee_views``: frames of the whole
-    surgical scene, the tibia's true mask with 10-20 % border leaks, 848x480 depth): held out from
-    the calibration, the thesis's failure mode (small local clouds that ICP fits wrongly)."""
-    import trimesh
-
-    from kneenav_pipeline.lib.registration import RegistrationParams
-    from kneenav_pipeline.sim.bones import procedural_knee
-    from kneenav_pipeline.sim.knee_views import knee_depth_views
-
-    rng = np.random.default_rng(seed)
-    prm = RegistrationParams()
-    rows = []
-    for k in range(n_subjects):
-        femur, tibia = procedural_knee(seed + k, "left" if k % 2 else "right", "F" if k % 3 == 1 else "M")
-        mesh = trimesh.Trimesh(tibia.vertices, tibia.faces)
-        model, rc, bbox = _prepared(mesh, prm)
-        leak = float(rng.choice([0.1, 0.2]))
-        for i, v in enumerate(knee_depth_views(femur, tibia, "tibia", views_per_subject, seed + k, leak_fraction=leak)):
-            if len(v.points_mm) < prm.min_points:
-                continue
-            for row in view_hypotheses(v, mesh, model, rc, bbox, prm, rng):
-                rows.append({"mesh": "procedural tibia (knee scene)", "view": f"tibia{k}-{i}", "leak": leak,
-                             "points": len(v.points_mm), **row})
-        progress(f"tibia exposures: subject {k + 1}/{n_subjects}, {len(rows)} hypotheses so far")
-    return rows
-
-
-def _pr(accept: np.ndarray, correct: np.ndarray) -> tuple[float, float]:
+def precision_recall(accept: np.ndarray, correct: np.ndarray) -> tuple[float, float]:
+    """(precision, recall) of boolean decisions against boolean truth (NaN when undefined)."""
     tp = int((accept & correct).sum())
     precision = tp / int(accept.sum()) if accept.any() else float("nan")
     recall = tp / int(correct.sum()) if correct.any() else float("nan")
@@ -238,7 +75,7 @@ def rival_sweep(df, s: float, v: float, c: float, k: float | None = None, leaks=
         row = {"refuse when a rival has >= this share": "off" if np.isinf(r) else f"{r:.2f}"}
         for leak in leaks:
             d = df if leak is None else df[np.isclose(df["leak"], leak)]
-            p, rc = _pr(accept_unrivalled(d, s, v, c, r, k, pred), d["correct"].to_numpy())
+            p, rc = precision_recall(accept_unrivalled(d, s, v, c, r, k, pred), d["correct"].to_numpy())
             tag = "all" if leak is None else f"{int(leak * 100)} % leaks"
             row[f"precision ({tag})"], row[f"recall ({tag})"] = p, rc
         rows.append(row)
@@ -258,7 +95,7 @@ def calibrate(df, min_precision: float = 0.98) -> dict:
     grid = itertools.product(K_SIGMAS, (0.3, 0.4, 0.5, 0.6, 0.7), (0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.1),
                              (0.2, 0.3, 0.4, 0.5, 0.6), PRED_ROT_DEG, PRED_TRANS_MM)
     for k, s, v, c, pr, pt in grid:
-        p, r = _pr(accept(df, s, v, c, k=k, pred=(pr, pt)), correct)
+        p, r = precision_recall(accept(df, s, v, c, k=k, pred=(pr, pt)), correct)
         if p != p or r != r:
             continue
         cand = {"s": s, "v": v, "c": c, "k": k, "pred": (pr, pt), "precision": p, "recall": r}
@@ -284,11 +121,11 @@ def roc_png(df, s: float, v: float, c: float, k: float, path: Path) -> Path:
     for ax, leak in zip(axes, (0.2, 0.4)):
         d = df[np.isclose(df["leak"], leak)]
         correct = d["correct"].to_numpy()
-        pts = [_pr(d["support"].to_numpy() >= t, correct) for t in np.linspace(0.3, 1.0, 36)]
+        pts = [precision_recall(d["support"].to_numpy() >= t, correct) for t in np.linspace(0.3, 1.0, 36)]
         ax.plot([r for _, r in pts], [p for p, _ in pts], "o-", ms=3, label="thesis: inlier ratio >= t")
-        pts = [_pr(accept(d, s, vv, c, k=k), correct) for vv in np.concatenate([[0.0], np.logspace(-3, 0, 30)])]
+        pts = [precision_recall(accept(d, s, vv, c, k=k), correct) for vv in np.concatenate([[0.0], np.logspace(-3, 0, 30)])]
         ax.plot([r for _, r in pts], [p for p, _ in pts], "s-", ms=3, label="free space: violations <= v")
-        pts = [_pr(accept_unrivalled(d, s, v, c, r, k), correct) for r in np.linspace(0.5, 1.5, 21)]
+        pts = [precision_recall(accept_unrivalled(d, s, v, c, r, k), correct) for r in np.linspace(0.5, 1.5, 21)]
         ax.plot([r for _, r in pts], [p for p, _ in pts], "^-", ms=3,
                 label=f"free space (v = {v:.1%}) + rival share < r")
         ax.axhline(0.98, color="gray", lw=0.8, ls="--")
@@ -328,24 +165,24 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
                           ("free space + support", accept(d, s, v, c, k=k)),
                           ("+ predicted error", accept(d, s, v, c, k=k, pred=pred)),
                           (f"+ rival margin (< {r_max:.0%})", accept_unrivalled(d, s, v, c, r_max, k, pred))):
-            p, r = _pr(acc, correct)
+            p, r = precision_recall(acc, correct)
             table.append({"leaks": f"{int(leak * 100)} %", "rule": rule, "hypotheses": len(d),
                           "correct": int(correct.sum()), "accepted": int(acc.sum()),
                           "precision": p, "recall": r,
                           "wrong accepted": int((acc & ~correct).sum()), "correct refused": int((~acc & correct).sum())})
     whole = accept_unrivalled(ev, s, v, c, r_max, k, pred)
-    p_all, r_all = _pr(whole, ev["correct"].to_numpy())
+    p_all, r_all = precision_recall(whole, ev["correct"].to_numpy())
     wrong = ev[whole & ~ev["correct"].to_numpy()]
     plot = roc_png(ev, s, v, c, k, Path(results).parent / "confidence_roc.png")
     by_source = []
     for source, d in ev.groupby("source"):
-        p, r = _pr(accept_unrivalled(d, s, v, c, r_max, k, pred), d["correct"].to_numpy())
-        pt, rt = _pr(d["support"].to_numpy() >= 0.8, d["correct"].to_numpy())
+        p, r = precision_recall(accept_unrivalled(d, s, v, c, r_max, k, pred), d["correct"].to_numpy())
+        pt, rt = precision_recall(d["support"].to_numpy() >= 0.8, d["correct"].to_numpy())
         by_source.append({"hypotheses from": source, "n": len(d), "correct": int(d["correct"].sum()),
                           "new precision": p, "new recall": r, "thesis precision": pt, "thesis recall": rt})
     by_patch = []
     for (depth, patch), d in ev.groupby(["depth", "patch_mm"]):
-        p, r = _pr(accept_unrivalled(d, s, v, c, r_max, k, pred), d["correct"].to_numpy())
+        p, r = precision_recall(accept_unrivalled(d, s, v, c, r_max, k, pred), d["correct"].to_numpy())
         by_patch.append({"depth": depth, "segmented": "all visible bone" if np.isinf(patch) else f"a {patch:.0f} mm patch",
                          "hypotheses": len(d), "correct": int(d["correct"].sum()),
                          "register within 3 deg / 3 mm": f"{d[d['source'] == 'register']['correct'].mean():.0%}",
@@ -366,7 +203,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
                           ("the whole test (calibrated above)", accept_unrivalled(d, s, v, c, r_max, k, pred)),
                           ("analysis: confirmed share of the unoccluded surface", accept_unrivalled(seen, s, v, c, r_max,
                                                                                                    k, pred))):
-            p, r = _pr(acc, correct)
+            p, r = precision_recall(acc, correct)
             tib_table.append({"hypotheses": "all" if source == "all" else "register only", "rule": rule, "n": len(d),
                               "correct": int(correct.sum()), "accepted": int(acc.sum()),
                               "wrong accepted": int((acc & ~correct).sum()),

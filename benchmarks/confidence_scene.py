@@ -31,22 +31,23 @@ RESULTS = REPO / "benchmarks" / "RESULTS.md"
 def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
     import pandas as pd
 
-    from kneenav_pipeline.cli import _load_bench
-    from kneenav_pipeline.defs.registration import _truth
-    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
+    from benchmarks.confidence_hypotheses import perturbed
+    from kneenav_pipeline.lib.camera import rotation_about
     from kneenav_pipeline.lib.layout import DataLayout
     from kneenav_pipeline.lib.manifest import load_manifest
     from kneenav_pipeline.lib.mesh import load_preop_meshes
     from kneenav_pipeline.lib.pointcloud import aligned_depth
     from kneenav_pipeline.lib.recording import stream_intrinsics
-    from kneenav_pipeline.lib.registration import (_icp, _prepare_scene, prepare_model,
-                                                   refine_with_depth, register)
     from kneenav_pipeline.config import stage_params
+    from kneenav_pipeline.lib.registration import prepare_model, register
     from kneenav_pipeline.lib.registration.confidence import pose_evidence
+    from kneenav_pipeline.lib.registration.evaluation import pose_error
+    from kneenav_pipeline.lib.registration.refine import icp, refine_with_depth
     from kneenav_pipeline.lib.registration.rivals import strongest_rival
-    from kneenav_pipeline.lib.registration.session import params_from_stage, read_ply_points
+    from kneenav_pipeline.lib.registration.scene import prepare_scene
+    from kneenav_pipeline.lib.registration.session import params_from_stage, read_ply_points, session_reference_points
+    from kneenav_pipeline.sim.evaluation import true_poses
 
-    conf = _load_bench("confidence")
     layout = DataLayout(root)
     rng = np.random.default_rng(0)
     rows = []
@@ -58,9 +59,11 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
             table("bone_registrations")
         # the stage's own parameters, with the success test's noise from this recording's depth camera
         prm, cparams = params_from_stage(stage_params("registration"), rec)
-        meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
+        manifest = load_manifest(layout.manifest_path(s))
+        meshes = load_preop_meshes(manifest, layout.root)
         models = {b: prepare_model(m, prm) for b, m in meshes.items()}
-        truth = _truth(layout, s, frames)
+        refs = session_reference_points(manifest, layout.root, meshes)
+        truth = true_poses(layout.sim_ground_truth_dir(s), frames)
         intr = stream_intrinsics(rec, "color")
         depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
         accepted = {(int(r.frame_index), r.bone): np.asarray(r.T_cam_model).reshape(4, 4)
@@ -71,29 +74,28 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
             for r in clouds[(clouds["frame_index"] == k) & (clouds["path"] != "")].itertuples():
                 pts, normals = read_ply_points(layout.asset_dir("bone_point_clouds", s) / r.path)
                 G, centre, model = truth[(int(k), r.bone)], pts.mean(axis=0), models[r.bone]
-                scene_pts, _ = _prepare_scene(pts, None, prm.voxel_mm)
+                scene_pts, _ = prepare_scene(pts, None, prm.voxel_mm)
 
                 def refined(T0):
-                    return refine_with_depth(_icp(scene_pts, model, T0, prm), pts, model, depth, intr, prm)
+                    return refine_with_depth(icp(scene_pts, model, T0, prm), pts, model, depth, intr, prm)
 
                 cands = [("bone_registrations", accepted.get((int(k), r.bone))),
                          ("register", register(pts, meshes[r.bone], scene_normals=normals, params=prm,
                                                depth_mm=depth, intrinsics=intr, confidence=cparams).T_scene_model)]
                 for _ in range(2):
-                    R = conf._rot(rng.normal(size=3), rng.uniform(5, 30))
-                    cands.append(("perturbed+ICP", refined(conf._about(G, R, centre, rng.normal(0, 6, 3)))))
+                    R = rotation_about(rng.normal(size=3), rng.uniform(5, 30))
+                    cands.append(("perturbed+ICP", refined(perturbed(G, R, centre, rng.normal(0, 6, 3)))))
                 ray = centre / np.linalg.norm(centre)
                 for name, axis in (("flipped about the ray", ray), ("flipped about the long axis", G[:3, 2]),
                                    ("flipped about their normal", np.cross(ray, G[:3, 2]))):
-                    cands.append((name, refined(conf._about(G, conf._rot(axis, 180), centre))))
+                    cands.append((name, refined(perturbed(G, rotation_about(axis, 180), centre))))
                 for source, T in cands:
                     if T is None:
                         continue
-                    ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth, intr=intr,
-                                       params=cparams)
+                    ev = pose_evidence(T, pts, model, depth_mm=depth, intr=intr, params=cparams)
                     rival = (strongest_rival(T, ev, pts, scene_pts, model, prm, cparams, depth_mm=depth,
                                              intr=intr) if ev.accepted else None)
-                    rot, trans = rotation_error_deg(T[:3, :3], G[:3, :3]), translation_error_mm(T, G, centre)
+                    rot, trans = pose_error(T, G, refs[r.bone])
                     rows.append({"session": s, "frame": int(k), "bone": r.bone, "source": source, "rot_err_deg": rot,
                                  "trans_err_mm": trans, "correct": rot <= 3.0 and trans <= 3.0,
                                  "support": ev.support, "violation_ratio": ev.violation_ratio,
@@ -113,7 +115,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         progress=print) -> str:
     import pandas as pd
 
-    from kneenav_pipeline.cli import _load_bench
+    from benchmarks import confidence as conf
     from kneenav_pipeline.lib.errors import InputError
 
     root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
@@ -121,7 +123,6 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         raise InputError(f"{root} has no bone_registrations: run kneenav demo (or materialize) there first")
     from kneenav_pipeline.config import stage_params
 
-    conf = _load_bench("confidence")
     dflt = stage_params("registration").success_test       # the stage's thresholds
     s, v, c, r_max = dflt.min_support, dflt.max_violation_ratio, dflt.min_consistent_ratio, dflt.max_rival_ratio
     t0 = time.perf_counter()
@@ -134,24 +135,24 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     for rule, acc in (("thesis (>= 80 % within 2 mm)", df["support"].to_numpy() >= 0.8),
                       ("free space + support + predicted error (defaults)", df["accepted"].to_numpy()),
                       (f"+ rival margin (< {r_max:.0%})", df["accepted_unrivalled"].to_numpy())):
-        p, r = conf._pr(acc, correct)
+        p, r = conf.precision_recall(acc, correct)
         table.append({"rule": rule, "hypotheses": len(df), "correct": int(correct.sum()), "accepted": int(acc.sum()),
                       "precision": p, "recall": r, "wrong accepted": int((acc & ~correct).sum())})
     stage = df[df["source"] == "bone_registrations"]
-    p, r = conf._pr(stage["stage_success"].astype(bool).to_numpy(), stage["correct"].to_numpy())
+    p, r = conf.precision_recall(stage["stage_success"].astype(bool).to_numpy(), stage["correct"].to_numpy())
     table.append({"rule": "the stage's decisions (bone_registrations.success, tracked)", "hypotheses": len(stage),
                   "correct": int(stage["correct"].sum()),
                   "accepted": int(stage["stage_success"].sum()), "precision": p, "recall": r,
                   "wrong accepted": int((stage["stage_success"].astype(bool) & ~stage["correct"]).sum())})
     by_source = []
     for source, d in df.groupby("source", sort=False):
-        p, r = conf._pr(d["accepted_unrivalled"].to_numpy(), d["correct"].to_numpy())
+        p, r = conf.precision_recall(d["accepted_unrivalled"].to_numpy(), d["correct"].to_numpy())
         by_source.append({"hypotheses from": source, "n": len(d), "correct": int(d["correct"].sum()),
                           "accepted": int(d["accepted_unrivalled"].sum()), "precision": p, "recall": r})
     by_bone = []
     for bone, d in df.groupby("bone"):
         acc, ok = d["accepted_unrivalled"].to_numpy(), d["correct"].to_numpy()
-        p, r = conf._pr(acc, ok)
+        p, r = conf.precision_recall(acc, ok)
         by_bone.append({"bone": bone, "hypotheses": len(d), "correct": int(ok.sum()), "accepted": int(acc.sum()),
                         "wrong accepted": int((acc & ~ok).sum()),
                         "false success (of wrong)": float((acc & ~ok).sum() / max(1, (~ok).sum())),

@@ -47,13 +47,13 @@ def _simulate(root: Path, model: str, sessions: int, frames_per_session: int, se
     return simulate_cohort(root, params, seed=seed)
 
 
-def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list[dict]]:
-    """(registration rows, marker rows) of every frame of one simulated dry-femur session."""
+def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list[dict], dict]:
+    """(registration rows, marker rows, {bone: knee centre}) of every frame of one simulated
+    dry-femur session."""
     import cv2
     import pandas as pd
 
     from kneenav_pipeline.config import stage_params
-    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
     from kneenav_pipeline.lib.layout import DataLayout
     from kneenav_pipeline.lib.manifest import load_manifest
     from kneenav_pipeline.lib.markers import detect_markers, make_detector
@@ -61,12 +61,14 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
     from kneenav_pipeline.lib.pointcloud import bone_clouds, clean_cloud, depth_points_in_color, zbuffer_depth
     from kneenav_pipeline.lib.recording import open_recording
     from kneenav_pipeline.lib.registration import register
-    from kneenav_pipeline.lib.registration.session import params_from_stage
+    from kneenav_pipeline.lib.registration.evaluation import pose_error
+    from kneenav_pipeline.lib.registration.session import params_from_stage, session_reference_points
 
     layout = DataLayout(root)
     session = row["session"]
     manifest = load_manifest(layout.manifest_path(session))
-    mesh = load_preop_meshes(manifest, layout.root)["femur"]
+    meshes = load_preop_meshes(manifest, layout.root)
+    mesh, refs = meshes["femur"], session_reference_points(manifest, layout.root, meshes)
     gt_dir = layout.sim_ground_truth_dir(session)
     truth = pd.read_parquet(gt_dir / "frames.parquet").set_index("frame_number")
     p = stage_params("registration")
@@ -92,9 +94,8 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
                                confidence=conf)
                 entry.update(success=bool(reg.success), thesis_success=bool(reg.thesis_success), mode=reg.mode,
                              reason=reg.reason,
-                             T_cam_model=reg.T_scene_model.ravel().tolist(), seconds=time.perf_counter() - t0,
-                             true_rot_err_deg=rotation_error_deg(reg.T_scene_model, G),
-                             true_trans_err_mm=translation_error_mm(reg.T_scene_model, G, pc.mean(axis=0)))
+                             T_cam_model=reg.T_scene_model.ravel().tolist(), seconds=time.perf_counter() - t0)
+                entry["true_rot_err_deg"], entry["true_trans_err_mm"] = pose_error(reg.T_scene_model, G, refs["femur"])
             regs.append(entry)
             for det in detect_markers(c.pixels, rec.color, manifest.markers.size_mm, detector):
                 if det.marker_id in femur_ids:
@@ -104,7 +105,7 @@ def _register_session(root: Path, row: dict, progress) -> tuple[list[dict], list
             progress(f"{session} frame {k}: {len(pts)} points, success {entry['success']} "
                      f"({entry.get('reason', '')}), true {entry.get('true_rot_err_deg', np.nan):.2f} deg "
                      f"{entry.get('true_trans_err_mm', np.nan):.2f} mm")
-    return regs, markers
+    return regs, markers, refs
 
 
 REAL_D435 = REPO.parent / "shared" / "data" / "realsense" / "d435_single_depth_color_640x480.bag"
@@ -133,7 +134,7 @@ def _wall_calibration(work: Path, devices: int, progress) -> list[dict]:
     return rows
 
 
-def _evaluate(per_session: list[tuple[list[dict], list[dict]]]) -> dict:
+def _evaluate(per_session: list[tuple[list[dict], list[dict], dict]]) -> dict:
     """Medians and IQRs over the sessions' frames. The marker protocol runs per session (each
     knee has its own marker-to-model transform, the median of that session's registrations)."""
     import pandas as pd
@@ -142,16 +143,16 @@ def _evaluate(per_session: list[tuple[list[dict], list[dict]]]) -> dict:
 
     tables, regs = [], []
     accepted = 0
-    for session_regs, session_markers in per_session:
+    for session_regs, session_markers, refs in per_session:
         reg_df, mk_df = pd.DataFrame(session_regs), pd.DataFrame(session_markers)
         accepted += int(reg_df["success"].sum())
         # the thesis's protocol with the thesis's success criterion (inlier ratio): the project's
         # success test is tuned on knee scenes, and refuses most clean dry-femur views (see the column)
         reg_df["success"] = reg_df["thesis_success"]
         if len(mk_df):
-            tables.append(marker_protocol(reg_df, mk_df, len(reg_df))[0])
+            tables.append(marker_protocol(reg_df, mk_df, len(reg_df), refs)[0])
         regs.append(reg_df)
-    table = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=["rot_err_deg", "trans_err_mm"])
+    table = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=["rot_err_deg", "trans_err_mm", "thesis_trans_err_mm"])
     reg_df = pd.concat(regs, ignore_index=True)
     ok = reg_df[reg_df["success"]]
 
@@ -167,6 +168,8 @@ def _evaluate(per_session: list[tuple[list[dict], list[dict]]]) -> dict:
             "accepted_by_success_test": accepted,
             "rot_err_deg_median": med(table["rot_err_deg"]), "rot_err_deg_iqr": q(table["rot_err_deg"]),
             "trans_err_mm_median": med(table["trans_err_mm"]), "trans_err_mm_iqr": q(table["trans_err_mm"]),
+            "thesis_trans_err_mm_median": med(table["thesis_trans_err_mm"]),
+            "thesis_trans_err_mm_iqr": q(table["thesis_trans_err_mm"]),
             "true_rot_err_deg_median": med(ok["true_rot_err_deg"]), "true_rot_err_deg_iqr": q(ok["true_rot_err_deg"]),
             "true_trans_err_mm_median": med(ok["true_trans_err_mm"]),
             "true_trans_err_mm_iqr": q(ok["true_trans_err_mm"]),
@@ -199,7 +202,8 @@ def run(frames: int = 40, sessions: int = 2, repeats: int = 1, results: Path = R
         "frames": r["frames"], "successful (thesis)": r["successful"], "with marker": r["with_marker"],
         "success test accepts": r["accepted_by_success_test"],
         "marker protocol rot (deg)": fmt(r["rot_err_deg_median"], r["rot_err_deg_iqr"]),
-        "marker protocol trans (mm)": fmt(r["trans_err_mm_median"], r["trans_err_mm_iqr"]),
+        "marker protocol trans at the knee centre (mm)": fmt(r["trans_err_mm_median"], r["trans_err_mm_iqr"]),
+        "marker protocol |t| (mm, thesis)": fmt(r["thesis_trans_err_mm_median"], r["thesis_trans_err_mm_iqr"]),
         "true rot (deg)": fmt(r["true_rot_err_deg_median"], r["true_rot_err_deg_iqr"]),
         "true trans (mm)": fmt(r["true_trans_err_mm_median"], r["true_trans_err_mm_iqr"]),
         "< 3 deg and < 3 mm (true)": f"{100 * r['within_3deg_3mm']:.0f} %"} for m, r in out.items()])
@@ -219,14 +223,15 @@ def run(frames: int = 40, sessions: int = 2, repeats: int = 1, results: Path = R
         f"no tissue, no occluders; camera 250-600 mm), 1920x1080 color and 848x480 depth at {FPS} fps, "
         f"{per_session} frames each; clouds cut by the ground-truth masks, registered globally with `register`.",
         "Medians (IQR). Marker protocol: the thesis's (registrations successful by its inlier criterion, in the "
-        "marker frame, against their median); true: against the simulator's pose, translation at the cloud's "
-        "centroid. `success test accepts`: how many of the frames the project's success test accepts (its free-space "
+        "marker frame, against their median; translation at the femur's knee centre, and the thesis's |t| of dT, "
+        "the displacement of the mesh's origin); true: against the simulator's pose, translation at the knee "
+        "centre. `success test accepts`: how many of the frames the project's success test accepts (its free-space "
         "evidence was tuned on knee scenes, where tissue, not a far backdrop, surrounds the bone).",
         "",
         table.to_markdown(index=False),
         "",
         f"Thesis (real D435, matt dry femur, about 200 frames): {THESIS['rot_err_deg_median']} deg / "
-        f"{THESIS['trans_err_mm_median']} mm by the marker protocol. Aim for the realistic model: marker protocol "
+        f"{THESIS['trans_err_mm_median']} mm (|t|) by the marker protocol. Aim for the realistic model: marker protocol "
         "0.8-1.5 deg and 1.3-2.4 mm, true translation 0.6-2.4 mm.",
         "",
         "### The depth model against the real D435 frame (`kneenav sensor-quality --roi 40,20,200,200`)",

@@ -7,7 +7,8 @@ D435 model (sim/sensor.py, each view a device of its own) and, on the same camer
 first round's ideal sensor (independent noise, subpixel 0.08), so that one run shows both. Each
 baseline gets the same robust refinement (Tukey point-to-plane ICP) as ours. Success is the thesis
 criterion (>= 80 % of points within 2 mm after refinement); errors are true errors against the
-known pose, the translation at the cloud's centroid (``camera.translation_error_mm``).
+known pose, the translation at the bone's knee centre landmark
+(``lib.registration.evaluation.pose_error``, the project's one translation error).
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from kneenav_pipeline.lib.results import write_results_section
+
+from kneenav_pipeline.lib.registration.evaluation import REFERENCE_LANDMARK, pose_error
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
@@ -39,19 +42,23 @@ def _clouds(n_per_bone: int, seed: int, sensor_model: str = "d435"):
     intr = Intrinsics.from_hfov(848, 480, 87)
     bones = [("procedural femur", procedural_femur(np.random.default_rng(seed))),
              ("procedural tibia", procedural_tibia(np.random.default_rng(seed + 1)))]
-    meshes = [(name, trimesh.Trimesh(b.vertices, b.faces)) for name, b in bones]
+    meshes = [(name, trimesh.Trimesh(b.vertices, b.faces), b.landmarks[REFERENCE_LANDMARK]) for name, b in bones]
     if SHARED_BONES.is_dir():
-        from kneenav_pipeline.lib.mesh import load_mesh_mm
+        from kneenav_pipeline.sim.bones import load_real_bone
 
         knee_bones = [p for p in sorted(SHARED_BONES.glob("*/*")) if p.suffix.lower() in (".stl", ".ply", ".obj")
                       and any(b in p.stem.lower() for b in ("femur", "tibia"))]
         for p in knee_bones[:3]:
+            bone = "femur" if "femur" in p.stem.lower() else "tibia"
+            side = "left" if p.stem.endswith("_L") else "right"
             try:
-                meshes.append((f"real {p.stem}", load_mesh_mm(p)))
+                real = load_real_bone(p, bone, side)
             except Exception:  # noqa: BLE001  (a mesh that is not a bone is simply not used)
                 continue
+            meshes.append((f"real {p.stem}", trimesh.Trimesh(real.vertices, real.faces),
+                           real.landmarks[REFERENCE_LANDMARK]))
     out = []
-    for name, mesh in meshes:
+    for name, mesh, knee_centre in meshes:
         V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
         # look at the knee end: the 80 mm of the bone nearest its top or bottom, by z extent
         zc = V[:, 2]
@@ -63,17 +70,19 @@ def _clouds(n_per_bone: int, seed: int, sensor_model: str = "d435"):
             view = render_view(V, F, np.random.default_rng(view_seed), distance_mm=z, intr=intr,
                                sensor_model=sensor_model, outlier_fraction=leaks, view_dir=view_dir,
                                target_mm=end.mean(axis=0))
-            out.append((name, mesh, view))
+            out.append((name, mesh, view, knee_centre))
     return out
 
 
 def _refine(points, mesh, T0, prm):
-    from kneenav_pipeline.lib.registration import _icp, _inlier_stats, _prepare_scene, prepare_model
+    from kneenav_pipeline.lib.registration import prepare_model
+    from kneenav_pipeline.lib.registration.refine import icp
+    from kneenav_pipeline.lib.registration.scene import prepare_scene
 
     model = prepare_model(mesh, prm)
-    scene, _ = _prepare_scene(points, None, prm.voxel_mm)
-    T = _icp(scene, model, T0, prm)
-    ratio, _ = _inlier_stats(T, points, model.dense_tree, prm.inlier_threshold_mm)
+    scene, _ = prepare_scene(points, None, prm.voxel_mm)
+    T = icp(scene, model, T0, prm)
+    ratio, _ = model.inlier_stats(T, points, prm.inlier_threshold_mm)
     return T, ratio
 
 
@@ -116,7 +125,6 @@ def tibia_exposure_rows(n_subjects: int, views_per_subject: int, seed: int = 7, 
     import pandas as pd
     import trimesh
 
-    from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
     from kneenav_pipeline.lib.pointcloud import clean_cloud
     from kneenav_pipeline.lib.registration import RegistrationParams, register
     from kneenav_pipeline.sim.bones import procedural_knee
@@ -137,7 +145,7 @@ def tibia_exposure_rows(n_subjects: int, views_per_subject: int, seed: int = 7, 
             pts, normals = clean_cloud(v.points_mm, normal_radius_mm=10.0)
             if len(pts) < prm.min_points:
                 continue
-            centre = pts.mean(axis=0)
+            knee_centre = tibia.landmarks[REFERENCE_LANDMARK]
             G = v.T_cam_model
             t = time.perf_counter()
             r = register(pts, mesh, scene_normals=normals, params=prm, depth_mm=v.depth_mm, intrinsics=v.intr,
@@ -151,7 +159,7 @@ def tibia_exposure_rows(n_subjects: int, views_per_subject: int, seed: int = 7, 
                     ("ours (2 point+normal sets)", r.T_scene_model, r.inlier_ratio >= prm.min_inlier_ratio,
                      bool(r.success), t_ours),
                     ("Open3D FPFH + RANSAC", T_f, ratio_f >= prm.min_inlier_ratio, None, t_f)):
-                rot, trans = rotation_error_deg(T, G), translation_error_mm(T, G, centre)
+                rot, trans = pose_error(T, G, knee_centre)
                 rows.append({"subject": k, "view": i, "points": len(pts), "method": method, "rot": rot,
                              "trans": trans, "correct": rot < 3 and trans < 3, "thesis_rule": thesis,
                              "success_test": test, "seconds": secs})
@@ -199,7 +207,7 @@ def calibration_sweep(n_views: int = 16, seed: int = 100, progress=print) -> "pd
     import pandas as pd
     import trimesh
 
-    from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm
+    from kneenav_pipeline.lib.camera import Intrinsics
     from kneenav_pipeline.lib.pointcloud import clean_cloud
     from kneenav_pipeline.lib.registration import RegistrationParams, register
     from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, stereo_sigma_mm
@@ -217,7 +225,7 @@ def calibration_sweep(n_views: int = 16, seed: int = 100, progress=print) -> "pd
         end = V[V[:, 2] < V[:, 2].min() + 80] if k % 2 == 0 else V[V[:, 2] > V[:, 2].max() - 80]
         v = render_depth_view(V, b.faces, rng, distance_mm=rng.uniform(300, 500), intr=intr, leak_fraction=0.2,
                               target_mm=end.mean(axis=0))
-        views.append((trimesh.Trimesh(V, b.faces), v))
+        views.append((trimesh.Trimesh(V, b.faces), v, b.landmarks[REFERENCE_LANDMARK]))
     rows = []
     for i, m in enumerate(TUKEY_SIGMAS):
         tukey = 1.0 if i == 0 else m * sigma400
@@ -225,13 +233,12 @@ def calibration_sweep(n_views: int = 16, seed: int = 100, progress=print) -> "pd
         for radius in NORMAL_RADII_MM:
             prm = replace(RegistrationParams(), sensor_sigma_mm=tukey)
             errs = []
-            for mesh, v in views:
+            for mesh, v, knee_centre in views:
                 pts, normals = clean_cloud(v.points_mm, normal_radius_mm=radius)
                 t = time.perf_counter()
                 r = register(pts, mesh, scene_normals=normals, params=prm, depth_mm=v.depth_mm, intrinsics=v.intr,
                              confidence=conf)
-                errs.append((rotation_error_deg(r.T_scene_model, v.T_cam_model),
-                             translation_error_mm(r.T_scene_model, v.T_cam_model, pts.mean(axis=0)), r.success,
+                errs.append((*pose_error(r.T_scene_model, v.T_cam_model, knee_centre), r.success,
                              time.perf_counter() - t))
             e = pd.DataFrame(errs, columns=["rot", "trans", "success", "s"])
             ok = (e["rot"] < 3) & (e["trans"] < 3)
@@ -259,10 +266,10 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
     prm = RegistrationParams()
     clouds = [(sensor, *c) for sensor in ("d435", "ideal") for c in _clouds(repeats, seed=0, sensor_model=sensor)]
     rows = []
-    for k, (sensor, name, mesh, view) in enumerate(clouds):
+    for k, (sensor, name, mesh, view, knee_centre) in enumerate(clouds):
         progress(f"cloud {k + 1}/{len(clouds)} ({sensor} sensor, {name}, {len(view.points_mm)} points)")
         G = view.T_cam_model
-        centre = view.points_mm.mean(axis=0)
+        origin = np.zeros(3)            # the mesh's origin: where the first round measured it
         for method in ("ours (2 point+normal sets)", "Open3D FPFH + RANSAC", "Open3D FGR"):
             t = time.perf_counter()
             if method.startswith("ours"):
@@ -273,7 +280,8 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
                 T, ratio = _refine(view.points_mm, mesh, T0, prm)
             secs = time.perf_counter() - t
             rows.append({"sensor": sensor, "method": method, "bone": name, "success": ratio >= prm.min_inlier_ratio,
-                         "rot": rotation_error_deg(T, G), "trans": translation_error_mm(T, G, centre),
+                         "rot": rotation_error_deg(T, G), "trans": translation_error_mm(T, G, knee_centre),
+                         "trans_origin": translation_error_mm(T, G, origin),
                          "seconds": secs, "outliers": view.outlier_fraction})
     df = pd.DataFrame(rows)
 
@@ -283,6 +291,7 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         return pd.Series({"clouds": len(g), "success rate": g["success"].mean(),
                           "rot median (deg)": q(ok["rot"], 50), "rot p90": q(ok["rot"], 90),
                           "trans median (mm)": q(ok["trans"], 50), "trans p90": q(ok["trans"], 90),
+                          "trans at the mesh origin, median (mm)": q(ok["trans_origin"], 50),
                           "all clouds: rot median": q(g["rot"], 50),
                           "all clouds: < 3 deg and < 3 mm": f"{((g['rot'] < 3) & (g['trans'] < 3)).mean():.0%}",
                           "s/cloud median (IQR)": f"{q(g['seconds'], 50):.2f} ({q(g['seconds'], 25):.2f}-"
@@ -301,7 +310,8 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         "ideal sensor of the first round. Every method gets the same Tukey point-to-plane ICP; success = >= 80 % of "
         "points within 2 mm (counted over all points, outliers included, so a cloud with 30 % leaks cannot "
         "pass even when the pose is right: see 'all clouds: rot median'); errors are true errors (median "
-        "and 90th percentile over successful clouds; translation at the cloud's centroid).",
+        "and 90th percentile over successful clouds; translation at the bone's knee centre landmark, and beside "
+        "it at the mesh's origin, the measure before issue 21: a CT mesh's origin lies far from the knee).",
         "", "### All clouds", "", overall.to_markdown(index=False, floatfmt=".3g"),
         "", "### Per bone model (realistic sensor)", "", per_bone.to_markdown(index=False, floatfmt=".3g"),
         "", "### The refinement's scales on the realistic sensor (calibration views)", "",
@@ -316,7 +326,7 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         "knees (`sim.knee_views.knee_depth_views`): frames of the full simulated surgical scene (arthrotomy, "
         "everted patella, menisci, fat pad, hands, retractors, saw), the tibia's ground-truth mask with 10-20 % "
         "border leaks (tissue, meniscus, femur), 848x480 depth by the realistic D435, 250-600 mm. Correct = "
-        "true error < 3 deg and < 3 mm (translation at the cloud's centroid); per-cloud rows in "
+        "true error < 3 deg and < 3 mm (translation at the tibia's knee centre); per-cloud rows in "
         "`benchmarks/registration_tibia_exposures.csv`.", "",
         tibia_exposure_summary(tib).to_markdown(index=False, floatfmt=".3g"), ""])
     write_results_section(results, "registration", md)

@@ -112,7 +112,10 @@ def variant_rows(frames_per_subject: int = 12, epochs: int = 12, frame_hw: tuple
 
     from kneenav_pipeline.lib.camera import Intrinsics
     from kneenav_pipeline.lib.segmentation.metrics import iou_dice
-    from kneenav_pipeline.lib.segmentation.train import Sample, TrainConfig, predict, read_rgb, train_model
+    from kneenav_pipeline.lib.images import read_rgb
+    from kneenav_pipeline.lib.segmentation.config import Sample, TrainConfig
+    from kneenav_pipeline.lib.segmentation.predict import predict
+    from kneenav_pipeline.lib.segmentation.train import train_model
     from kneenav_pipeline.sim.bones import procedural_knee
     from kneenav_pipeline.sim.knee_views import knee_color_frames
 

@@ -44,7 +44,7 @@ PIXEL_BOUND = ("frames", "marker_poses", "inpainted_frames", "bone_point_clouds"
 
 
 def _partitioned_assets() -> list[str]:
-    from kneenav_pipeline.defs.runner import toposorted_asset_keys
+    from kneenav_pipeline.cli.runner import toposorted_asset_keys
     from kneenav_pipeline.definitions import ALL_ASSETS
 
     part = {k.to_user_string() for a in ALL_ASSETS if a.partitions_def is not None for k in a.keys}

@@ -12,7 +12,6 @@ from .progress import progress_logger
 from .resources import DataLayoutResource, FFmpegResource, ParamsResource
 
 GROUP = "ingest"
-ISSUE = 4
 # Partitioned asset checks (one result per session) are a preview feature of dagster 1.13.
 warnings.filterwarnings("ignore", message="Specifying a partitions_def on an AssetCheckSpec")
 

@@ -132,7 +132,7 @@ def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayout
     from ..lib.pointcloud import aligned_depth
     from ..lib.landmarks.training import load_landmark_models
     from ..lib.recording import stream_intrinsics
-    from ..lib.segmentation.train import read_rgb
+    from ..lib.images import read_rgb
 
     layout = data_layout.layout()
     s = context.partition_key

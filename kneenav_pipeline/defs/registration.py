@@ -1,6 +1,5 @@
 """Registration stage: bone point clouds, registrations to the pre-op models, their evaluation."""
 
-from pathlib import Path
 
 import pandas as pd
 from dagster import AssetExecutionContext, MetadataValue, asset
@@ -11,7 +10,7 @@ from .partitions import sessions_partitions
 from .resources import DataLayoutResource, ParamsResource
 
 GROUP = "registration"
-ISSUE = 6
+
 
 @asset(**asset_kwargs("bone_point_clouds"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="One femur and one tibia point cloud per frame (color camera frame, mm): depth aligned to "
@@ -50,22 +49,6 @@ def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutRes
     return table
 
 
-def _truth(layout, session: str, frames: pd.DataFrame) -> dict | None:
-    """{(frame_index, bone): T_cam_model} from the simulator's ground truth, or None."""
-    import numpy as np
-
-    path = layout.sim_ground_truth_dir(session) / "frames.parquet"
-    if not path.exists():
-        return None
-    gt = pd.read_parquet(path).set_index("frame_number")
-    out = {}
-    for r in frames.itertuples(index=False):
-        if int(r.color_frame_number) in gt.index:
-            for bone in ("femur", "tibia"):
-                out[(int(r.frame_index), bone)] = np.asarray(gt.loc[int(r.color_frame_number), f"T_cam_{bone}"]).reshape(4, 4)
-    return out
-
-
 @asset(**asset_kwargs("bone_registrations"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="T_cam_model per frame and bone: the 2 point+normal-sets global search and robust ICP, "
                    "tracked from the previous frame's pose when it succeeded. Table: success (the free-space "
@@ -84,18 +67,21 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     from ..lib.mesh import load_preop_meshes
     from ..lib.recording import stream_intrinsics
     from ..lib.pointcloud import aligned_depth
-    from ..lib.registration.session import overlay_model, params_from_stage, register_session
-    from ..lib.segmentation.train import read_rgb
+    from ..lib.registration.session import overlay_model, params_from_stage, register_session, session_reference_points
+    from ..lib.images import read_rgb
+    from ..sim.evaluation import true_poses
 
     layout = data_layout.layout()
     s = context.partition_key
     p = params.stage("registration")
-    meshes = load_preop_meshes(load_manifest(layout.manifest_path(s)), layout.root)
+    manifest = load_manifest(layout.manifest_path(s))
+    meshes = load_preop_meshes(manifest, layout.root)
     prm, conf = params_from_stage(p, recording)
     depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
     frames_dir = layout.asset_dir("frames", s)
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,
-                             tracking=p.tracking, truth=_truth(layout, s, frames),
+                             tracking=p.tracking, truth=true_poses(layout.sim_ground_truth_dir(s), frames),
+                             reference_points=session_reference_points(manifest, layout.root, meshes),
                              depth_of=lambda k: aligned_depth(frames_dir, depth_path.get(k, ""), recording),
                              intrinsics=stream_intrinsics(recording, "color"), confidence=conf,
                              progress=progress_logger(context, "bone_registrations", len(bone_point_clouds), every=20))
@@ -128,59 +114,6 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     return table
 
 
-def _sensor_floor(layout, session: str, frames: pd.DataFrame, context, prm, normal_radius_mm: float,
-                  per_bone: int = 6) -> dict:
-    """Simulated sessions only: register noise-only clouds of the true visible surface of a few
-    spread frames per bone; {bone: {floor_frames, floor_rot_err_deg_median, ...}}."""
-    import json
-
-    import cv2
-    import numpy as np
-
-    from ..config import SensorParams
-    from ..lib.camera import rotation_error_deg, translation_error_mm
-    from ..lib.manifest import load_manifest
-    from ..lib.mesh import load_preop_meshes
-    from ..lib.pointcloud import clean_cloud
-    from ..lib.registration import register
-    from ..sim.floor import sensor_floor_cloud
-    from ..sim.sensor import D435
-
-    gt_dir = layout.sim_ground_truth_dir(session)
-    if not (gt_dir / "camera.json").exists():
-        return {}
-    cam = json.loads((gt_dir / "camera.json").read_text())
-    sensor = D435.from_params(SensorParams(**cam["sensor_params"]))
-    truth = _truth(layout, session, frames)
-    meshes = load_preop_meshes(load_manifest(layout.manifest_path(session)), layout.root)
-    rng = np.random.default_rng(0)
-    out = {}
-    for bone, label in (("femur", 1), ("tibia", 2)):
-        mesh = meshes[bone]
-        errs = []
-        picks = frames.iloc[np.unique(np.linspace(0, len(frames) - 1, per_bone).round().astype(int))]
-        for r in picks.itertuples(index=False):
-            mask = cv2.imread(str(gt_dir / "masks" / f"{int(r.color_frame_number):06d}.png"), cv2.IMREAD_UNCHANGED)
-            key = (int(r.frame_index), bone)
-            if mask is None or key not in truth:
-                continue
-            pts = sensor_floor_cloud(mesh.vertices, mesh.faces, truth[key], sensor, mask, label, rng,
-                                     device=sensor.device(cam.get("device_seed")))
-            if len(pts) < 200:
-                continue
-            p, n = clean_cloud(pts, normal_radius_mm=normal_radius_mm)
-            reg = register(p, mesh, scene_normals=n, params=prm)
-            # translation at the cloud's centroid, as every true error of the project
-            errs.append((rotation_error_deg(reg.T_scene_model, truth[key]),
-                         translation_error_mm(reg.T_scene_model, truth[key], p.mean(axis=0))))
-        if errs:
-            e = np.array(errs)
-            out[bone] = {"floor_frames": len(e), "floor_rot_err_deg_median": float(np.median(e[:, 0])),
-                         "floor_trans_err_mm_median": float(np.median(e[:, 1]))}
-            context.log.info(f"{session} {bone}: sensor-only floor {out[bone]}")
-    return out
-
-
 @asset(**asset_kwargs("registration_evaluation"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="Registration accuracy by the thesis protocol: successful registrations in the bone "
                    "marker's frame, T_gt = their median transform, per-frame rotation/translation error, "
@@ -191,16 +124,23 @@ def registration_evaluation(context: AssetExecutionContext, data_layout: DataLay
                             params: ParamsResource, recording: pd.DataFrame, frames: pd.DataFrame,
                             marker_poses: pd.DataFrame,
                             bone_registrations: pd.DataFrame) -> pd.DataFrame:
+    from ..lib.manifest import load_manifest
+    from ..lib.mesh import load_preop_meshes
     from ..lib.registration.evaluation import error_plot_png, marker_protocol
+    from ..lib.registration.session import params_from_stage, session_reference_points
+    from ..sim.evaluation import sensor_floor
 
     layout = data_layout.layout()
     s = context.partition_key
-    table, summary = marker_protocol(bone_registrations, marker_poses, len(frames))
-    from ..lib.registration.session import params_from_stage
-
+    manifest = load_manifest(layout.manifest_path(s))
+    meshes = load_preop_meshes(manifest, layout.root)
+    refs = session_reference_points(manifest, layout.root, meshes)
+    table, summary = marker_protocol(bone_registrations, marker_poses, len(frames), refs)
     stage = params.stage("registration")
-    floor = _sensor_floor(layout, s, frames, context, params_from_stage(stage, recording)[0],
-                          stage.normal_radius_mm)
+    floor = sensor_floor(layout.sim_ground_truth_dir(s), frames, meshes, refs, params_from_stage(stage, recording)[0],
+                         stage.normal_radius_mm)
+    for bone, f in floor.items():
+        context.log.info(f"{s} {bone}: sensor-only floor {f}")
     if floor:
         for key in ("floor_frames", "floor_rot_err_deg_median", "floor_trans_err_mm_median"):
             summary[key] = summary["bone"].map(lambda b: floor.get(b, {}).get(key))
@@ -217,8 +157,9 @@ def registration_evaluation(context: AssetExecutionContext, data_layout: DataLay
     meta = {"table": MetadataValue.md(summary.to_markdown(index=False, floatfmt=".3g")),
             "plot": MetadataValue.path(str(plot))}
     for r in summary.itertuples(index=False):
-        meta[f"{r.bone}_rot_err_deg_median"] = None if r.rot_err_deg_median != r.rot_err_deg_median else float(r.rot_err_deg_median)
-        meta[f"{r.bone}_trans_err_mm_median"] = None if r.trans_err_mm_median != r.trans_err_mm_median else float(r.trans_err_mm_median)
+        for key in ("rot_err_deg_median", "trans_err_mm_median", "thesis_trans_err_mm_median"):
+            value = getattr(r, key)
+            meta[f"{r.bone}_{key}"] = None if value != value else float(value)
     context.add_output_metadata(meta)
     return table
 

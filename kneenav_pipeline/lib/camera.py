@@ -141,12 +141,14 @@ def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def translation_error_mm(T_est: np.ndarray, T_true: np.ndarray, at_cam: np.ndarray) -> float:
-    """Displacement (mm) of the object point that ``T_true`` puts at camera-frame point ``at_cam``
-    when posed with ``T_est`` instead: the translation error where the object is seen (a CT
-    mesh's origin can lie half a metre from the bone, where a rotation error swings it far)."""
-    p_model = np.linalg.solve(T_true, np.append(np.asarray(at_cam, float), 1.0))
-    return float(np.linalg.norm((T_est @ p_model)[:3] - np.asarray(at_cam, float)))
+def translation_error_mm(T_est: np.ndarray, T_true: np.ndarray, point_model: np.ndarray) -> float:
+    """Distance (mm) between where ``T_est`` and ``T_true`` put the model-frame point
+    ``point_model`` (3,): the translation error at that point. The project's tables measure it at
+    the bone's knee centre (:data:`.registration.evaluation.REFERENCE_LANDMARK`), never at the
+    mesh's origin (a CT mesh's origin can lie half a metre from the knee, where a rotation error
+    swings it far)."""
+    p = np.append(np.asarray(point_model, float), 1.0)
+    return float(np.linalg.norm((T_est @ p)[:3] - (T_true @ p)[:3]))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, world_up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:

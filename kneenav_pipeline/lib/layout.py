@@ -12,30 +12,6 @@ RECORDING_SUFFIXES = (".bag", ".db3")
 SESSION_KEY_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
-# The Dagster instance of a data root: sqlite storage under DAGSTER_HOME (runs, sensor cursors,
-# partitions) and one run at a time: runs on one workstation share its cores and its GPU, and each
-# run already runs its independent steps in parallel. Raise it in <data>/.dagster/dagster.yaml.
-INSTANCE_CONFIG = """telemetry:
-  enabled: false
-concurrency:
-  runs:
-    max_concurrent_runs: 1
-"""
-
-
-# what earlier releases wrote: upgraded to INSTANCE_CONFIG, since nobody edited it
-_OLD_INSTANCE_CONFIG = "telemetry:\n  enabled: false\n"
-
-
-def ensure_instance_config(dagster_home: Path) -> Path:
-    """Write the default ``dagster.yaml`` into ``dagster_home`` unless one exists (a user's is kept)."""
-    dagster_home.mkdir(parents=True, exist_ok=True)
-    path = dagster_home / "dagster.yaml"
-    if not path.exists() or path.read_text() == _OLD_INSTANCE_CONFIG:
-        path.write_text(INSTANCE_CONFIG)
-    return path
-
-
 def resolve_data_root(cli_value: str | os.PathLike | None = None) -> Path:
     """The data root: ``--data`` if given, else ``$KNEENAV_DATA``, else ``./data``."""
     value = cli_value or os.environ.get("KNEENAV_DATA") or DEFAULT_DATA_ROOT
@@ -120,5 +96,4 @@ class DataLayout:
     def ensure(self) -> "DataLayout":
         for d in (self.raw_dir, self.sessions_dir, self.preop_dir, self.tables_dir, self.dagster_home):
             d.mkdir(parents=True, exist_ok=True)
-        ensure_instance_config(self.dagster_home)
         return self

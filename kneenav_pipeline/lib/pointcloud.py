@@ -3,7 +3,12 @@
 A depth pixel (u, v) with raw value d becomes the depth-camera point P_d = d * scale * K_d^-1 (u, v, 1)
 (undistorted with the depth stream's model), moves into the color camera by P_c = R P_d + t
 (``T_color_depth``, mm), and lands on the color pixel K_rgb * proj(P_c) (with the color stream's
-distortion). Where several land on one color pixel the nearest wins (z-buffer). Points the color
+distortion). Each depth pixel covers a footprint of color pixels: its corners (u -+ 0.5, v -+ 0.5)
+at its depth land on the color grid, and every color pixel between them gets its depth, the nearest
+winning (librealsense's ``align``): the color image has 2.3x (demo) to 5.1x (full preset) as many
+pixels as the depth image, so a single pixel per depth point would leave a hidden background point
+visible unless a nearer one landed on exactly its pixel. A point is ``visible`` when no nearer
+footprint covers its own color pixel (within ``z_tol_mm``). Points the color
 camera cannot see because a nearer surface hides them, though no nearer point lands on their very
 pixel (the band beside a foreground edge where the two cameras' parallax differs: the depth camera
 sees background that the color camera sees as the foreground), are found by a row scan like
@@ -24,16 +29,57 @@ class DepthInColor:
     points_mm: np.ndarray      # (N,3) valid depth points in the color camera frame, mm
     uv: np.ndarray             # (N,2) their color pixel coordinates (float)
     pixel: np.ndarray          # (N,) linear color pixel index (row * width + col), -1 outside
-    visible: np.ndarray        # (N,) bool: nearest point on its color pixel (within z_tol_mm)
+    visible: np.ndarray        # (N,) bool: no nearer footprint on its color pixel (within z_tol_mm)
+    footprint: np.ndarray | None = None   # (N,4) int color pixels x0, y0, x1, y1 (inclusive) it covers
+
+
+def _footprint_zbuffer(footprint: np.ndarray, z: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(height*width,) float64: the nearest z (mm) whose footprint covers each color pixel (inf
+    where none). ``footprint``: (N,4) inclusive pixel boxes x0, y0, x1, y1, already in the image."""
+    zbuf = np.full(width * height, np.inf)
+    if not len(z):
+        return zbuf
+    span_x = footprint[:, 2] - footprint[:, 0]
+    span_y = footprint[:, 3] - footprint[:, 1]
+    for dy in range(int(span_y.max()) + 1):          # a few px each way: one pass per offset
+        for dx in range(int(span_x.max()) + 1):
+            sel = (dx <= span_x) & (dy <= span_y)
+            flat = (footprint[sel, 1] + dy) * width + footprint[sel, 0] + dx
+            np.minimum.at(zbuf, flat, z[sel])
+    return zbuf
+
+
+def _color_footprints(points_color_mm: np.ndarray, z_depth_mm: np.ndarray, depth: Intrinsics, color: Intrinsics,
+                      R_color_depth: np.ndarray) -> np.ndarray:
+    """(N,4) int x0, y0, x1, y1: the color pixels between where the corners (u - 0.5, v - 0.5) and
+    (u + 0.5, v + 0.5) of each depth pixel land at its depth, rounded as librealsense rounds them
+    (x + 0.5 truncated); unclipped, -1 where a corner is behind the color camera. The corners are
+    the point -+ half a depth pixel at its depth (``z_depth_mm`` / f), turned into the color frame:
+    exact for an undistorted depth stream, first order for a distorted one (the footprint is
+    rounded to whole pixels anyway)."""
+    half = 0.5 * z_depth_mm[:, None] * np.array([1.0 / depth.fx, 1.0 / depth.fy, 0.0])
+    half = half @ np.asarray(R_color_depth, float).T
+    ends = []
+    for corner in (points_color_mm - half, points_color_mm + half):
+        uv = np.full((len(corner), 2), np.nan)
+        front = corner[:, 2] > 1e-6
+        uv[front] = color.project(corner[front])
+        ends.append(np.floor(uv + 0.5))
+    lo, hi = np.fmin(ends[0], ends[1]), np.fmax(ends[0], ends[1])
+    out = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]], axis=1)
+    return np.where(np.isfinite(out), out, -1).astype(np.int64)
 
 
 def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
-                          T_color_depth: np.ndarray, *, z_tol_mm: float = 3.0) -> DepthInColor:
-    """Every valid depth pixel as a color-frame point with its color pixel and z-buffer visibility.
+                          T_color_depth: np.ndarray, *, z_tol_mm: float = 3.0, footprints: bool = True) -> DepthInColor:
+    """Every valid depth pixel as a color-frame point with its color pixel, its footprint on the
+    color grid and its z-buffer visibility.
 
     ``depth_raw``: (Hd,Wd) uint16 raw units (``depth_scale_m`` metres each, 0 = no depth).
-    A point is ``visible`` when it is within ``z_tol_mm`` of the nearest point on its color pixel
-    (points hidden from the color camera behind nearer surfaces are not).
+    A point is ``visible`` when it is within ``z_tol_mm`` of the nearest footprint covering its
+    color pixel (points hidden from the color camera behind nearer surfaces are not).
+    ``footprints=False``: each point covers its one color pixel only (the first round's z-buffer,
+    which lets background leak at occluding edges; kept to measure that in ``bench measures``).
     """
     d = np.asarray(depth_raw)
     if d.shape != (depth.height, depth.width):
@@ -52,13 +98,21 @@ def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: In
     inside = front & (col >= 0) & (col < color.width) & (row >= 0) & (row < color.height)
     pixel = np.full(len(pts), -1, np.int64)
     pixel[inside] = row[inside].astype(np.int64) * color.width + col[inside].astype(np.int64)
-    zbuf = np.full(color.width * color.height, np.inf)
-    np.minimum.at(zbuf, pixel[inside], pts[inside, 2])
+    fp = (_color_footprints(pts, z, depth, color, T_color_depth[:3, :3]) if footprints
+          else np.nan_to_num(np.stack([col, row, col, row], axis=1), nan=-1).astype(np.int64))
+    # the pixel itself is always covered (rounding of a footprint narrower than a pixel)
+    fp[inside, 0] = np.minimum(fp[inside, 0], col[inside])
+    fp[inside, 1] = np.minimum(fp[inside, 1], row[inside])
+    fp[inside, 2] = np.maximum(fp[inside, 2], col[inside])
+    fp[inside, 3] = np.maximum(fp[inside, 3], row[inside])
+    fp[:, 0::2] = np.clip(fp[:, 0::2], 0, color.width - 1)
+    fp[:, 1::2] = np.clip(fp[:, 1::2], 0, color.height - 1)
+    zbuf = _footprint_zbuffer(fp[inside], pts[inside, 2], color.width, color.height)
     visible = np.zeros(len(pts), bool)
     visible[inside] = pts[inside, 2] <= zbuf[pixel[inside]] + z_tol_mm
     color_x_mm = float(np.linalg.solve(T_color_depth, np.array([0.0, 0.0, 0.0, 1.0]))[0])
     visible &= ~occluded_in_color(u, v, uv[:, 0], d.shape, color_x_mm)
-    return DepthInColor(pts, uv, pixel, visible)
+    return DepthInColor(pts, uv, pixel, visible, fp)
 
 
 def occluded_in_color(u: np.ndarray, v: np.ndarray, u_color: np.ndarray, shape: tuple[int, int],
@@ -90,11 +144,15 @@ def align_depth_to_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Int
 
 
 def zbuffer_depth(dc: DepthInColor, color: Intrinsics) -> np.ndarray:
-    """(Hc,Wc) float32 z-depth in mm of already projected depth points: the nearest point the
-    color camera sees on each color pixel, 0 where none lands."""
-    zbuf = np.full(color.width * color.height, np.inf)
+    """(Hc,Wc) float32 z-depth in mm of already projected depth points: the nearest visible
+    point's depth on each color pixel its footprint covers (librealsense's aligned depth), 0 where
+    none does."""
     ok = (dc.pixel >= 0) & dc.visible
-    np.minimum.at(zbuf, dc.pixel[ok], dc.points_mm[ok, 2])
+    if dc.footprint is None:             # single pixels (a DepthInColor made without footprints)
+        fp = np.stack([dc.pixel % color.width, dc.pixel // color.width] * 2, axis=1)
+    else:
+        fp = dc.footprint
+    zbuf = _footprint_zbuffer(fp[ok], dc.points_mm[ok, 2], color.width, color.height)
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(color.height, color.width).astype(np.float32)
 

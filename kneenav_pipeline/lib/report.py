@@ -68,7 +68,7 @@ def build_session_report(layout: DataLayout, session: str, *, contact_sheet_fram
     import pandas as pd
 
     from .manifest import load_manifest
-    from .segmentation.train import read_rgb
+    from .images import read_rgb
 
     out = layout.asset_dir("session_report", session)
     out.mkdir(parents=True, exist_ok=True)
@@ -133,7 +133,9 @@ def build_session_report(layout: DataLayout, session: str, *, contact_sheet_fram
                 row["true trans mm median"] = ok["true_trans_err_mm"].median()
             if ev is not None and len(ev[ev["bone"] == bone]):
                 row["marker-protocol rot deg"] = ev.loc[ev["bone"] == bone, "rot_err_deg"].median()
-                row["marker-protocol trans mm"] = ev.loc[ev["bone"] == bone, "trans_err_mm"].median()
+                row["marker-protocol trans mm (knee centre)"] = ev.loc[ev["bone"] == bone, "trans_err_mm"].median()
+                if "thesis_trans_err_mm" in ev:
+                    row["marker-protocol |t| mm (thesis)"] = ev.loc[ev["bone"] == bone, "thesis_trans_err_mm"].median()
             rows.append(row)
         reg = pd.DataFrame(rows)
         body.append(_df_html(reg))

@@ -19,7 +19,8 @@ BONES = ("femur", "tibia")
 ROW_FIELDS = (
     "frames", "seg_iou_median", "seg_dice_median", "reg_success_rate", "reg_thesis_success_rate",
     "reg_rot_err_deg_median",
-    "reg_trans_err_mm_median", "reg_true_rot_err_deg_median", "reg_true_trans_err_mm_median",
+    "reg_trans_err_mm_median", "reg_thesis_trans_err_mm_median", "reg_true_rot_err_deg_median",
+    "reg_true_trans_err_mm_median",
     "reg_seconds_median", "reg_clinical_rate", "floor_frames", "floor_rot_err_deg_median",
     "floor_trans_err_mm_median", "reg_true_rot_to_floor", "reg_true_trans_to_floor",
     "seg_scored_frames", "seg_predicted_frames", "reg_attempted", "reg_skip_reason",
@@ -105,6 +106,8 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
             if len(sel) and bone in out:
                 out[bone]["reg_rot_err_deg_median"] = float(sel["rot_err_deg"].median())
                 out[bone]["reg_trans_err_mm_median"] = float(sel["trans_err_mm"].median())
+                if "thesis_trans_err_mm" in sel:      # |t| of dT: the thesis's own column
+                    out[bone]["reg_thesis_trans_err_mm_median"] = float(sel["thesis_trans_err_mm"].median())
     # the sensor-only floor of a simulated session (registration_evaluation writes it)
     floor_path = layout.asset_dir("registration_evaluation", session) / "floor.json"
     if floor_path.is_file():

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..lib.errors import InputError
 from ..lib.mesh import load_mesh_mm  # noqa: F401  (re-exported: the simulator loads real bones with it)
+from .shapes import capsule_sdf, ellipsoid_sdf, mesh_from_sdf, smooth_max, smooth_min
 
 FEMUR_LANDMARKS = ("knee_centre", "whitesides_line", "medial_epicondyle", "lateral_epicondyle",
                    "anterior_cortex", "distal_medial_condyle", "distal_lateral_condyle",
@@ -64,39 +64,6 @@ class BoneModel:
         return out
 
 
-# ------------------------------------------------------------------ implicit primitives (SDF, mm)
-def _ellipsoid(p, c, r):
-    q = (p - c) / r
-    k = np.linalg.norm(q, axis=-1)
-    return (k - 1.0) * np.min(r)
-
-
-def _capsule(p, a, b, r):
-    pa, ba = p - a, b - a
-    h = np.clip((pa @ ba) / (ba @ ba), 0.0, 1.0)
-    return np.linalg.norm(pa - h[..., None] * ba, axis=-1) - r
-
-
-def _smin(a, b, k):
-    h = np.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
-    return b * (1 - h) + a * h - k * h * (1 - h)
-
-
-def _smax(a, b, k):  # smooth subtraction helper: max(a, b) smoothed
-    return -_smin(-a, -b, k)
-
-
-def _mesh_sdf(sdf, lo, hi, voxel):
-    from skimage.measure import marching_cubes
-
-    axes = [np.arange(lo[i], hi[i] + voxel, voxel) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    vol = sdf(grid.reshape(-1, 3)).reshape(grid.shape[:3])
-    verts, faces, _, _ = marching_cubes(vol, level=0.0, spacing=(voxel,) * 3)
-    verts += np.asarray(lo, float)
-    return verts, faces.astype(np.int64)
-
-
 def _snap(vertices, points):
     from scipy.spatial import cKDTree
 
@@ -130,18 +97,18 @@ def procedural_femur(rng: np.random.Generator, side: str = "right", scale: float
     me_c, le_c = np.array([37.0 * scale, -8.0, 9.0 * scale]), np.array([-35.0 * scale, -8.0, 10.0 * scale])
 
     def sdf(p):
-        d = _smin(_ellipsoid(p, mc, mr), _ellipsoid(p, lc, lr), 6.0)
-        d = _smin(d, _ellipsoid(p, flare_c, flare_r), 8.0)
-        d = _smin(d, _capsule(p, np.array([0, -3.0, 30.0]), np.array([0, 0.0, shaft_mm]), shaft_r), 10.0)
-        d = _smin(d, _ellipsoid(p, me_c, np.array([7.0, 9.0, 9.0])), 4.0)
-        d = _smin(d, _ellipsoid(p, le_c, np.array([6.0, 8.0, 8.0])), 4.0)
-        d = _smax(d, -_capsule(p, groove_a, groove_b, 7.0 * scale), 3.0)       # trochlear groove
-        d = _smax(d, -_capsule(p, notch_a, notch_b, notch_r), 3.0)             # intercondylar notch
-        return _smax(d, p[:, 2] - shaft_mm, 1.0)                                 # cut shaft
+        d = smooth_min(ellipsoid_sdf(p, mc, mr), ellipsoid_sdf(p, lc, lr), 6.0)
+        d = smooth_min(d, ellipsoid_sdf(p, flare_c, flare_r), 8.0)
+        d = smooth_min(d, capsule_sdf(p, np.array([0, -3.0, 30.0]), np.array([0, 0.0, shaft_mm]), shaft_r), 10.0)
+        d = smooth_min(d, ellipsoid_sdf(p, me_c, np.array([7.0, 9.0, 9.0])), 4.0)
+        d = smooth_min(d, ellipsoid_sdf(p, le_c, np.array([6.0, 8.0, 8.0])), 4.0)
+        d = smooth_max(d, -capsule_sdf(p, groove_a, groove_b, 7.0 * scale), 3.0)       # trochlear groove
+        d = smooth_max(d, -capsule_sdf(p, notch_a, notch_b, notch_r), 3.0)             # intercondylar notch
+        return smooth_max(d, p[:, 2] - shaft_mm, 1.0)                                 # cut shaft
 
     lo = np.array([-50.0, -45.0, -35.0]) * scale
     hi = np.array([50.0, 42.0, shaft_mm + 2])
-    v, f = _mesh_sdf(sdf, lo, hi, voxel_mm)
+    v, f = mesh_from_sdf(sdf, lo, hi, voxel_mm)
 
     def extreme(mask, axis, sign):
         sel = v[mask]
@@ -181,18 +148,18 @@ def procedural_tibia(rng: np.random.Generator, side: str = "right", scale: float
     shaft_r = 14.0 * s[3]
 
     def sdf(p):
-        d = _smax(_ellipsoid(p, plat_c, plat_r), p[:, 2] - 0.0, 2.0)            # flat-topped plateau
-        d = _smin(d, _ellipsoid(p, np.array([0.0, 0.0, -32.0 * scale]), np.array([30.0, 22.0, 30.0]) * scale), 8.0)
-        d = _smin(d, _capsule(p, np.array([0, 2.0, -40.0]), np.array([0, 4.0, -shaft_mm]), shaft_r), 10.0)
-        d = _smin(d, _ellipsoid(p, tub_c, np.array([10.0, 8.0, 15.0]) * scale), 5.0)
-        d = _smax(d, -_ellipsoid(p, mp_c, np.full(3, cav_r)), 2.0)                # medial concavity
-        d = _smax(d, -_ellipsoid(p, lp_c, np.full(3, cav_r)), 2.0)                # lateral concavity
-        d = _smin(d, _ellipsoid(p, emin_c, np.array([4.0, 9.0, 6.0])), 2.0)       # eminence
-        return _smax(d, -(p[:, 2] + shaft_mm), 1.0)
+        d = smooth_max(ellipsoid_sdf(p, plat_c, plat_r), p[:, 2] - 0.0, 2.0)            # flat-topped plateau
+        d = smooth_min(d, ellipsoid_sdf(p, np.array([0.0, 0.0, -32.0 * scale]), np.array([30.0, 22.0, 30.0]) * scale), 8.0)
+        d = smooth_min(d, capsule_sdf(p, np.array([0, 2.0, -40.0]), np.array([0, 4.0, -shaft_mm]), shaft_r), 10.0)
+        d = smooth_min(d, ellipsoid_sdf(p, tub_c, np.array([10.0, 8.0, 15.0]) * scale), 5.0)
+        d = smooth_max(d, -ellipsoid_sdf(p, mp_c, np.full(3, cav_r)), 2.0)                # medial concavity
+        d = smooth_max(d, -ellipsoid_sdf(p, lp_c, np.full(3, cav_r)), 2.0)                # lateral concavity
+        d = smooth_min(d, ellipsoid_sdf(p, emin_c, np.array([4.0, 9.0, 6.0])), 2.0)       # eminence
+        return smooth_max(d, -(p[:, 2] + shaft_mm), 1.0)
 
     lo = np.array([-45.0, -35.0, -shaft_mm - 2]) * np.array([scale, scale, 1])
     hi = np.array([45.0, 40.0, 10.0]) * np.array([scale, scale, 1])
-    v, f = _mesh_sdf(sdf, lo, hi, voxel_mm)
+    v, f = mesh_from_sdf(sdf, lo, hi, voxel_mm)
     top = v[:, 2] > -6
     post = v[top & (np.abs(v[:, 0]) < 4)]
     tub = v[(np.abs(v[:, 0]) < 6) & (v[:, 2] < -20) & (v[:, 2] > -60)]

@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from ..lib.camera import look_at, make_T
-from . import shapes
+from . import shapes, tissue
 from .bones import BoneModel
 
 LABELS = {"femur": 1, "tibia": 2}
@@ -107,15 +107,7 @@ class KneeScene:
         self._flex_period = rng.uniform(6.0, 14.0)
         self.kind, self.wall_distance_mm = kind, float(wall_distance_mm)
         # the tibia's exposure, per subject, from a child stream (the other draws stay as they were)
-        ex = rng.spawn(1)[0]
-        self.exposure = {"wound_z_mm": float(ex.uniform(-5.0, 1.0)),
-                         "wound_half_width_mm": float(ex.uniform(32.0, 40.0)),
-                         "wound_half_height_mm": float(ex.uniform(13.0, 19.0)),
-                         "fat_pad_x_mm": float(ex.uniform(-8.0, 8.0)),
-                         "fat_pad_half_width_mm": float(ex.uniform(10.0, 18.0)),
-                         "subluxation_mm": float(ex.uniform(2.0, 8.0)),
-                         "subluxation_period_s": float(ex.uniform(5.0, 11.0)),
-                         "subluxation_phase": float(ex.uniform(0.0, 2 * np.pi))}
+        self.exposure = tissue.draw_exposure(rng.spawn(1)[0])
         self.objects: list[SceneObject] = []
         if kind == "wall":
             self._build_wall()
@@ -128,7 +120,6 @@ class KneeScene:
             self._build_backdrop()
             return
         self._build_tissue()
-        self._build_patella()
         if markers:
             self._build_markers(marker_ids, dictionary, marker_size_mm)
         self._build_drape()
@@ -240,80 +231,11 @@ class KneeScene:
                   T_parent_obj=make_T(_frame_from_z(-n), np.array([0.0, -10.0, 120.0])))
 
     def _build_tissue(self):
-        """Thigh and calf envelopes (attached to femur and tibia) carved by the surgical opening.
-
-        The opening is a medial parapatellar arthrotomy with the patella everted: it exposes the
-        distal femur widely and, on the tibia, the anterior half of the plateau and the proximal
-        anterior cortex down to ~15 mm below the joint line, through the skin in front of the
-        tibia. The menisci and the infrapatellar fat pad (``_build_tibial_soft_tissue``) partly
-        cover that rim. The tibial opening's size varies per subject (``exposure``); through the
-        session the tibia's anterior subluxation (a retractor behind it) and the flexion move it.
-        """
-        r = self.rng
-        fw_c = np.array([0.0, 22.0, -24.0 + r.uniform(-4, 4)])
-        fw_r = np.array([38.0 + r.uniform(-4, 4), 42.0, 48.0 + r.uniform(-5, 5)])
-        r.uniform(-4, 4)     # the first round's tibial draw, kept so the later draws stay the same
-        e = self.exposure
-        tw_c = np.array([0.0, 24.0, e["wound_z_mm"]])
-        tw_r = np.array([e["wound_half_width_mm"], 28.0, e["wound_half_height_mm"]])
-
-        def thigh_wound(p):
-            return shapes._ellipsoid(p, fw_c, fw_r)
-
-        def thigh(p):
-            d = shapes._capsule(p, np.array([0.0, -6.0, 45.0]), np.array([0.0, -10.0, 260.0]), 60.0)
-            d = shapes._smin(d, shapes._ellipsoid(p, np.array([0.0, -2.0, 12.0]), np.array([56.0, 46.0, 30.0])), 10.0)
-            return shapes._smax(d, -thigh_wound(p), 4.0)
-
-        def calf_wound(p):
-            # an elliptic well above the wound's centre (open through the envelope's top and the
-            # skin in front), a half-ellipsoid below it: the cortex is bared down to tw_c - tw_r
-            q = p - tw_c
-            q[:, 2] = np.minimum(q[:, 2], 0.0)
-            return shapes._ellipsoid(q, np.zeros(3), tw_r)
-
-        def calf(p):
-            d = shapes._capsule(p, np.array([0.0, 0.0, -14.0]), np.array([0.0, -8.0, -260.0]), 52.0)
-            d = shapes._smin(d, shapes._ellipsoid(p, np.array([0.0, 2.0, -10.0]), np.array([50.0, 44.0, 22.0])), 8.0)
-            return shapes._smax(d, -calf_wound(p), 4.0)
-
-        v, f = shapes.implicit(thigh, [-80, -80, -60], [80, 70, 262], 3.0)
-        self._add(name="tissue_thigh", material="tissue", vertices=v, faces=f, parent="femur", wound=thigh_wound)
-        v, f = shapes.implicit(calf, [-70, -70, -262], [70, 65, 16], 3.0)
-        self._add(name="tissue_calf", material="tissue", vertices=v, faces=f, parent="tibia", wound=calf_wound)
-        self._build_tibial_soft_tissue()
-
-    def _build_tibial_soft_tissue(self):
-        """The menisci (C-shaped rims on the plateau's periphery, open toward the eminence) and the
-        infrapatellar fat pad in front of the anterior rim: unlabelled tissue over the tibia."""
-        e = self.exposure
-        for k, side in enumerate((1.0, -1.0)):
-            c = np.array([side * 20.0, -2.0, 1.5])
-
-            def meniscus(p, c=c, side=side):
-                q = p - c
-                ring = np.hypot(np.hypot(q[:, 0] / 1.25, q[:, 1]) - 16.0, q[:, 2]) - 3.2
-                return shapes._smax(ring, -side * q[:, 0] - 4.0, 1.0)   # open toward the midline
-
-            v, f = shapes.implicit(meniscus, c - [26, 22, 6], c + [26, 22, 6], 1.5)
-            self._add(name=f"meniscus_{k}", material="meniscus", vertices=v, faces=f, parent="tibia")
-        fat_c = np.array([e["fat_pad_x_mm"], 28.0, -5.0])
-        fat_r = np.array([e["fat_pad_half_width_mm"], 7.0, 10.0])
-
-        def fat_pad(p):
-            return shapes._ellipsoid(p, fat_c, fat_r)
-
-        v, f = shapes.implicit(fat_pad, fat_c - fat_r - 3, fat_c + fat_r + 3, 2.0)
-        self._add(name="fat_pad", material="fat", vertices=v, faces=f, parent="tibia")
-
-    def _build_patella(self):
-        def sdf(p):
-            return shapes._ellipsoid(p, np.zeros(3), np.array([21.0, 11.0, 24.0]))
-
-        v, f = shapes.implicit(sdf, [-24, -14, -27], [24, 14, 27], 2.0)
-        R = _rot([0, 0, 1.0], np.radians(90.0 * self.lateral))
-        T = make_T(R, [self.lateral * 80.0, 40.0, 5.0])
-        self._add(name="patella", material="patella", vertices=v, faces=f, parent="femur", T_parent_obj=T)
+        """Thigh and calf envelopes carved by the arthrotomy, the menisci and fat pad over the
+        tibia, the everted patella (:mod:`.tissue`)."""
+        for obj in tissue.envelopes(self.rng, self.exposure) + tissue.tibial_soft_tissue(self.exposure):
+            self._add(**obj)
+        self._add(**tissue.everted_patella(self.lateral))
 
     def _build_markers(self, marker_ids: dict[str, int], dictionary: str, marker_size_mm: float):
         plate_mm = marker_size_mm * 1.5

@@ -1,3 +1,7 @@
+import resource
+import subprocess
+import sys
+
 import pandas as pd
 from dagster import asset, materialize
 
@@ -18,6 +22,9 @@ def test_parquet_io_manager_layout_and_atomicity(layout, dagster_instance):
 
     @asset(name="segmentation_model")
     def unpartitioned() -> pd.DataFrame:
+        # a child that holds 160 MB (as FFmpeg holds frames): the step's children peak must show it
+        subprocess.run([sys.executable, "-c", "b = bytearray(160 * 2**20); b[::4096] = b'x' * len(b[::4096])"],
+                       check=True)
         return pd.DataFrame({"v": [1]})
 
     dagster_instance.add_dynamic_partitions("sessions", ["s01"])
@@ -40,7 +47,9 @@ def test_parquet_io_manager_layout_and_atomicity(layout, dagster_instance):
     assert result.success
     # every stored table records the step process's peak memory (the sizing in the README)
     md = result.asset_materializations_for_node("segmentation_model")[0].metadata
-    assert 50 < md["process_peak_rss_mb"].value < 100_000 and md["children_peak_rss_mb"].value >= 0
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    assert 50 < md["process_peak_rss_mb"].value <= own + 0.1          # this process, in MB
+    assert md["children_peak_rss_mb"].value >= 160    # the child's 160 MB (the largest child so far)
     assert layout.table_path("segmentation_model").name == "all.parquet"
     assert layout.table_path("segmentation_model").exists()
 

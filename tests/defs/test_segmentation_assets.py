@@ -2,6 +2,7 @@
 `kneenav materialize`."""
 
 import cv2
+import numpy as np
 import pandas as pd
 
 from tests.conftest import copy_root
@@ -49,12 +50,16 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized, tmp_
     assert len(regs) == len(clouds)
     tried = regs[regs["mode"] != "none"]
     assert len(tried) == len(kept) and set(tried["mode"]) <= {"global", "tracked"}
-    # the ci model (one epoch at 64x96) gives rough masks: this checks the wiring; accuracy is
-    # tested in tests/lib/test_registration.py and measured on the demo cohort
-    assert (tried["thesis_success"] == (tried["inlier_ratio"] >= 0.8)).all()
+    # the ci model (one epoch at 64x96) gives rough masks: this checks the wiring (the stage applies
+    # the ci preset's configured rules); accuracy is tested in tests/lib/test_registration.py and
+    # measured on the demo cohort
+    from kneenav_pipeline.config import stage_params
+
+    rp = stage_params("registration", "ci")
+    assert (tried["thesis_success"] == (tried["inlier_ratio"] >= rp.thesis_min_inlier_ratio)).all()
     # the success test had the frame's depth image: free-space evidence on the refined poses
     assert (tried["tested_pixels"] > 0).any() and tried["violation_ratio"].notna().any()
-    assert (~tried["success"] | (tried["violation_ratio"] <= 0.01)).all()
+    assert (~tried["success"] | (tried["violation_ratio"] <= rp.success_test.max_violation_ratio)).all()
     assert tried["true_rot_err_deg"].notna().all() and tried["T_cam_model"].notna().all()
     assert (regs.loc[~regs["success"], "reason"] != "").all()
     evaluation = pd.read_parquet(tables / "registration_evaluation" / "s03.parquet")
@@ -98,10 +103,16 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized, tmp_
     preds = pd.read_parquet(tables / "landmark_predictions" / "s03.parquet")
     assert set(preds["method"]) >= {"dl", "geometric"} and (preds["reference"] == "simulator").all()
     scored = preds[preds["reference_visible"] & preds["detected"]]
-    assert scored["err_px"].notna().all() and (scored["err_px"] >= 0).all()
+    assert len(scored) > 0 and scored["err_px"].notna().all()
+    # a point's error is the distance from its prediction to the simulator's reference pixel
+    ref = pd.read_parquet(tables / "landmark_labels" / "s03.parquet")
+    pts = scored[scored["kind"] == "point"].merge(ref, on=["frame_index", "bone", "landmark"], suffixes=("", "_ref"))
+    assert len(pts) > 0
+    np.testing.assert_allclose(pts["err_px"], np.hypot(pts["pred_u0"] - pts["truth_u0"], pts["pred_v0"] - pts["truth_v0"]),
+                               rtol=1e-6, atol=1e-6)
     assert (preds.loc[preds["reference_visible"] & ~preds["detected"], "reason"] != "").all()
     out = root / "out" / "landmark_predictions" / "s03"
-    assert (out / "errors.png").exists() or scored.empty
+    assert (out / "errors.png").exists()
     # the session report: one self-contained page (figures embedded) and the cohort index
     report = root / "out" / "session_report" / "s03" / "report.html"
     page = report.read_text()

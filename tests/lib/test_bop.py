@@ -68,7 +68,7 @@ def _box_mesh():
 
 
 def _dist(mesh, T, intr=INTR):
-    from kneenav_pipeline.lib.registration.confidence import mesh_raycaster, model_depth
+    from kneenav_pipeline.lib.registration.model import mesh_raycaster, model_depth
     import trimesh
 
     z = model_depth(mesh_raycaster(mesh.vertices, mesh.faces), T, intr, trimesh.bounds.corners(mesh.bounds))
@@ -203,7 +203,7 @@ def test_synthetic_composites_label_the_front_most_object(box_dataset, tmp_path)
 
     from kneenav_pipeline.lib.bop.estimate import ObjectModel, load_models
     from kneenav_pipeline.lib.bop.synthetic import render_scene, write_training_set
-    from kneenav_pipeline.lib.registration.confidence import mesh_raycaster
+    from kneenav_pipeline.lib.registration.model import mesh_raycaster
 
     root, _ = box_dataset
     models = list(load_models(BopDataset(root), [1, 2]).values())

@@ -8,7 +8,9 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm
-from kneenav_pipeline.lib.registration import RegistrationParams, _icp, _prepare_scene, prepare_model, register
+from kneenav_pipeline.lib.registration import RegistrationParams, prepare_model, register
+from kneenav_pipeline.lib.registration.refine import icp
+from kneenav_pipeline.lib.registration.scene import prepare_scene
 from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence, rasterize_depth, virtual_camera
 from kneenav_pipeline.sim.bones import procedural_femur
 from kneenav_pipeline.sim import views
@@ -35,7 +37,7 @@ def _about(T, R, c):
 
 
 def _evidence(T, view, model):
-    return pose_evidence(T, view.points_mm, model.raycaster, model.bbox, model.dense_tree, depth_mm=view.depth_mm,
+    return pose_evidence(T, view.points_mm, model, depth_mm=view.depth_mm,
                          intr=view.intr, params=CONF)
 
 
@@ -45,7 +47,7 @@ def test_correct_pose_with_30_percent_leaks_is_accepted_where_the_thesis_rule_re
                              target_mm=knee, view_dir=np.array([0.2, 1.0, -0.3]))
     reg = register(view.points_mm, mesh, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=CONF)
     rot = rotation_error_deg(reg.T_scene_model, view.T_cam_model)
-    trans = translation_error_mm(reg.T_scene_model, view.T_cam_model, view.points_mm.mean(axis=0))
+    trans = translation_error_mm(reg.T_scene_model, view.T_cam_model, knee)        # at the distal femur
     assert rot < 3.0 and trans < 3.0            # the clinical requirement (the sensor costs about 1-2 deg)
     assert reg.success and not reg.thesis_success and reg.inlier_ratio < 0.8
     assert reg.evidence.violation_ratio < 0.01 and reg.evidence.consistent_ratio > 0.5
@@ -77,8 +79,8 @@ def test_flipped_symmetric_pose_is_refused(femur):
                              target_mm=knee, view_dir=np.array([0.1, 1.0, -0.2]))
     prm = RegistrationParams()
     c = view.points_mm.mean(axis=0)
-    scene_pts, _ = _prepare_scene(view.points_mm, None, prm.voxel_mm)
-    flipped = _icp(scene_pts, model, _about(view.T_cam_model, Rotation.from_rotvec(c / np.linalg.norm(c) * np.pi)
+    scene_pts, _ = prepare_scene(view.points_mm, None, prm.voxel_mm)
+    flipped = icp(scene_pts, model, _about(view.T_cam_model, Rotation.from_rotvec(c / np.linalg.norm(c) * np.pi)
                                             .as_matrix(), c), prm)
     assert rotation_error_deg(flipped, view.T_cam_model) > 90
     ev = _evidence(flipped, view, model)
@@ -96,5 +98,5 @@ def test_cloud_only_evidence_and_the_bad_input_guards():
     model = prepare_model(mesh, RegistrationParams())
     T = np.eye(4)
     T[2, 3] = -500.0
-    ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree)
+    ev = pose_evidence(T, pts, model)
     assert not ev.accepted and "fewer than" in ev.reason

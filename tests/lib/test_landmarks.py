@@ -191,47 +191,58 @@ def test_projection_and_visibility_agree_with_the_simulator(sim_bag):
     assert agree / total >= 0.9, f"visibility agrees on {agree}/{total}"
 
 
-def test_geometric_method_with_the_true_pose_has_zero_error(sim_bag):
-    """predict_session's geometric alternative with registrations equal to the truth: every
-    visible landmark is found with (sub-pixel) zero error; no models: only geometric rows."""
-    from kneenav_pipeline.lib.landmarks.evaluation import predict_session, summarize_predictions
+def test_geometric_method_against_the_simulators_own_landmark_table(sim_bag):
+    """predict_session's geometric route scored against the simulator's landmark table (written
+    by the simulator's renderer, not by this code): with the true poses every visible point is
+    found within 0.05 px; with poses 2 mm off along the camera's x axis each point misses by
+    fx 2 / z px (its depth z), as a pinhole predicts."""
+    from kneenav_pipeline.lib.camera import make_T, transform_points
+    from kneenav_pipeline.lib.landmarks.evaluation import predict_session
     from kneenav_pipeline.lib.layout import DataLayout
     from kneenav_pipeline.lib.landmarks.stages import session_landmarks, simulator_truth
 
     root, row = sim_bag
     layout = DataLayout(root)
-    _, landmarks, meshes = session_landmarks(layout, row["session"])
+    gt_dir = layout.sim_ground_truth_dir(row["session"])
+    _, landmarks, _ = session_landmarks(layout, row["session"])
     truth = simulator_truth(layout, row["session"])
-    paths = landmark_paths(landmarks, meshes, 1.0)
-    intr = Intrinsics(**json.loads((layout.sim_ground_truth_dir(row["session"]) / "camera.json").read_text())["color"])
-    rows, regs, images = [], [], {}
+    sim = pd.read_parquet(gt_dir / "landmarks.parquet")
+    true = json.loads((gt_dir / "camera.json").read_text())["true_calibration"]
+    intr = Intrinsics(**{**true["color"], "coeffs": tuple(true["color"]["coeffs"])})
+    points = {lm.key: lm for lm in landmarks if lm.kind == "point"}
     rgb_path = root / "frame.png"
     cv2.imwrite(str(rgb_path), np.zeros((intr.height, intr.width, 3), np.uint8))
-    for n, (poses, mask_path) in sorted(truth.items())[:6]:
-        mask = cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)
-        _, views = label_frame(landmarks, paths, poses, mask, None, intr, LabelParams())
-        for lm, v in views:
-            e, z = v.endpoints_px, v.endpoints_z_mm
-            rows.append({"frame_index": n, "bone": lm.bone, "landmark": lm.name, "kind": lm.kind,
-                         "truth_visible": v.visible, "truth_u0": e[0, 0], "truth_v0": e[0, 1],
-                         "truth_u1": e[-1, 0], "truth_v1": e[-1, 1], "truth_z0_mm": z[0], "truth_z1_mm": z[-1],
+    frames = sorted(truth)[:6]
+    rows, images, depth_of = [], {}, {}
+    for n in frames:
+        poses = truth[n][0]
+        for s_row in sim[(sim["frame_number"] == n) & sim["visible"]].itertuples(index=False):
+            key = f"{s_row.bone}/{s_row.landmark}"
+            if key not in points:
+                continue
+            z = transform_points(poses[s_row.bone], points[key].points_mm)[0, 2]
+            depth_of[(n, key)] = z
+            rows.append({"frame_index": n, "bone": s_row.bone, "landmark": s_row.landmark, "kind": "point",
+                         "truth_visible": True, "truth_u0": s_row.u_px, "truth_v0": s_row.v_px,
+                         "truth_u1": s_row.u_px, "truth_v1": s_row.v_px, "truth_z0_mm": z, "truth_z1_mm": z,
                          "truth_x_mm": np.nan, "truth_y_mm": np.nan, "truth_z_mm": np.nan,
-                         "truth_T_cam_model": poses[lm.bone].ravel().tolist()})
-        for b in ("femur", "tibia"):
-            regs.append({"frame_index": n, "bone": b, "success": True, "T_cam_model": poses[b].ravel().tolist()})
+                         "truth_T_cam_model": poses[s_row.bone].ravel().tolist()})
         images[n] = rgb_path
-    table, _ = predict_session(labels_table=pd.DataFrame(rows), landmarks=landmarks, images=images,
-                               depth_of=lambda i: None, models={}, registrations=pd.DataFrame(regs), intr=intr)
-    assert set(table["method"]) == {"geometric"}
-    scored = table[table["reference_visible"]]
-    assert len(scored) >= 6 and scored["detected"].all()
-    points = scored[scored["kind"] == "point"]
-    assert points["err_px"].max() < 1e-6
-    # a line's visible part lies on its full projected line only up to the surface curve's bend
-    lines = scored[scored["kind"] == "line"]
-    assert len(lines) == 0 or lines["err_px"].max() < 3.0
-    summary = summarize_predictions(table)
-    assert (summary["failures"] == 0).all()
+    assert len(rows) >= 6
+    shift = make_T(t=[2.0, 0.0, 0.0])
+    for offset in (np.eye(4), shift):
+        regs = [{"frame_index": n, "bone": b, "success": True, "T_cam_model": (offset @ truth[n][0][b]).ravel().tolist()}
+                for n in frames for b in ("femur", "tibia")]
+        table, _ = predict_session(labels_table=pd.DataFrame(rows), landmarks=landmarks, images=images,
+                                   depth_of=lambda i: None, models={}, registrations=pd.DataFrame(regs), intr=intr)
+        scored = table[table["reference_visible"] & (table["kind"] == "point")]
+        assert set(table["method"]) == {"geometric"} and len(scored) == len(rows) and scored["detected"].all()
+        if offset is shift:
+            expected = np.array([intr.fx * 2.0 / depth_of[(int(r.frame_index), f"{r.bone}/{r.landmark}")]
+                                 for r in scored.itertuples(index=False)])
+            np.testing.assert_allclose(scored["err_px"].to_numpy(), expected, rtol=0.03)
+        else:
+            assert scored["err_px"].max() < 0.05
 
 
 @pytest.mark.skipif(not (SHARED_DATA / "bones").is_dir(), reason="../shared/data/bones is absent")

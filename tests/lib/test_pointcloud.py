@@ -14,23 +14,29 @@ from kneenav_pipeline.lib.manifest import load_manifest
 from kneenav_pipeline.lib.pointcloud import (align_depth_to_color, bone_clouds, clean_cloud,
                                              depth_points_in_color, write_ply)
 from kneenav_pipeline.lib.recording import open_recording
+from kneenav_pipeline.sim.occluder import leaked_points, occluder_scene
 from tests.sim.conftest import sim_bag  # noqa: F401
 
 
 def test_plane_aligns_to_its_depth_and_the_nearest_surface_wins():
     depth = Intrinsics.from_hfov(80, 60, 80)
     color = Intrinsics.from_hfov(160, 120, 70)
-    raw = np.full((60, 80), 500, np.uint16)
-    raw[20:40, 30:50] = 300                         # a nearer box in front of the plane
-    T = make_T(t=[-15.0, 0, 0])
+    raw, T, sees_square = occluder_scene(depth, color, baseline_mm=15.0)
     aligned = align_depth_to_color(raw, 0.001, depth, color, T)
     assert aligned.shape == (120, 160)
     vals = aligned[aligned > 0]
-    assert set(np.unique(np.round(vals))) <= {300.0, 500.0}
+    assert set(np.unique(np.round(vals))) <= {350.0, 600.0}
     dc = depth_points_in_color(raw, 0.001, depth, color, T)
-    # points of the plane hidden behind the box (from the color camera) are not visible
-    hidden = (np.abs(dc.points_mm[:, 2] - 500) < 1) & ~dc.visible & (dc.pixel >= 0)
-    assert hidden.any() and dc.visible[np.abs(dc.points_mm[:, 2] - 300) < 1].all()
+    # the plane's points hidden from the color camera are exactly those on pixels where it sees the
+    # square (up to the square's outline, a pixel wide); the square's own points all stay visible
+    plane = (np.abs(dc.points_mm[:, 2] - 600) < 1) & (dc.pixel >= 0)
+    behind = sees_square.ravel()[np.maximum(dc.pixel, 0)]
+    outline = (cv2.dilate(sees_square.astype(np.uint8), np.ones((3, 3), np.uint8))
+               - cv2.erode(sees_square.astype(np.uint8), np.ones((3, 3), np.uint8))).ravel()[np.maximum(dc.pixel, 0)] > 0
+    hidden = plane & ~dc.visible
+    assert hidden.sum() >= 8          # the 15 mm baseline hides an 8-point band of the plane here
+    assert not (hidden & ~behind & ~outline).any() and not (plane & behind & ~outline & dc.visible).any()
+    assert dc.visible[np.abs(dc.points_mm[:, 2] - 350) < 1].all()
 
 
 def test_femur_cloud_lies_on_the_posed_preop_femur(sim_bag, tmp_path):
@@ -69,3 +75,28 @@ def test_femur_cloud_lies_on_the_posed_preop_femur(sim_bag, tmp_path):
     assert np.median(dists) < 2.0
     back = o3d.io.read_point_cloud(str(tmp_path / "femur.ply"))
     assert len(back.points) == len(pts) and back.has_normals()
+
+
+@pytest.mark.parametrize("depth_size, color_size", [((424, 240), (640, 360)), ((848, 480), (1920, 1080))])
+def test_no_background_point_leaks_through_an_occluder(depth_size, color_size):
+    # the color image has 2.3x (demo) and 5.1x (full preset) the depth image's pixels: each depth
+    # point must hide the color pixels of its whole footprint, not one
+    depth = Intrinsics.from_hfov(*depth_size, 87)
+    color = Intrinsics.from_hfov(*color_size, 69)
+    raw, T, sees_box = occluder_scene(depth, color)
+    dc = depth_points_in_color(raw, 0.001, depth, color, T)
+    plane = np.abs(dc.points_mm[:, 2] - 600) < 1
+    inside = dc.pixel >= 0
+    assert leaked_points(dc, sees_box) == 0
+    if color_size == (1920, 1080):      # one color pixel per point lets the plane through the box here
+        naive = depth_points_in_color(raw, 0.001, depth, color, T, footprints=False)
+        assert leaked_points(naive, sees_box) > 20
+    # the box's points stay visible where the color camera sees it, and the plane beside it too
+    assert dc.visible[~plane & inside].mean() > 0.99
+    assert dc.visible[plane & inside & ~sees_box.ravel()[np.maximum(dc.pixel, 0)]].mean() > 0.95
+    # the aligned depth (librealsense's footprints) puts the box, never the plane, where the color
+    # camera sees the box (2 px in from its outline: footprints are rounded to whole pixels), with
+    # no holes on it
+    aligned = align_depth_to_color(raw, 0.001, depth, color, T)
+    inner = cv2.erode(sees_box.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert (np.abs(aligned[inner] - 350) < 1).all()

@@ -10,7 +10,8 @@ import trimesh
 from dataclasses import replace
 
 from kneenav_pipeline.lib.camera import Intrinsics, rotation_error_deg, translation_error_mm, turn_about
-from kneenav_pipeline.lib.registration import RegistrationParams, _prepare_scene, prepare_model, register
+from kneenav_pipeline.lib.registration import RegistrationParams, prepare_model, register
+from kneenav_pipeline.lib.registration.scene import prepare_scene
 from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, depth_noise_params, pose_evidence
 from kneenav_pipeline.lib.registration.rivals import rival_starts, strongest_rival
 from kneenav_pipeline.sim.bones import procedural_femur
@@ -49,7 +50,7 @@ def test_register_refuses_a_pose_that_a_symmetric_bone_makes_ambiguous():
                              max_occluded=0.0, sensor_model="ideal")
     conf = replace(CONF, max_predicted_rot_deg=np.inf)
     model = prepare_model(ell, RegistrationParams())
-    truth = pose_evidence(view.T_cam_model, view.points_mm, model.raycaster, model.bbox, model.dense_tree,
+    truth = pose_evidence(view.T_cam_model, view.points_mm, model,
                           depth_mm=view.depth_mm, intr=view.intr, params=conf)
     assert truth.accepted                   # free space and support alone accept the true pose ...
     reg = register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=conf)
@@ -78,21 +79,21 @@ def test_the_rival_search_finds_the_true_pose_from_a_pose_ten_degrees_off():
     c = view.points_mm.mean(axis=0)
     conf = CONF
     off = turn_about(view.T_cam_model, view.T_cam_model[:3, 2], 10.0, c)         # 10 deg about the femur's long axis
-    ev = pose_evidence(off, view.points_mm, model.raycaster, model.bbox, model.dense_tree, depth_mm=view.depth_mm,
+    ev = pose_evidence(off, view.points_mm, model, depth_mm=view.depth_mm,
                        intr=view.intr, params=CONF)
-    scene_pts, _ = _prepare_scene(view.points_mm, None, prm.voxel_mm)
+    scene_pts, _ = prepare_scene(view.points_mm, None, prm.voxel_mm)
     rival = strongest_rival(off, ev, view.points_mm, scene_pts, model, prm, conf, depth_mm=view.depth_mm,
                             intr=view.intr)
     assert rival is not None and rival.ratio > 1.0                          # it explains the depth better
     # back in the true pose's basin, within what the realistic sensor allows (half the 10 deg offset)
     assert rotation_error_deg(rival.T_scene_model, view.T_cam_model) < 5.0
-    assert translation_error_mm(rival.T_scene_model, view.T_cam_model, c) < 5.0
+    assert translation_error_mm(rival.T_scene_model, view.T_cam_model, b.landmarks["knee_centre"]) < 5.0
     # and the true pose itself: no rival in another basin comes close. (Under the realistic sensor
     # the pose that best explains the measured depth lies a few degrees off the truth, in its basin.)
-    ev_true = pose_evidence(view.T_cam_model, view.points_mm, model.raycaster, model.bbox, model.dense_tree,
+    ev_true = pose_evidence(view.T_cam_model, view.points_mm, model,
                             depth_mm=view.depth_mm, intr=view.intr, params=CONF)
     r_true = strongest_rival(view.T_cam_model, ev_true, view.points_mm, scene_pts, model, prm, conf,
                              depth_mm=view.depth_mm, intr=view.intr)
     assert r_true is None or r_true.ratio < conf.max_rival_ratio or (
         rotation_error_deg(r_true.T_scene_model, view.T_cam_model) < 5.0
-        and translation_error_mm(r_true.T_scene_model, view.T_cam_model, c) < 5.0)
+        and translation_error_mm(r_true.T_scene_model, view.T_cam_model, b.landmarks["knee_centre"]) < 5.0)

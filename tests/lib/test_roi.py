@@ -8,7 +8,9 @@ import torch
 from kneenav_pipeline.lib.errors import InputError
 from kneenav_pipeline.lib.segmentation.roi import (RoiParams, box_around, jitter_box, mask_box,
                                                    paste_probabilities, place_box, probability_box)
-from kneenav_pipeline.lib.segmentation.train import TrainConfig, dice_ce_loss, predict_probabilities
+from kneenav_pipeline.lib.segmentation.config import TrainConfig
+from kneenav_pipeline.lib.segmentation.predict import predict_probabilities
+from kneenav_pipeline.lib.segmentation.train import dice_ce_loss
 
 
 def test_box_around_a_square_grows_by_the_margin_and_takes_the_input_aspect():

@@ -12,8 +12,9 @@ from kneenav_pipeline.lib.segmentation.labels import read_coco, read_manual_labe
 from kneenav_pipeline.lib.segmentation.metrics import iou_dice
 from kneenav_pipeline.lib.segmentation.model import UNet11, load_vgg11_weights, vgg11_features
 from kneenav_pipeline.lib.segmentation.search import loso_folds, sample_configs, split_for_propagation
-from kneenav_pipeline.lib.segmentation.train import (Sample, TrainConfig, load_checkpoint, predict,
-                                                     save_checkpoint, train_model)
+from kneenav_pipeline.lib.segmentation.config import Sample, TrainConfig
+from kneenav_pipeline.lib.segmentation.predict import predict
+from kneenav_pipeline.lib.segmentation.train import load_checkpoint, save_checkpoint, train_model
 
 
 @pytest.mark.parametrize("filters", [16, 32])
@@ -105,9 +106,25 @@ def test_training_lowers_the_loss_and_is_deterministic(tmp_path):
     assert np.array_equal(predict(model, [img], cfg.input_size)[0], predict(a.model, [img], cfg.input_size)[0])
 
 
-def test_augmented_training_runs(tmp_path):
+def test_augmentation_moves_image_and_label_together(tmp_path):
+    from kneenav_pipeline.lib.segmentation.model import IMAGENET_MEAN, IMAGENET_STD
+    from kneenav_pipeline.lib.segmentation.train import TrainingDataset
+
+    samples = _toy_samples(tmp_path, n=2)
     cfg = TrainConfig(epochs=1, input_size=(64, 96), batch_size=2, augment=True, freeze_encoder=True, dropout=0.3)
-    res = train_model(_toy_samples(tmp_path, n=2), cfg, log=lambda m: None)
+    plain = TrainingDataset(samples, TrainConfig(input_size=(64, 96), augment=False), augment=False)
+    x0, y0 = plain[0]
+    ds = TrainingDataset(samples, cfg, augment=True)
+    moved = 0
+    for _ in range(8):
+        x, y = ds[0]
+        red = (x[0].numpy() * IMAGENET_STD[0] + IMAGENET_MEAN[0]) * 255.0
+        bright, bone = red > 150, y.numpy() > 0
+        # the bright shapes are the bones after every flip, shift, turn and brightness change
+        assert (bright == bone).mean() > 0.97
+        moved += int(not np.array_equal(y.numpy(), y0.numpy()))
+    assert moved >= 4                     # augmentation draws differ from the plain sample
+    res = train_model(samples, cfg, log=lambda m: None)
     assert np.isfinite(res.history[0]["loss"])
 
 

@@ -240,7 +240,7 @@ def test_black_and_overexposed_frames_pass_markers_inpainting_and_segmentation(v
     from kneenav_pipeline.lib.inpaint import inpaint
     from kneenav_pipeline.lib.markers import detect_markers, make_detector
     from kneenav_pipeline.lib.segmentation.model import UNet11
-    from kneenav_pipeline.lib.segmentation.train import predict
+    from kneenav_pipeline.lib.segmentation.predict import predict
 
     rgb = np.full((120, 160, 3), value, np.uint8)
     assert detect_markers(rgb, Intrinsics.from_hfov(160, 120, 69), 20.0, make_detector("DICT_4X4_50")) == []

@@ -37,7 +37,7 @@ class ObjectModel:
 def load_models(ds: BopDataset, obj_ids) -> dict[int, ObjectModel]:
     import trimesh
 
-    from ..registration.confidence import mesh_raycaster
+    from ..registration.model import mesh_raycaster
 
     out = {}
     for oid in sorted(set(obj_ids)):
@@ -49,7 +49,7 @@ def load_models(ds: BopDataset, obj_ids) -> dict[int, ObjectModel]:
 
 def render_depth(model: ObjectModel, T_cam_model: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """(H,W) z-depth (mm, 0 = background) of the posed model."""
-    from ..registration.confidence import model_depth
+    from ..registration.model import model_depth
 
     return model_depth(model.raycaster, T_cam_model, intr, model.bbox)
 

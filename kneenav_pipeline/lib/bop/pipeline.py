@@ -28,7 +28,9 @@ def train_mask_model(ds: BopDataset, models: dict[int, ObjectModel], out_dir: Pa
     ``images`` synthetic composites; saves the checkpoint in ``out_dir`` and returns it."""
     import tempfile
 
-    from ..segmentation.train import TrainConfig, evaluate, fingerprint, save_checkpoint, train_model
+    from ..segmentation.config import TrainConfig
+    from ..segmentation.predict import evaluate
+    from ..segmentation.train import fingerprint, save_checkpoint, train_model
     from .synthetic import background_images, write_training_set
 
     bgs = background_images(backgrounds)
@@ -59,12 +61,14 @@ def train_mask_model(ds: BopDataset, models: dict[int, ObjectModel], out_dir: Pa
 
 def _mask_metrics(model, samples, cfg, obj_ids) -> dict:
     from ..segmentation.metrics import iou_dice
-    from ..segmentation.train import _label_array, predict, read_rgb
+    from ..images import read_rgb
+    from ..segmentation.labels import load_label
+    from ..segmentation.predict import predict
 
     preds = predict(model, [read_rgb(s.image) for s in samples], cfg.input_size)
     per = {o: [] for o in obj_ids}
     for p, s in zip(preds, samples):
-        for c, (iou, _) in iou_dice(p, _label_array(s.label), classes=range(1, len(obj_ids) + 1)).items():
+        for c, (iou, _) in iou_dice(p, load_label(s.label), classes=range(1, len(obj_ids) + 1)).items():
             if iou == iou:
                 per[obj_ids[c - 1]].append(iou)
     med = {f"iou_obj_{o}": float(np.median(v)) if v else float("nan") for o, v in per.items()}
@@ -76,7 +80,7 @@ def model_masks(img: BopImage, model, cfg, obj_ids: list[int]) -> tuple[dict[int
     """({obj_id: mask}, seconds) from the network: per class, its largest connected component."""
     import cv2
 
-    from ..segmentation.train import predict
+    from ..segmentation.predict import predict
 
     t0 = time.perf_counter()
     pred = predict(model, [img.rgb()], cfg.input_size)[0]

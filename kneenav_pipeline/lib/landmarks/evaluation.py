@@ -63,7 +63,8 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: 
     """
     import pandas as pd
 
-    from ..segmentation.train import predict_probabilities, read_rgb
+    from ..images import read_rgb
+    from ..segmentation.predict import predict_probabilities
 
     prefix, reference = _ref_prefix(labels_table)
     lm_of = {lm.key: lm for lm in landmarks}

@@ -9,8 +9,8 @@ model, not only what the segmented points say:
   tolerance, it saw through the place where the pose puts bone: a violation. Nearer measurements
   are occlusions (tissue, tools, hands) and prove nothing. ``violation_ratio`` = violations /
   pixels with a measurement.
-* **support**: the fraction of scene points within the inlier threshold of the posed model (the
-  thesis's ratio), with a floor low enough for 40 % leaks.
+* **support**: the fraction of scene points within the inlier threshold of the posed model surface
+  (exact point-to-mesh distance; the thesis's ratio), with a floor low enough for 40 % leaks.
 
 The comparison uses the median of the valid depths in a 5x5 window around each pixel (which also
 bridges the holes of a depth image aligned to a larger color grid), with a tolerance at depth z of
@@ -36,6 +36,7 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..pointcloud import depth_at
+from .model import PreparedModel, model_depth
 from .uncertainty import pose_uncertainty
 
 
@@ -126,70 +127,14 @@ def rasterize_depth(points_mm: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return buf.reshape(intr.height, intr.width).astype(np.float32)
 
 
-def mesh_raycaster(vertices: np.ndarray, faces: np.ndarray):
-    """An Open3D RaycastingScene of a mesh (model frame, mm); build once per mesh."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
-    return scene
-
-
-def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model: np.ndarray,
-                max_incidence_deg: float = 90.0, with_normals: bool = False):
-    """(H,W) z-depth (mm; 0 = no model) of the posed model seen from the camera: rays through the
-    pixels of the model's projected bounding box cast on the mesh. ``bbox_model``: (8,3) corners.
-    Pixels where the surface is seen more obliquely than ``max_incidence_deg`` are left 0. With
-    ``with_normals``: (depth, (H,W,3) unit surface normals in the camera frame, 0 off the model)."""
-    import open3d as o3d
-
-    H, W = intr.height, intr.width
-    out = np.zeros((H, W), np.float32)
-    normals_cam = np.zeros((H, W, 3), np.float32)
-
-    def result():
-        return (out, normals_cam) if with_normals else out
-
-    c = bbox_model @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
-    if (c[:, 2] <= 1.0).any():
-        c = c[c[:, 2] > 1.0]
-        if not len(c):
-            return result()
-        u0, v0, u1, v1 = 0, 0, W - 1, H - 1
-    else:
-        uv = intr.project(c)
-        u0, v0 = np.maximum(np.floor(uv.min(0)).astype(int), 0)
-        u1, v1 = np.minimum(np.ceil(uv.max(0)).astype(int), [W - 1, H - 1])
-    if u1 < u0 or v1 < v0:
-        return result()
-    u, v = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
-    rays = np.stack([(u - intr.ppx) / intr.fx, (v - intr.ppy) / intr.fy, np.ones_like(u)], -1)
-    T_model_cam = np.linalg.inv(T_cam_model)
-    d = rays @ T_model_cam[:3, :3].T
-    o = np.broadcast_to(T_model_cam[:3, 3], d.shape)
-    hit = raycaster.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))
-    t = hit["t_hit"].numpy()
-    ok = np.isfinite(t)
-    if max_incidence_deg < 90.0 or with_normals:
-        n = hit["primitive_normals"].numpy()
-        cos = np.abs(np.einsum("...i,...i->...", n, d)) / np.linalg.norm(d, axis=-1)
-        ok &= cos >= np.cos(np.radians(max_incidence_deg))
-        if with_normals:        # the mesh's normals are in the model frame
-            normals_cam[v0:v1 + 1, u0:u1 + 1] = np.where(ok[..., None], n @ T_cam_model[:3, :3].T, 0.0)
-    out[v0:v1 + 1, u0:u1 + 1] = np.where(ok, t, 0.0)    # rays have z = 1: t is the depth
-    return result()
-
-
-def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaster, bbox_model: np.ndarray,
-                  model_tree, *, depth_mm: np.ndarray | None = None, intr: Intrinsics | None = None,
+def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, model: PreparedModel, *,
+                  depth_mm: np.ndarray | None = None, intr: Intrinsics | None = None,
                   params: ConfidenceParams = ConfidenceParams()) -> PoseEvidence:
-    """The evidence for one pose and the decision. ``raycaster``: :func:`mesh_raycaster` of the
-    model, ``bbox_model`` its (8,3) bounding-box corners, ``model_tree`` a cKDTree on dense surface
-    samples (for the support); ``depth_mm``+``intr``: the frame's depth aligned to ``intr``."""
+    """The evidence for one pose and the decision. ``model``: the prepared model
+    (:func:`.model.prepare_model`: its ray-casting scene renders it and gives the support's exact
+    point-to-mesh distances); ``depth_mm``+``intr``: the frame's depth aligned to ``intr``."""
     pts = np.asarray(scene_points_mm, float)
-    inv = np.linalg.inv(T_cam_model)
-    d, _ = model_tree.query(pts @ inv[:3, :3].T + inv[:3, 3])
-    support = float((d <= params.inlier_threshold_mm).mean()) if len(pts) else 0.0
+    support = model.inlier_stats(T_cam_model, pts, params.inlier_threshold_mm)[0] if len(pts) else 0.0
     limit = params.max_violation_ratio
     if depth_mm is None or intr is None:
         if not len(pts) or np.median(pts[:, 2]) <= 1.0:
@@ -199,7 +144,7 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
         intr = virtual_camera(pts)
         depth_mm = rasterize_depth(pts, intr)
         limit = params.max_violation_ratio_cloud_only
-    zm, normals = model_depth(raycaster, T_cam_model, intr, bbox_model, params.max_incidence_deg, with_normals=True)
+    zm, normals = model_depth(model.raycaster, T_cam_model, intr, model.bbox, params.max_incidence_deg, with_normals=True)
     if params.silhouette_margin_mm > 0 and (zm > 0).any():
         # the silhouette is where a sub-degree error or a flying pixel flips foreground to background;
         # the band is physical (a pose within the sensor's error shifts it by a millimetre or two),
@@ -247,22 +192,3 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, raycaste
     else:
         ev.accepted = True
     return ev
-
-
-def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndarray, depth_mm: np.ndarray,
-                         intr: Intrinsics, *, delta_mm: float = 4.0, margin_px: int = 3,
-                         max_incidence_deg: float = 70.0) -> np.ndarray:
-    """(N,3) camera-frame points of the depth image that lie on the posed model's visible surface
-    (within ``delta_mm`` of it, away from its silhouette and grazing parts): the bone the sensor
-    sees beyond the segmentation mask, for a refinement that the mask's extent does not limit."""
-    import cv2
-
-    zm = model_depth(raycaster, T_cam_model, intr, bbox_model, max_incidence_deg)
-    if margin_px:
-        k = 2 * margin_px + 1
-        zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
-    v, u = np.nonzero(zm > 0)
-    z = depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
-    ok = np.isfinite(z) & (np.abs(z - zm[v, u]) <= delta_mm)
-    u, v, z = u[ok], v[ok], z[ok]
-    return np.stack([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z], axis=1)

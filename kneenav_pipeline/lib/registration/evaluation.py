@@ -4,7 +4,13 @@ The bone marker is rigid to the bone, so every successful registration expressed
 frame, T_marker_model = T_cam_marker^-1 T_cam_model, should be the same transform. T_gt is their
 median: the rotation is the medoid (the sample with the least summed geodesic distance to the
 others) and the translation the component-wise median. Per frame dT = T_i^-1 T_gt; rotation error
-arccos((tr R - 1) / 2) in degrees, translation error |t| in mm.
+arccos((tr R - 1) / 2) in degrees; the thesis's translation error |t| of dT (mm), kept as
+``thesis_trans_err_mm``: it is the displacement of the mesh's origin, and mixes the rotation error
+times the origin's distance from the bone into the millimetres.
+
+The translation error of every table of the project (``trans_err_mm``, ``true_trans_err_mm``, the
+benches) is one measure: the distance between where the two poses put the bone's knee centre
+landmark (:data:`REFERENCE_LANDMARK`, model frame; :func:`pose_error`).
 """
 
 from __future__ import annotations
@@ -13,7 +19,23 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import invert_T, rotation_error_deg
+from ..camera import invert_T, rotation_error_deg, translation_error_mm
+
+REFERENCE_LANDMARK = "knee_centre"      # where every translation error is measured
+
+
+def reference_points(landmarks) -> dict[str, np.ndarray]:
+    """{bone: (3,) model-frame knee centre} from :func:`..landmarks.definitions.load_landmarks`'s
+    list (bones whose file lacks it are left out)."""
+    return {lm.bone: np.asarray(lm.points_mm, float).reshape(-1, 3)[0] for lm in landmarks
+            if lm.name == REFERENCE_LANDMARK}
+
+
+def pose_error(T_est: np.ndarray, T_true: np.ndarray, reference_point_model: np.ndarray) -> tuple[float, float]:
+    """(rotation error in deg, translation error in mm at ``reference_point_model``, the bone's knee
+    centre in the model frame) of a T_cam_model against the true one."""
+    return (rotation_error_deg(T_est[:3, :3], T_true[:3, :3]),
+            translation_error_mm(T_est, T_true, reference_point_model))
 
 
 def median_transform(Ts: np.ndarray) -> np.ndarray:
@@ -60,11 +82,13 @@ def marker_model_transforms(registrations, marker_poses) -> dict[str, np.ndarray
     return out
 
 
-def marker_protocol(registrations, marker_poses, frames_total: int):
+def marker_protocol(registrations, marker_poses, frames_total: int, reference_points: dict | None = None):
     """(per-frame table, per-bone summary) of the thesis protocol.
 
     ``registrations``: bone_registrations rows; ``marker_poses``: marker_poses rows (accepted
-    detections of the bone's own marker are used; with several, the lowest reprojection error).
+    detections of the bone's own marker are used; with several, the lowest reprojection error);
+    ``reference_points``: {bone: (3,) knee centre, model frame} (:func:`reference_points`) where
+    ``trans_err_mm`` is measured (NaN for a bone without one); ``thesis_trans_err_mm`` is |t| of dT.
     """
     import pandas as pd
 
@@ -75,14 +99,17 @@ def marker_protocol(registrations, marker_poses, frames_total: int):
         pairs = _marker_pairs(registrations, m_of, bone)
         tried = registrations[(registrations["bone"] == bone) & (registrations["mode"] != "none")]
         entry = {"bone": bone, "images": frames_total, "registered": len(tried), "successful": len(ok),
-                 "successful_with_marker": len(pairs), "rot_err_deg_median": np.nan, "trans_err_mm_median": np.nan}
+                 "successful_with_marker": len(pairs), "rot_err_deg_median": np.nan, "trans_err_mm_median": np.nan,
+                 "thesis_trans_err_mm_median": np.nan}
+        ref = (reference_points or {}).get(bone)
         if pairs:
             T_gt = median_transform(np.stack([p[2] for p in pairs]))
             for r, marker_id, T in pairs:
                 dT = invert_T(T) @ T_gt
                 row = {"frame_index": int(r.frame_index), "bone": bone, "marker_id": marker_id,
                        "rot_err_deg": rotation_error_deg(np.eye(3), dT[:3, :3]),
-                       "trans_err_mm": float(np.linalg.norm(dT[:3, 3]))}
+                       "trans_err_mm": translation_error_mm(T, T_gt, ref) if ref is not None else np.nan,
+                       "thesis_trans_err_mm": float(np.linalg.norm(dT[:3, 3]))}
                 for c in ("true_rot_err_deg", "true_trans_err_mm"):
                     if hasattr(r, c):
                         row[c] = float(getattr(r, c))
@@ -90,6 +117,7 @@ def marker_protocol(registrations, marker_poses, frames_total: int):
             sel = [x for x in rows if x["bone"] == bone]
             entry["rot_err_deg_median"] = float(np.median([x["rot_err_deg"] for x in sel]))
             entry["trans_err_mm_median"] = float(np.median([x["trans_err_mm"] for x in sel]))
+            entry["thesis_trans_err_mm_median"] = float(np.median([x["thesis_trans_err_mm"] for x in sel]))
         if "true_rot_err_deg" in ok and len(ok):
             entry["true_rot_err_deg_median"] = float(ok["true_rot_err_deg"].median())
             entry["true_trans_err_mm_median"] = float(ok["true_trans_err_mm"].median())
@@ -97,7 +125,8 @@ def marker_protocol(registrations, marker_poses, frames_total: int):
         if "thesis_success" in tried:
             entry["thesis_success_rate"] = float(tried["thesis_success"].mean()) if len(tried) else np.nan
         summary.append(entry)
-    cols = ["frame_index", "bone", "marker_id", "rot_err_deg", "trans_err_mm", "true_rot_err_deg", "true_trans_err_mm"]
+    cols = ["frame_index", "bone", "marker_id", "rot_err_deg", "trans_err_mm", "thesis_trans_err_mm",
+            "true_rot_err_deg", "true_trans_err_mm"]
     table = pd.DataFrame(rows)
     table = table.reindex(columns=[c for c in cols if c in table.columns] or cols)
     return table, pd.DataFrame(summary)

@@ -1,10 +1,15 @@
 """Oriented point pairs: rigid invariants, the hashed model-side table, closed-form poses.
 
 For an oriented pair (p1, n1), (p2, n2): d = p2 - p1, L = |d|, u = d / L; t1 = angle(n1, u),
-t2 = angle(n2, u); a = n1 - (n1.u) u, b = n2 - (n2.u) u; phi = atan2(u.(a x b), a.b), the signed
-dihedral angle (Raposo & Barreto 2017's 2 point+normal sets; see registration.md). A pair's local
-frame is e1 = u, e2 = normalize(a/|a| + b/|b|), e3 = e1 x e2; a scene pair matching a model pair
-gives R = F_scene F_model^T, t = mean(q) - R mean(p). Lengths in mm, angles in radians.
+t2 = angle(n2, u); a = n1 - (n1.u) u, b = n2 - (n2.u) u; phi = atan2(u.(a x b), a.b) in (-pi, pi],
+the signed dihedral angle (Raposo & Barreto 2017's 2 point+normal sets; see registration.md), so
+that b/|b| = cos(phi) a/|a| + sin(phi) u x a/|a|. A pair's local frame is e1 = u, e2 = the
+direction at phi/2 from a/|a| about u (the bisector of a and b, written so that it never
+degenerates: a/|a| + b/|b| vanishes as phi nears +-pi), e3 = e1 x e2; a scene pair matching a
+model pair gives R = F_scene F_model^T, t = mean(q) - R mean(p). phi is periodic: its bins wrap
+at +-pi, and a model pair matched across the seam has its phi taken on the scene pair's side
+(phi +- 2 pi, which turns its bisector by pi), so both frames name the same direction.
+Lengths in mm, angles in radians.
 """
 
 from __future__ import annotations
@@ -30,27 +35,47 @@ def invariants(p1, n1, p2, n2):
     return L, np.arccos(np.clip(c1, -1, 1)), np.arccos(np.clip(c2, -1, 1)), phi, ok
 
 
-def frames(p1, n1, p2, n2) -> np.ndarray:
-    """(N,3,3) pair frames with columns e1, e2, e3 (see module docstring)."""
+def frames(p1, n1, p2, n2, phi=None) -> np.ndarray:
+    """(N,3,3) pair frames with columns e1, e2, e3 (see module docstring). ``phi``: (N,) the
+    dihedral angles to build them with (default: the pairs' own, in (-pi, pi]; a value 2 pi away
+    gives the frame turned by pi about e1, for a match across the seam)."""
     d = p2 - p1
     u = d / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
     a = n1 - np.sum(n1 * u, axis=1)[:, None] * u
-    b = n2 - np.sum(n2 * u, axis=1)[:, None] * u
-    e2 = a / np.maximum(np.linalg.norm(a, axis=1), 1e-12)[:, None] + b / np.maximum(np.linalg.norm(b, axis=1), 1e-12)[:, None]
-    e2 /= np.maximum(np.linalg.norm(e2, axis=1), 1e-12)[:, None]
+    a /= np.maximum(np.linalg.norm(a, axis=1), 1e-12)[:, None]
+    if phi is None:
+        b = n2 - np.sum(n2 * u, axis=1)[:, None] * u
+        phi = np.arctan2(np.sum(u * np.cross(a, b), axis=1), np.sum(a * b, axis=1))
+    half = 0.5 * np.asarray(phi, float)[:, None]
+    e2 = np.cos(half) * a + np.sin(half) * np.cross(u, a)
     e3 = np.cross(u, e2)
     return np.stack([u, e2, e3], axis=2)
 
 
 @dataclass(frozen=True)
 class Quantizer:
+    """Bins of L (mm) and of the angles (rad); ``angle_rad`` divides 2 pi (phi's bins wrap)."""
+
     length_mm: float = 3.0
     angle_rad: float = np.radians(10.0)
+
+    def __post_init__(self):
+        n = 2 * np.pi / self.angle_rad
+        if abs(n - round(n)) > 1e-6:
+            raise ValueError(f"angle bin {np.degrees(self.angle_rad):g} deg does not divide 360 deg")
+
+    @property
+    def phi_bins(self) -> int:
+        return int(round(2 * np.pi / self.angle_rad))
+
+    def wrap_phi(self, bp):
+        """phi bin indices taken modulo the number of bins (phi = -pi and pi share a bin)."""
+        return np.mod(bp, self.phi_bins)
 
     def bins(self, L, t1, t2, phi):
         return (np.floor(L / self.length_mm).astype(np.int64), np.floor(t1 / self.angle_rad).astype(np.int64),
                 np.floor(t2 / self.angle_rad).astype(np.int64),
-                np.floor((phi + np.pi) / self.angle_rad).astype(np.int64))
+                self.wrap_phi(np.floor((phi + np.pi) / self.angle_rad).astype(np.int64)))
 
     @staticmethod
     def key(bL, b1, b2, bp):
@@ -102,7 +127,7 @@ def lookup(table: PairTable, L, t1, t2, phi, max_hits: int, rng: np.random.Gener
     offs = np.array(np.meshgrid(*[[-1, 0, 1]] * 4, indexing="ij")).reshape(4, -1).T
     base_idx, mi, mj = [], [], []
     for k in range(len(L)):
-        cand = q.key(bL[k] + offs[:, 0], b1[k] + offs[:, 1], b2[k] + offs[:, 2], bp[k] + offs[:, 3])
+        cand = q.key(bL[k] + offs[:, 0], b1[k] + offs[:, 1], b2[k] + offs[:, 2], q.wrap_phi(bp[k] + offs[:, 3]))
         lo = np.searchsorted(table.keys, cand, "left")
         hi = np.searchsorted(table.keys, cand, "right")
         hits = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi) if b > a]) if (hi > lo).any() else None
@@ -120,8 +145,12 @@ def lookup(table: PairTable, L, t1, t2, phi, max_hits: int, rng: np.random.Gener
 
 
 def poses_from_matches(q1, qn1, q2, qn2, p1, pn1, p2, pn2) -> np.ndarray:
-    """(N,4,4) T_scene_model from matched scene pairs (q) and model pairs (p)."""
-    Fs, Fm = frames(q1, qn1, q2, qn2), frames(p1, pn1, p2, pn2)
+    """(N,4,4) T_scene_model from matched scene pairs (q) and model pairs (p). A model pair matched
+    across phi's seam (its phi more than pi from the scene pair's) is framed with phi -+ 2 pi."""
+    phi_s = invariants(q1, qn1, q2, qn2)[3]
+    phi_m = invariants(p1, pn1, p2, pn2)[3]
+    phi_m = phi_m + 2 * np.pi * np.round((phi_s - phi_m) / (2 * np.pi))
+    Fs, Fm = frames(q1, qn1, q2, qn2, phi_s), frames(p1, pn1, p2, pn2, phi_m)
     R = Fs @ np.transpose(Fm, (0, 2, 1))
     t = 0.5 * (q1 + q2) - np.einsum("nij,nj->ni", R, 0.5 * (p1 + p2))
     T = np.tile(np.eye(4), (len(R), 1, 1))

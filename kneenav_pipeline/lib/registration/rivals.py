@@ -30,7 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import rotation_error_deg, translation_error_mm, turn_about
+from ..camera import invert_T, rotation_error_deg, transform_points, translation_error_mm, turn_about
+from .confidence import pose_evidence
+from .refine import icp, refine_with_depth
 
 
 @dataclass
@@ -52,9 +54,14 @@ def confirmed_pixels(ev) -> float:
     return float(ev.consistent_ratio * ev.tested_pixels)
 
 
+def _apart_mm(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray) -> float:
+    """How far T moves the model point that T_ref puts at camera-frame ``centre`` (mm)."""
+    return translation_error_mm(T, T_ref, transform_points(invert_T(T_ref), centre[None])[0])
+
+
 def _farther(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray, deg: float, mm: float) -> bool:
     """Whether T differs from T_ref by more than ``deg`` of rotation or ``mm`` at ``centre``."""
-    return rotation_error_deg(T[:3, :3], T_ref[:3, :3]) > deg or translation_error_mm(T, T_ref, centre) > mm
+    return rotation_error_deg(T[:3, :3], T_ref[:3, :3]) > deg or _apart_mm(T, T_ref, centre) > mm
 
 
 def rival_starts(T_scene_model: np.ndarray, model_points: np.ndarray, centre: np.ndarray,
@@ -89,9 +96,6 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
     than ``conf.max_motion_deg`` / ``conf.max_motion_mm`` do not count."""
     from dataclasses import replace
 
-    from . import _icp, refine_with_depth
-    from .confidence import pose_evidence
-
     coarse = replace(prm, sensor_sigma_mm=5.0, inlier_threshold_mm=8.0)    # Tukey k = 10 mm, 32 mm reach
 
     pts = np.asarray(scene_points_mm, float)
@@ -102,8 +106,8 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
         if start.startswith("180"):
             if prior is not None:
                 continue
-            T0 = _icp(scene_pts_voxel, model, T0, coarse)
-        T = _icp(scene_pts_voxel, model, T0, prm)
+            T0 = icp(scene_pts_voxel, model, T0, coarse)
+        T = icp(scene_pts_voxel, model, T0, prm)
         if depth_mm is not None and intr is not None:
             # even a start that ICP brings back to the pose can leave it here: the segmented points
             # may hold a minimum that the depth points on the visible surface pull out of
@@ -112,12 +116,11 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
             continue                        # back to the pose itself
         if prior is not None and _farther(T, prior, centre, conf.max_motion_deg, conf.max_motion_mm):
             continue                        # farther from the previous frame than a bone moves in one
-        ev = pose_evidence(T, pts, model.raycaster, model.bbox, model.dense_tree, depth_mm=depth_mm, intr=intr,
-                           params=conf)
+        ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intr, params=conf)
         if not ev.accepted:
             continue
         ratio = confirmed_pixels(ev) / own
         if best is None or ratio > best.ratio:
             best = Rival(T, ev, start, rotation_error_deg(T[:3, :3], T_scene_model[:3, :3]),
-                         translation_error_mm(T, T_scene_model, centre), ratio)
+                         _apart_mm(T, T_scene_model, centre), ratio)
     return best

@@ -11,9 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Intrinsics, rotation_error_deg, transform_points, translation_error_mm
-from . import Registration, RegistrationParams, register
+from ..camera import Intrinsics, transform_points
 from .confidence import ConfidenceParams, depth_noise_params
+from .evaluation import pose_error, reference_points
+from .params import Registration, RegistrationParams
+from .pipeline import register
 
 
 def params_from_stage(p, recording=None) -> tuple[RegistrationParams, ConfidenceParams]:
@@ -37,6 +39,17 @@ def params_from_stage(p, recording=None) -> tuple[RegistrationParams, Confidence
     return prm, ConfidenceParams(**test, **noise, inlier_threshold_mm=p.inlier_threshold_mm)
 
 
+def session_reference_points(manifest, root: Path, meshes: dict) -> dict[str, np.ndarray]:
+    """{bone: (3,) knee centre, model frame, mm} from the manifest's landmark file, where the
+    translation errors are measured ({} when the manifest names none)."""
+    from ..landmarks.definitions import load_landmarks
+
+    if not manifest.landmarks:
+        return {}
+    extent = {b: float(np.linalg.norm(m.extents)) for b, m in meshes.items()}
+    return reference_points(load_landmarks(manifest.resolve(Path(root), manifest.landmarks), extent))
+
+
 def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """(points (N,3), normals (N,3) or None) of a PLY cloud."""
     import open3d as o3d
@@ -46,13 +59,14 @@ def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def register_session(clouds_dir: Path, clouds, meshes: dict, params: RegistrationParams, *, tracking: bool = True,
-                     truth: dict | None = None, depth_of=None, intrinsics: Intrinsics | None = None,
-                     confidence=None, progress=None):
+                     truth: dict | None = None, reference_points: dict | None = None, depth_of=None,
+                     intrinsics: Intrinsics | None = None, confidence=None, progress=None):
     """One row per cloud row (frame, bone): success (the confidence test), thesis_success,
     inlier_ratio, the evidence (violation_ratio, consistent_ratio, tested_pixels, rival_ratio), rmse_mm,
     T_cam_model (16 floats, row-major), seconds, points, mode (global | tracked | none), reason,
     and, when ``truth`` ({(frame_index, bone): T_cam_model}) is given, the true rotation (deg) and
-    translation (mm, at the cloud's centroid) error. ``depth_of(frame_index)``: the frame's depth (mm) aligned to
+    translation (mm, at the bone's knee centre in ``reference_points`` {bone: (3,) model frame};
+    NaN without one) error (:func:`.evaluation.pose_error`). ``depth_of(frame_index)``: the frame's depth (mm) aligned to
     ``intrinsics`` (the color camera), the free-space evidence of the test."""
     import pandas as pd
 
@@ -87,9 +101,9 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
             previous[r.bone] = reg.T_scene_model if reg.success else None
             key = (int(r.frame_index), r.bone)
             if truth is not None and key in truth:
-                G = truth[key]
-                row["true_rot_err_deg"] = rotation_error_deg(reg.T_scene_model, G)
-                row["true_trans_err_mm"] = translation_error_mm(reg.T_scene_model, G, pts.mean(axis=0))
+                ref = (reference_points or {}).get(r.bone)
+                rot, trans = pose_error(reg.T_scene_model, truth[key], ref if ref is not None else np.zeros(3))
+                row["true_rot_err_deg"], row["true_trans_err_mm"] = rot, trans if ref is not None else np.nan
         else:
             previous[r.bone] = None
         rows.append(row)

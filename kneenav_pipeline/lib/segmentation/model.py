@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -138,3 +139,14 @@ def load_vgg11_weights(model: UNet11, path: str | Path) -> int:
                              f"{tuple(expected[k].shape)}")
     model.encoder.load_state_dict(features)
     return len(features)
+
+
+def to_tensor(rgb: np.ndarray, size: tuple[int, int]):
+    """(H,W,3) uint8 -> (3,h,w) float tensor resized to ``size`` and ImageNet-normalised."""
+    import cv2
+    import torch
+
+    h, w = size
+    x = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    x = (x - np.array(IMAGENET_MEAN, np.float32)) / np.array(IMAGENET_STD, np.float32)
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))

@@ -14,7 +14,9 @@ import math
 import numpy as np
 
 from ..errors import InputError
-from .train import Sample, TrainConfig, evaluate, train_model
+from .config import Sample, TrainConfig
+from .predict import evaluate
+from .train import train_model
 
 
 def loso_folds(subject_of: dict[str, str]) -> list[tuple[str, list[str], list[str]]]:

@@ -19,7 +19,10 @@ from ..layout import DataLayout
 from .labels import load_label, read_manual_labels, read_mask_png
 from .metrics import iou_dice
 from .search import split_for_propagation
-from .train import Sample, TrainConfig, predict, read_rgb, train_model
+from ..images import read_rgb
+from .config import Sample, TrainConfig
+from .predict import predict
+from .train import train_model
 
 
 LABEL_COLUMNS = {"frame_index": "int64", "color_frame_number": "int64", "label_path": "str", "source": "str",

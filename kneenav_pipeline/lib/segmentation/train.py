@@ -1,4 +1,5 @@
-"""Training, prediction and checkpoints of the bone segmentation and landmark networks.
+"""Training and checkpoints of the bone segmentation and landmark networks (prediction:
+:mod:`.predict`).
 
 Two heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes, the
 thesis's, optionally with class-weighted CE) and "sigmoid" (one binary landmark channel; loss BCE +
@@ -15,61 +16,16 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    epochs: int = 4
-    learning_rate: float = 1e-4
-    dropout: float = 0.0
-    freeze_encoder: bool = False
-    decoder_filters: int = 16
-    input_size: tuple[int, int] = (256, 320)     # (H, W) px, multiples of 32
-    batch_size: int = 10
-    seed: int = 0
-    augment: bool = True
-    num_classes: int = 3
-    head: str = "softmax"                        # "softmax" (bones) | "sigmoid" (a landmark, num_classes 1)
-    roi_share: float = 0.0                       # share of training crops of the knee ROI; > 0: two-pass prediction
-    roi_margin: float = 0.35                     # ROI box growth each side, share of the bones' extent
-    class_weights: str = "none"                  # "none" | "inverse_sqrt": CE weighted by 1/sqrt(class share)
-
-    def __post_init__(self):
-        if self.head not in ("softmax", "sigmoid"):
-            raise InputError(f"head must be softmax or sigmoid, got {self.head!r}")
-        if self.class_weights not in ("none", "inverse_sqrt"):
-            raise InputError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
-        if not 0.0 <= self.roi_share <= 1.0:
-            raise InputError(f"roi_share must be in [0, 1], got {self.roi_share}")
-        h, w = self.input_size
-        if h % 32 or w % 32 or h <= 0 or w <= 0:
-            raise InputError(f"input size {self.input_size} must be positive multiples of 32")
-        object.__setattr__(self, "input_size", (int(h), int(w)))
-
-    def roi(self):
-        """The region-of-interest rule of prediction (:class:`.roi.RoiParams`), None when the model
-        segments whole frames."""
-        from .roi import RoiParams
-
-        return RoiParams(margin=self.roi_margin) if self.roi_share > 0 else None
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["input_size"] = list(self.input_size)
-        return d
-
-
-@dataclass
-class Sample:
-    image: Path                     # RGB frame (png/jpg)
-    label: Path | np.ndarray        # (H,W) uint8 mask or its PNG path
-    key: str = ""                   # "session/frame_index", for reports
+from ..images import read_rgb
+from .config import Sample, TrainConfig
+from .labels import load_label
+from .predict import evaluate
 
 
 @dataclass
@@ -88,21 +44,6 @@ def resolve_device(device: str = "auto") -> str:
     if device == "cuda" and not torch.cuda.is_available():
         raise InputError("device cuda requested but torch sees no GPU")
     return device
-
-
-def read_rgb(path: Path) -> np.ndarray:
-    import cv2
-
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError(f"frame {path} cannot be read as an image")
-    return np.ascontiguousarray(bgr[..., ::-1])
-
-
-def _label_array(label) -> np.ndarray:
-    from .labels import load_label
-
-    return load_label(label)
 
 
 def fingerprint(samples: list[Sample]) -> str:
@@ -137,20 +78,10 @@ def _augmenter(cfg: TrainConfig):
     ], seed=cfg.seed)
 
 
-def to_tensor(rgb: np.ndarray, size: tuple[int, int]):
-    """(H,W,3) uint8 -> (3,h,w) float tensor resized to ``size`` and ImageNet-normalised."""
-    import cv2
-    import torch
+class TrainingDataset:
+    """The training samples as (image tensor, label tensor) pairs at the input size: ROI crops (a
+    ``roi_share`` of them), then augmentation when ``augment`` (image and label moved together)."""
 
-    from .model import IMAGENET_MEAN, IMAGENET_STD
-
-    h, w = size
-    x = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    x = (x - np.array(IMAGENET_MEAN, np.float32)) / np.array(IMAGENET_STD, np.float32)
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
-
-
-class _Dataset:
     def __init__(self, samples: list[Sample], cfg: TrainConfig, augment: bool):
         self.samples, self.cfg = samples, cfg
         self.aug = _augmenter(cfg) if augment else None
@@ -180,7 +111,7 @@ class _Dataset:
         import torch
 
         s = self.samples[i]
-        rgb, label = read_rgb(s.image), _label_array(s.label)
+        rgb, label = read_rgb(s.image), load_label(s.label)
         if label.shape != rgb.shape[:2]:
             label = cv2.resize(label, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
         rgb, label = self._crop(rgb, label)
@@ -194,6 +125,8 @@ class _Dataset:
         if self.aug is not None:
             out = self.aug(image=rgb, mask=label)
             rgb, label = out["image"], out["mask"]
+        from .model import to_tensor
+
         return to_tensor(rgb, (h, w)), torch.from_numpy(label.astype(np.int64))
 
 
@@ -272,7 +205,7 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
         log("warning: freeze_encoder with no vgg11_weights keeps a randomly initialised encoder frozen")
     model = build_model(cfg, vgg11_weights).to(dev)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate)
-    ds = _Dataset(train, cfg, augment=cfg.augment)
+    ds = TrainingDataset(train, cfg, augment=cfg.augment)
     gen = torch.Generator().manual_seed(cfg.seed)
     loader = torch.utils.data.DataLoader(ds, batch_size=min(cfg.batch_size, len(ds)), shuffle=True,
                                          generator=gen, num_workers=0, drop_last=False)
@@ -296,92 +229,6 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
         result.history.append(entry)
     result.seconds = time.perf_counter() - t_start
     return result
-
-
-def _probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[int, int], dev,
-                            batch_size: int) -> list[np.ndarray]:
-    """One pass of the network: (C,H,W) probabilities resized back to each image (bilinear)."""
-    import cv2
-    import torch
-
-    out = []
-    with torch.inference_mode():
-        for i in range(0, len(images), batch_size):
-            chunk = images[i: i + batch_size]
-            x = torch.stack([to_tensor(im, input_size) for im in chunk]).to(dev)
-            prob = model.probabilities(model(x)).float().cpu().numpy()
-            for im, p in zip(chunk, prob):
-                h, w = im.shape[:2]
-                out.append(np.stack([cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR) for c in p]))
-    return out
-
-
-def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int, int], *,
-                          device: str | None = None, batch_size: int = 8, roi=None,
-                          boxes: list | None = None) -> list[np.ndarray]:
-    """(C,H,W) float32 probabilities for RGB frames, resized back to each frame's size (bilinear).
-
-    With ``roi`` (:class:`.roi.RoiParams`, a softmax model) each frame is segmented whole, then
-    the box around the bones found is segmented at the input size and pasted back, ``roi.passes``
-    times (each box around the previous pass's bones). ``boxes`` (one per image, a
-    ``(x0, y0, x1, y1)`` or None) replace the first pass's boxes where given: the region of
-    interest known from elsewhere (a neighbouring frame's label)."""
-    from .roi import paste_probabilities, probability_box
-
-    dev = device or next(model.parameters()).device
-    model.eval()
-    coarse = _probabilities_at_input(model, images, input_size, dev, batch_size)
-    if roi is None:
-        return coarse
-    h, w = input_size
-    given = boxes
-    for n in range(roi.passes):
-        boxes = [given[k] if n == 0 and given is not None and given[k] is not None
-                 else probability_box(p, w / h, roi) for k, p in enumerate(coarse)]
-        todo = [k for k, b in enumerate(boxes)
-                if b is not None and b != (0, 0, images[k].shape[1], images[k].shape[0])]
-        crops = [images[k][boxes[k][1]:boxes[k][3], boxes[k][0]:boxes[k][2]] for k in todo]
-        for k, fine in zip(todo, _probabilities_at_input(model, crops, input_size, dev, batch_size)):
-            coarse[k] = paste_probabilities(coarse[k], fine, boxes[k])
-    return coarse
-
-
-def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, device: str | None = None,
-            batch_size: int = 8, roi=None, boxes: list | None = None) -> list[np.ndarray]:
-    """(H,W) uint8 class masks for RGB frames (softmax head: argmax of the resized probabilities,
-    smoother borders than resizing labels; sigmoid head: probability >= 0.5); ``roi`` as in
-    :func:`predict_probabilities`."""
-    probs = predict_probabilities(model, images, input_size, device=device, batch_size=batch_size, roi=roi,
-                                  boxes=boxes)
-    if getattr(model, "head", "softmax") == "sigmoid":
-        return [(p[0] >= 0.5).astype(np.uint8) for p in probs]
-    return [p.argmax(0).astype(np.uint8) for p in probs]
-
-
-def evaluate(model, samples: list[Sample], cfg: TrainConfig, device=None) -> dict:
-    """Median IoU / Dice per bone over ``samples`` (metrics convention of :mod:`.metrics`); for a
-    sigmoid (landmark) model the same over the landmark channel, as ``landmark_*``."""
-    import pandas as pd
-
-    from .metrics import iou_dice, metric_rows
-
-    imgs = [read_rgb(s.image) for s in samples]
-    preds = predict(model, imgs, cfg.input_size, device=device, roi=cfg.roi())
-    if cfg.head == "sigmoid":
-        scores = np.array([iou_dice(p, _label_array(s.label), classes=(1,))[1] for p, s in zip(preds, samples)])
-        ok = ~np.isnan(scores[:, 0]) if len(scores) else np.zeros(0, bool)
-        iou = float(np.median(scores[ok, 0])) if ok.any() else float("nan")
-        return {"landmark_iou_median": iou, "landmark_dice_median": float(np.median(scores[ok, 1])) if ok.any()
-                else float("nan"), "bone_iou_mean": iou}
-    rows = pd.DataFrame(metric_rows(preds, [_label_array(s.label) for s in samples], range(len(samples))))
-    out = {}
-    for bone in ("femur", "tibia"):
-        sel = rows[rows["bone"] == bone]
-        out[f"{bone}_iou_median"] = float(sel["iou"].median()) if sel["iou"].notna().any() else float("nan")
-        out[f"{bone}_dice_median"] = float(sel["dice"].median()) if sel["dice"].notna().any() else float("nan")
-    vals = [v for k, v in out.items() if k.endswith("iou_median") and not np.isnan(v)]
-    out["bone_iou_mean"] = float(np.mean(vals)) if vals else float("nan")
-    return out
 
 
 def save_checkpoint(folder: Path, model, cfg: TrainConfig, *, metrics: dict, data_fingerprint: str,

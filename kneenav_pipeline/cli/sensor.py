@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .lib.errors import KneeNavError
+from ..lib.errors import KneeNavError
 
 
 def add_parsers(sub, common) -> None:
@@ -20,8 +20,8 @@ def add_parsers(sub, common) -> None:
 
 
 def cmd_sensor_quality(args) -> int:
-    from .lib.atomic import write_text_atomic
-    from .lib.depth_quality import recording_depth_quality
+    from ..lib.atomic import write_text_atomic
+    from ..lib.depth_quality import recording_depth_quality
 
     try:
         res = recording_depth_quality(Path(args.recording), roi=args.roi, true_distance_mm=args.distance_mm,

@@ -43,14 +43,14 @@ def format_scores(scores) -> str:
 
 
 def cmd_bop(args: argparse.Namespace) -> int:
-    from .lib.bop.dataset import BopDataset
-    from .lib.bop.evaluate import evaluate
-    from .lib.bop.pipeline import run_bop
-    from .lib.bop.results import write_results_csv
+    from ..lib.bop.dataset import BopDataset
+    from ..lib.bop.evaluate import evaluate
+    from ..lib.bop.pipeline import run_bop
+    from ..lib.bop.results import write_results_csv
 
     out = Path(args.out)
     model = Path(args.model) if args.model else out.with_suffix(".masknet")
-    from .lib.bop.pipeline import DEFAULT_BACKGROUNDS
+    from ..lib.bop.pipeline import DEFAULT_BACKGROUNDS
 
     estimates, quality = run_bop(args.dataset, args.masks, args.method, model_dir=model,
                                  train_images=args.train_images, epochs=args.epochs, input_size=args.input_size,
@@ -65,9 +65,9 @@ def cmd_bop(args: argparse.Namespace) -> int:
 
 
 def cmd_bop_eval(args: argparse.Namespace) -> int:
-    from .lib.bop.dataset import BopDataset
-    from .lib.bop.evaluate import evaluate
-    from .lib.bop.results import read_results_csv
+    from ..lib.bop.dataset import BopDataset
+    from ..lib.bop.evaluate import evaluate
+    from ..lib.bop.results import read_results_csv
 
     print(format_scores(evaluate(BopDataset(args.dataset), read_results_csv(args.results), targets=args.targets)))
     return 0

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..lib.errors import KneeNavError
-from ..lib.layout import DataLayout, ensure_instance_config
+from ..defs.instance import ensure_instance_config
+from ..lib.layout import DataLayout
 
 
 @dataclass(frozen=True)

@@ -9,21 +9,14 @@ from pathlib import Path
 from ..lib.layout import DataLayout, resolve_data_root
 
 
-def built_asset_keys() -> list[str]:
-    """Every asset key, in topological order."""
-    from ..defs.runner import toposorted_asset_keys
-
-    return list(toposorted_asset_keys())
-
-
 def run_demo(args) -> int:
     from tqdm import tqdm
 
-    from ..cli import run_materialize
+    from .verbs import run_materialize
     from ..config import load_stage_params
-    from ..defs.runner import use_data_root
+    from .runner import toposorted_asset_keys, use_data_root
     from ..lib.results import build_result_table, format_result_table, write_result_json
-    from .cohort import simulate_cohort
+    from ..sim.cohort import simulate_cohort
 
     t0 = time.perf_counter()
     root = resolve_data_root(getattr(args, "data", None) or Path("data") / "demo")
@@ -36,11 +29,8 @@ def run_demo(args) -> int:
                         progress_factory=lambda s, n: tqdm(total=n, desc=f"simulate {s}", unit="frame"))
     else:
         print(f"using the {len(layout.session_keys())} sessions already in {root}")
-    keys = built_asset_keys()
-    if keys:
-        run_materialize(DataLayout(root), keys, layout.session_keys(), "demo", debug=getattr(args, "debug", False))
-    else:
-        print("no pipeline stage is built yet beyond the simulator: nothing to materialize")
+    keys = list(toposorted_asset_keys())
+    run_materialize(DataLayout(root), keys, layout.session_keys(), "demo", debug=getattr(args, "debug", False))
     table = build_result_table(DataLayout(root))
     table["seconds"] = round(time.perf_counter() - t0, 1)
     table["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)

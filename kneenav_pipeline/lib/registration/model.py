@@ -1,0 +1,185 @@
+"""The model side of registration: surface samples, the hashed pair table, the mesh's ray-casting
+scene (exact point-to-mesh distances, rendered depth), built once per mesh and parameters.
+
+All in the model frame, mm. :class:`ModelCache` owns the prepared models of a process.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..errors import InputError
+from . import pairs as P
+from .params import RegistrationParams
+
+
+@dataclass
+class PreparedModel:
+    """``points``/``normals``: (N,3) samples about ``model_spacing_mm`` apart with outward normals
+    (the search and ICP use them); ``table``: their hashed pairs; ``dense_tree``: a cKDTree on 1 mm
+    samples (fast approximate distances for hypothesis scoring); ``raycaster``: the mesh's Open3D
+    RaycastingScene (exact distances, rendering); ``bbox``: (8,3) bounding-box corners."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    table: P.PairTable
+    dense_tree: object
+    mesh: object
+    raycaster: object
+    bbox: np.ndarray
+
+    def surface_distance_mm(self, T_scene_model: np.ndarray, scene_points_mm: np.ndarray) -> np.ndarray:
+        """(N,) exact distance (mm) of each scene point (camera frame) to the posed mesh surface."""
+        import open3d as o3d
+
+        inv = np.linalg.inv(T_scene_model)
+        local = np.asarray(scene_points_mm, float) @ inv[:3, :3].T + inv[:3, 3]
+        if not len(local):
+            return np.zeros(0)
+        return self.raycaster.compute_distance(o3d.core.Tensor(local.astype(np.float32))).numpy().astype(float)
+
+    def inlier_stats(self, T_scene_model: np.ndarray, scene_points_mm: np.ndarray,
+                     threshold_mm: float) -> tuple[float, float]:
+        """(inlier ratio, RMSE of the inliers in mm): scene points within ``threshold_mm`` of the
+        posed surface, by the exact point-to-mesh distance (RMSE inf without inliers)."""
+        d = self.surface_distance_mm(T_scene_model, scene_points_mm)
+        inl = d <= threshold_mm
+        if not len(d):
+            return 0.0, float("inf")
+        return float(inl.mean()), float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
+
+
+def as_mesh(model_mesh):
+    """A trimesh.Trimesh from a mesh or a mesh file path (mm)."""
+    import trimesh
+
+    if isinstance(model_mesh, trimesh.Trimesh):
+        return model_mesh
+    path = Path(model_mesh)
+    if not path.is_file():
+        raise InputError(f"model mesh {path} does not exist")
+    return trimesh.load(path, force="mesh")
+
+
+def sample_surface(mesh, spacing_mm: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(points, outward face normals), (N,3) each, about ``spacing_mm`` apart over the surface
+    (dense random samples thinned on a voxel grid)."""
+    import trimesh
+
+    n = int(np.clip(4 * mesh.area / (spacing_mm ** 2), 2000, 400_000))
+    pts, faces = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    cell = np.floor(np.asarray(pts) / spacing_mm).astype(np.int64)
+    _, first = np.unique(cell, axis=0, return_index=True)
+    first = np.sort(first)
+    return np.asarray(pts, float)[first], np.asarray(mesh.face_normals[faces[first]], float)
+
+
+def mesh_raycaster(vertices: np.ndarray, faces: np.ndarray):
+    """An Open3D RaycastingScene of a mesh (model frame, mm); build once per mesh."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    return scene
+
+
+def bbox_corners(mesh) -> np.ndarray:
+    """(8,3) corners of a mesh's axis-aligned bounding box (its frame)."""
+    b = np.asarray(mesh.bounds, float)
+    return np.array([[x, y, z] for x in b[:, 0] for y in b[:, 1] for z in b[:, 2]])
+
+
+def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model: np.ndarray,
+                max_incidence_deg: float = 90.0, with_normals: bool = False):
+    """(H,W) z-depth (mm; 0 = no model) of the posed model seen from the camera: rays through the
+    pixels of the model's projected bounding box cast on the mesh. ``bbox_model``: (8,3) corners.
+    Pixels where the surface is seen more obliquely than ``max_incidence_deg`` are left 0. With
+    ``with_normals``: (depth, (H,W,3) unit surface normals in the camera frame, 0 off the model)."""
+    import open3d as o3d
+
+    H, W = intr.height, intr.width
+    out = np.zeros((H, W), np.float32)
+    normals_cam = np.zeros((H, W, 3), np.float32)
+
+    def result():
+        return (out, normals_cam) if with_normals else out
+
+    c = bbox_model @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
+    if (c[:, 2] <= 1.0).any():
+        c = c[c[:, 2] > 1.0]
+        if not len(c):
+            return result()
+        u0, v0, u1, v1 = 0, 0, W - 1, H - 1
+    else:
+        uv = intr.project(c)
+        u0, v0 = np.maximum(np.floor(uv.min(0)).astype(int), 0)
+        u1, v1 = np.minimum(np.ceil(uv.max(0)).astype(int), [W - 1, H - 1])
+    if u1 < u0 or v1 < v0:
+        return result()
+    u, v = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
+    rays = np.stack([(u - intr.ppx) / intr.fx, (v - intr.ppy) / intr.fy, np.ones_like(u)], -1)
+    T_model_cam = np.linalg.inv(T_cam_model)
+    d = rays @ T_model_cam[:3, :3].T
+    o = np.broadcast_to(T_model_cam[:3, 3], d.shape)
+    hit = raycaster.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))
+    t = hit["t_hit"].numpy()
+    ok = np.isfinite(t)
+    if max_incidence_deg < 90.0 or with_normals:
+        n = hit["primitive_normals"].numpy()
+        cos = np.abs(np.einsum("...i,...i->...", n, d)) / np.linalg.norm(d, axis=-1)
+        ok &= cos >= np.cos(np.radians(max_incidence_deg))
+        if with_normals:        # the mesh's normals are in the model frame
+            normals_cam[v0:v1 + 1, u0:u1 + 1] = np.where(ok[..., None], n @ T_cam_model[:3, :3].T, 0.0)
+    out[v0:v1 + 1, u0:u1 + 1] = np.where(ok, t, 0.0)    # rays have z = 1: t is the depth
+    return result()
+
+
+def mesh_digest(mesh) -> str:
+    """SHA-1 of a mesh's vertices and faces (its identity in the cache)."""
+    return hashlib.sha1(np.ascontiguousarray(mesh.vertices, np.float64).tobytes()
+                        + np.ascontiguousarray(mesh.faces, np.int64).tobytes()).hexdigest()
+
+
+class ModelCache:
+    """Prepared models by (mesh digest, spacing, band, seed), the oldest dropped past ``capacity``
+    (16 holds the 8 objects of a BOP scene, or many sessions' bones)."""
+
+    def __init__(self, capacity: int = 16):
+        self.capacity = capacity
+        self._models: OrderedDict[tuple, PreparedModel] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._models)
+
+    def clear(self) -> None:
+        self._models.clear()
+
+    def get(self, model_mesh, params: RegistrationParams) -> PreparedModel:
+        from scipy.spatial import cKDTree
+
+        mesh = as_mesh(model_mesh)
+        key = (mesh_digest(mesh), params.model_spacing_mm, tuple(params.band_mm), params.seed)
+        if key not in self._models:
+            pts, nrm = sample_surface(mesh, params.model_spacing_mm, params.seed)
+            table = P.build_pair_table(pts, nrm, tuple(params.band_mm))
+            dense, _ = sample_surface(mesh, 1.0, params.seed + 1)
+            if len(self._models) >= self.capacity:
+                self._models.popitem(last=False)
+            self._models[key] = PreparedModel(pts, nrm, table, cKDTree(dense), mesh,
+                                              mesh_raycaster(mesh.vertices, mesh.faces), bbox_corners(mesh))
+        return self._models[key]
+
+
+MODELS = ModelCache()
+
+
+def prepare_model(model_mesh, params: RegistrationParams = RegistrationParams()) -> PreparedModel:
+    """The model side (samples, hashed pair table, dense KD-tree, ray-casting scene), built once per
+    mesh and parameters and kept in the process's :data:`MODELS` cache."""
+    return MODELS.get(model_mesh, params)

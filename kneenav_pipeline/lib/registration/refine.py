@@ -1,0 +1,62 @@
+"""Refinement: robust point-to-plane ICP, and a second one with the depth image's points on the
+posed model's visible surface (the bone seen beyond the segmentation mask). Camera frame, mm."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..pointcloud import depth_at
+from .model import PreparedModel, model_depth
+from .params import RegistrationParams
+from .scene import prepare_scene
+
+
+def icp(scene_pts: np.ndarray, model: PreparedModel, T0: np.ndarray, prm: RegistrationParams) -> np.ndarray:
+    """T_scene_model after robust point-to-plane ICP from ``T0`` (Open3D; Tukey loss, k = 2
+    ``prm.sensor_sigma_mm``; correspondences within 4 x the inlier threshold). The scene is
+    registered to the model samples (their normals are exact), and the result inverted."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene_pts))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
+    tgt.normals = o3d.utility.Vector3dVector(model.normals)
+    loss = reg.TukeyLoss(k=2.0 * prm.sensor_sigma_mm)
+    res = reg.registration_icp(src, tgt, 4.0 * prm.inlier_threshold_mm, np.linalg.inv(T0),
+                               reg.TransformationEstimationPointToPlane(loss),
+                               reg.ICPConvergenceCriteria(max_iteration=prm.icp_iterations))
+    return np.linalg.inv(np.asarray(res.transformation))
+
+
+def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndarray, depth_mm: np.ndarray,
+                         intr: Intrinsics, *, delta_mm: float = 4.0, margin_px: int = 3,
+                         max_incidence_deg: float = 70.0) -> np.ndarray:
+    """(N,3) camera-frame points of the depth image that lie on the posed model's visible surface
+    (within ``delta_mm`` of it, away from its silhouette and grazing parts): the bone the sensor
+    sees beyond the segmentation mask, for a refinement that the mask's extent does not limit."""
+    import cv2
+
+    zm = model_depth(raycaster, T_cam_model, intr, bbox_model, max_incidence_deg)
+    if margin_px:
+        k = 2 * margin_px + 1
+        zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
+    v, u = np.nonzero(zm > 0)
+    z = depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
+    ok = np.isfinite(z) & (np.abs(z - zm[v, u]) <= delta_mm)
+    u, v, z = u[ok], v[ok], z[ok]
+    return np.stack([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z], axis=1)
+
+
+def refine_with_depth(T: np.ndarray, scene_points: np.ndarray, model: PreparedModel, depth_mm: np.ndarray,
+                      intr: Intrinsics, prm: RegistrationParams, iterations: int = 2) -> np.ndarray:
+    """Robust ICP again, on the segmented points plus the depth-image points that lie on the posed
+    model's visible surface (:func:`depth_support_points`): a small or leaky mask no longer limits
+    how much of the exposed bone constrains the pose."""
+    for _ in range(iterations):
+        extra = depth_support_points(T, model.raycaster, model.bbox, depth_mm, intr)
+        if len(extra) < 50:
+            break
+        both, _ = prepare_scene(np.concatenate([scene_points, extra]), None, prm.voxel_mm)
+        T = icp(both, model, T, prm)
+    return T

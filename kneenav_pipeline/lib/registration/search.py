@@ -1,0 +1,73 @@
+"""The global search: the 2 point+normal-sets method (Raposo & Barreto 2017).
+
+Scene bases are drawn in the model table's length band, their invariants looked up in the hashed
+model pairs (:mod:`.pairs`), a closed-form pose per match; hypotheses are scored on a fixed random
+subset of the scene points (the fraction within 2 x the inlier threshold of the model's dense
+samples), first on 30 points for every hypothesis, then on the whole subset for the best 300; the
+best ``refine_top`` distinct ones (5 mm apart) go on to refinement. Camera frame, mm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import pairs as P
+from .model import PreparedModel
+from .params import RegistrationParams
+
+
+def hypothesis_scores(T: np.ndarray, scene_pts: np.ndarray, tree, threshold_mm: float, chunk: int = 2048) -> np.ndarray:
+    """(N,) fraction of ``scene_pts`` within ``threshold_mm`` of the model samples in ``tree`` for
+    each of the (N,4,4) T_scene_model (nearest-sample distance: a score, not the reported ratio)."""
+    inv_R = np.transpose(T[:, :3, :3], (0, 2, 1))
+    inv_t = -np.einsum("nij,nj->ni", inv_R, T[:, :3, 3])
+    out = np.empty(len(T))
+    for s in range(0, len(T), chunk):
+        local = np.einsum("nij,mj->nmi", inv_R[s:s + chunk], scene_pts) + inv_t[s:s + chunk, None, :]
+        d, _ = tree.query(local.reshape(-1, 3), distance_upper_bound=threshold_mm)
+        out[s:s + chunk] = np.isfinite(d).reshape(len(local), -1).mean(axis=1)
+    return out
+
+
+def global_hypotheses(scene_pts: np.ndarray, scene_nrm: np.ndarray, model: PreparedModel,
+                      prm: RegistrationParams, rng: np.random.Generator) -> list[np.ndarray]:
+    """The best distinct T_scene_model hypotheses (at most ``prm.refine_top``) for the voxelized
+    scene (``scene_pts``, ``scene_nrm``: (N,3)); [] when no base finds a matching model pair."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(scene_pts)
+    n = len(scene_pts)
+    first = rng.integers(0, n, prm.bases * 3)
+    nb = tree.query_ball_point(scene_pts[first], prm.band_mm[1])
+    b1, b2 = [], []
+    for i, cand in zip(first, nb):
+        cand = np.asarray(cand)
+        if len(cand) == 0:
+            continue
+        cand = cand[np.linalg.norm(scene_pts[cand] - scene_pts[i], axis=1) >= prm.band_mm[0]]
+        if len(cand):
+            b1.append(i)
+            b2.append(int(rng.choice(cand)))
+        if len(b1) >= prm.bases:
+            break
+    if not b1:
+        return []
+    b1, b2 = np.array(b1), np.array(b2)
+    L, t1, t2, phi, ok = P.invariants(scene_pts[b1], scene_nrm[b1], scene_pts[b2], scene_nrm[b2])
+    b1, b2 = b1[ok], b2[ok]
+    k, mi, mj = P.lookup(model.table, L[ok], t1[ok], t2[ok], phi[ok], prm.max_hits_per_base, rng)
+    if len(k) == 0:
+        return []
+    T = P.poses_from_matches(scene_pts[b1[k]], scene_nrm[b1[k]], scene_pts[b2[k]], scene_nrm[b2[k]],
+                             model.points[mi], model.normals[mi], model.points[mj], model.normals[mj])
+    sub = scene_pts[rng.choice(n, min(n, prm.score_points), replace=False)]
+    coarse = hypothesis_scores(T, sub[:30], model.dense_tree, 2 * prm.inlier_threshold_mm)
+    T = T[np.argsort(-coarse)[:300]]
+    scores = hypothesis_scores(T, sub, model.dense_tree, 2 * prm.inlier_threshold_mm)
+    picked = []
+    for idx in np.argsort(-scores):
+        if len(picked) >= prm.refine_top:
+            break
+        if all(np.linalg.norm(T[idx][:3, 3] - T[j][:3, 3]) > 5 for j in picked):
+            picked.append(idx)
+    return [T[i] for i in picked]

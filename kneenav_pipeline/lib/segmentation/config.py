@@ -1,0 +1,59 @@
+"""The training configuration of a segmentation (or landmark) network, and a training sample."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 4
+    learning_rate: float = 1e-4
+    dropout: float = 0.0
+    freeze_encoder: bool = False
+    decoder_filters: int = 16
+    input_size: tuple[int, int] = (256, 320)     # (H, W) px, multiples of 32
+    batch_size: int = 10
+    seed: int = 0
+    augment: bool = True
+    num_classes: int = 3
+    head: str = "softmax"                        # "softmax" (bones) | "sigmoid" (a landmark, num_classes 1)
+    roi_share: float = 0.0                       # share of training crops of the knee ROI; > 0: two-pass prediction
+    roi_margin: float = 0.35                     # ROI box growth each side, share of the bones' extent
+    class_weights: str = "none"                  # "none" | "inverse_sqrt": CE weighted by 1/sqrt(class share)
+
+    def __post_init__(self):
+        if self.head not in ("softmax", "sigmoid"):
+            raise InputError(f"head must be softmax or sigmoid, got {self.head!r}")
+        if self.class_weights not in ("none", "inverse_sqrt"):
+            raise InputError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
+        if not 0.0 <= self.roi_share <= 1.0:
+            raise InputError(f"roi_share must be in [0, 1], got {self.roi_share}")
+        h, w = self.input_size
+        if h % 32 or w % 32 or h <= 0 or w <= 0:
+            raise InputError(f"input size {self.input_size} must be positive multiples of 32")
+        object.__setattr__(self, "input_size", (int(h), int(w)))
+
+    def roi(self):
+        """The region-of-interest rule of prediction (:class:`.roi.RoiParams`), None when the model
+        segments whole frames."""
+        from .roi import RoiParams
+
+        return RoiParams(margin=self.roi_margin) if self.roi_share > 0 else None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["input_size"] = list(self.input_size)
+        return d
+
+
+@dataclass
+class Sample:
+    image: Path                     # RGB frame (png/jpg)
+    label: Path | np.ndarray        # (H,W) uint8 mask or its PNG path
+    key: str = ""                   # "session/frame_index", for reports
