@@ -134,6 +134,30 @@ def _marker_accuracy(root: Path, session: str, recording: Path) -> list[dict]:
     return rows
 
 
+SIMULATE_PRESETS = (("ci", 1.0), ("demo", 3.0), ("full", 2.0))     # (preset, seconds): the README's table
+
+
+def simulate_cost(work: Path, progress=print) -> list[dict]:
+    """`kneenav simulate --subjects 1 --preset P --seconds S --seed 1` in a fresh process per
+    preset: wall time, that process's peak RSS (os.wait4) and the recording's size; one run each."""
+    rows = []
+    for preset, seconds in SIMULATE_PRESETS:
+        progress(f"simulate cost: {preset} preset, {seconds:g} s")
+        out = work / f"sim_{preset}"
+        t = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "kneenav_pipeline", "simulate", "--out", str(out), "--subjects", "1",
+                                 "--preset", preset, "--seconds", str(seconds), "--seed", "1"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t
+        if os.waitstatus_to_exitcode(status) != 0:
+            raise RuntimeError(f"kneenav simulate --preset {preset} failed")
+        bag = next((out / "raw").glob("*.bag"))
+        rows.append({"preset": preset, "seconds simulated": seconds, "wall time (s)": round(wall, 1),
+                     "peak RSS (GB)": round(usage.ru_maxrss / 1024 ** 2, 2), "recording (MB)": round(bag.stat().st_size / 1e6, 1)})
+    return rows
+
+
 def _spread(v: list[float]) -> str:
     return f"{np.median(v):.2f} ({np.percentile(v, 25):.2f}-{np.percentile(v, 75):.2f})"
 
@@ -174,6 +198,7 @@ def run(seconds: float = 3.0, repeats: int = 5, long_factor: int = 10, results: 
                              f"{long_path.stat().st_size / 1e6:.0f} MB)", **_peak_rss(long_path, work / "mem_long")}]
         progress("marker poses against ground truth")
         markers = _marker_accuracy(work / "data", row["session"], rec_path)
+        sim_cost = simulate_cost(work, progress)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -210,6 +235,13 @@ def run(seconds: float = 3.0, repeats: int = 5, long_factor: int = 10, results: 
         "### Marker poses against the simulator's ground truth (every 30 fps frame)",
         "",
         pd.DataFrame(markers).to_markdown(index=False, floatfmt=".2f"),
+        "",
+        "### The simulator's cost per preset (one session, one run each)",
+        "",
+        "`kneenav simulate --out DIR --subjects 1 --preset P --seconds S --seed 1` in a fresh process: wall time, "
+        "its peak RSS, the `.bag` it writes. The time includes building the subject's procedural bones and tissue.",
+        "",
+        pd.DataFrame(sim_cost).to_markdown(index=False),
         "",
     ])
     write_section(results, "ingest", md)

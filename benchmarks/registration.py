@@ -30,7 +30,10 @@ RESULTS = REPO / "benchmarks" / "RESULTS.md"
 SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
 
 
-def _clouds(n_per_bone: int, seed: int, sensor_model: str = "d435"):
+def partial_views(n_per_bone: int, seed: int, sensor_model: str = "d435") -> list[tuple]:
+    """(bone model name, mesh (mm), view (``sim.views.render_view``), knee centre (model frame))
+    per view: ``n_per_bone`` views of each procedural bone and of up to 3 real meshes, the camera
+    300-500 mm from the knee centre in the bone's front hemisphere (its anatomical frame)."""
     import trimesh
 
     from kneenav_pipeline.sim.bones import procedural_femur, procedural_tibia
@@ -42,7 +45,7 @@ def _clouds(n_per_bone: int, seed: int, sensor_model: str = "d435"):
     intr = Intrinsics.from_hfov(848, 480, 87)
     bones = [("procedural femur", procedural_femur(np.random.default_rng(seed))),
              ("procedural tibia", procedural_tibia(np.random.default_rng(seed + 1)))]
-    meshes = [(name, trimesh.Trimesh(b.vertices, b.faces), b.landmarks[REFERENCE_LANDMARK]) for name, b in bones]
+    models = list(bones)
     if SHARED_BONES.is_dir():
         from kneenav_pipeline.sim.bones import load_real_bone
 
@@ -51,25 +54,24 @@ def _clouds(n_per_bone: int, seed: int, sensor_model: str = "d435"):
         for p in knee_bones[:3]:
             bone = "femur" if "femur" in p.stem.lower() else "tibia"
             side = "left" if p.stem.endswith("_L") else "right"
+            frame = "OpenSim" if p.parent.name.startswith("jam_") else "LPS"      # ../shared/data/README.md
             try:
-                real = load_real_bone(p, bone, side)
+                real = load_real_bone(p, bone, side, ct_frame=frame)
             except Exception:  # noqa: BLE001  (a mesh that is not a bone is simply not used)
                 continue
-            meshes.append((f"real {p.stem}", trimesh.Trimesh(real.vertices, real.faces),
-                           real.landmarks[REFERENCE_LANDMARK]))
+            models.append((f"real {p.stem}", real))
     out = []
-    for name, mesh, knee_centre in meshes:
-        V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-        # look at the knee end: the 80 mm of the bone nearest its top or bottom, by z extent
-        zc = V[:, 2]
-        end = V[zc < zc.min() + 80] if "tibia" not in name else V[zc > zc.max() - 80]
+    for name, b in models:
+        V, F = np.asarray(b.vertices), np.asarray(b.faces)
+        mesh, knee_centre = trimesh.Trimesh(V, F), np.asarray(b.landmarks[REFERENCE_LANDMARK])
+        R_model_anat = np.linalg.inv(b.T_anat_model)[:3, :3]
         for _ in range(n_per_bone):
             z, leaks = rng.uniform(300, 500), rng.uniform(0.1, 0.3)
             view_dir, view_seed = rng.normal(size=3), int(rng.integers(1 << 31))
-            view_dir[1] = abs(view_dir[1]) + 0.5           # the front hemisphere, as render_view draws it
+            view_dir[1] = abs(view_dir[1]) + 0.5           # the front (anterior, +y) hemisphere of the knee
             view = render_view(V, F, np.random.default_rng(view_seed), distance_mm=z, intr=intr,
-                               sensor_model=sensor_model, outlier_fraction=leaks, view_dir=view_dir,
-                               target_mm=end.mean(axis=0))
+                               sensor_model=sensor_model, outlier_fraction=leaks, view_dir=R_model_anat @ view_dir,
+                               target_mm=knee_centre)
             out.append((name, mesh, view, knee_centre))
     return out
 
@@ -264,7 +266,7 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
     tib = tibia_exposure_rows(max(2, repeats), 6, progress=progress)
     tib.to_csv(Path(results).parent / "registration_tibia_exposures.csv", index=False)
     prm = RegistrationParams()
-    clouds = [(sensor, *c) for sensor in ("d435", "ideal") for c in _clouds(repeats, seed=0, sensor_model=sensor)]
+    clouds = [(sensor, *c) for sensor in ("d435", "ideal") for c in partial_views(repeats, seed=0, sensor_model=sensor)]
     rows = []
     for k, (sensor, name, mesh, view, knee_centre) in enumerate(clouds):
         progress(f"cloud {k + 1}/{len(clouds)} ({sensor} sensor, {name}, {len(view.points_mm)} points)")

@@ -102,12 +102,18 @@ def graph() -> dict[str, set[str]]:
     return edges
 
 
+# defs may reach into sim only for the evaluation of simulated sessions (their ground truth)
+DEFS_MAY_USE_SIM = {f"{PKG}.sim.evaluation"}
+
+
 def test_imports_follow_the_layers():
     bad = []
     for me, targets in graph().items():
         for t in targets:
             if layer(t) not in ALLOWED[layer(me)]:
                 bad.append(f"{me} imports {t} ({layer(me)} may import {sorted(ALLOWED[layer(me)])})")
+            elif layer(me) == "defs" and layer(t) == "sim" and t not in DEFS_MAY_USE_SIM:
+                bad.append(f"{me} imports {t} (defs may use only {sorted(DEFS_MAY_USE_SIM)} of sim)")
     assert not bad, "\n".join(sorted(bad))
 
 

@@ -34,3 +34,24 @@ def test_readme_result_numbers_come_from_results_md():
     numbers = {n for b in blocks for n in re.findall(r"(?<![\w.-])\d+\.\d+(?![\w.])", b)}
     missing = sorted(n for n in numbers if not re.search(rf"(?<![\d.]){re.escape(n)}(?!\d)", results))
     assert not missing, f"README numbers not in benchmarks/RESULTS.md: {missing}"
+
+
+def test_readme_full_session_hours_are_the_sum_of_the_throughput_table():
+    """The README's full-size-session estimate is the sum of the "full-size session, h" column of
+    RESULTS.md's throughput table (bench throughput writes the column, not the sum)."""
+    results = (README.parent / "benchmarks" / "RESULTS.md").read_text()
+    section = results.split("<!-- bench:throughput -->", 1)[1].split("<!-- /bench:throughput -->", 1)[0]
+    lines = [line for line in section.splitlines() if line.startswith("|")]
+    header = [c.strip() for c in lines[[i for i, line in enumerate(lines) if "full-size session, h" in line][0]].strip("|").split("|")]
+    col = header.index("full-size session, h (extrapolated)")
+    total = 0.0
+    for line in lines:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == len(header):
+            try:
+                total += float(cells[col])
+            except ValueError:
+                continue                      # the header and the separator
+    quoted = re.search(r"would take about (\d+\.\d) h", README.read_text())
+    assert quoted, "the README quotes no full-size session estimate"
+    assert float(quoted.group(1)) == round(total, 1)

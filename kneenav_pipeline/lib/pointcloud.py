@@ -49,24 +49,19 @@ def _footprint_zbuffer(footprint: np.ndarray, z: np.ndarray, width: int, height:
     return zbuf
 
 
-def _color_footprints(points_color_mm: np.ndarray, z_depth_mm: np.ndarray, depth: Intrinsics, color: Intrinsics,
-                      R_color_depth: np.ndarray) -> np.ndarray:
-    """(N,4) int x0, y0, x1, y1: the color pixels between where the corners (u - 0.5, v - 0.5) and
-    (u + 0.5, v + 0.5) of each depth pixel land at its depth, rounded as librealsense rounds them
-    (x + 0.5 truncated); unclipped, -1 where a corner is behind the color camera. The corners are
-    the point -+ half a depth pixel at its depth (``z_depth_mm`` / f), turned into the color frame:
-    exact for an undistorted depth stream, first order for a distorted one (the footprint is
-    rounded to whole pixels anyway)."""
-    half = 0.5 * z_depth_mm[:, None] * np.array([1.0 / depth.fx, 1.0 / depth.fy, 0.0])
-    half = half @ np.asarray(R_color_depth, float).T
-    ends = []
-    for corner in (points_color_mm - half, points_color_mm + half):
-        uv = np.full((len(corner), 2), np.nan)
-        front = corner[:, 2] > 1e-6
-        uv[front] = color.project(corner[front])
-        ends.append(np.floor(uv + 0.5))
-    lo, hi = np.fmin(ends[0], ends[1]), np.fmax(ends[0], ends[1])
-    out = np.stack([lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]], axis=1)
+def _color_footprints(uv: np.ndarray, z_color_mm: np.ndarray, z_depth_mm: np.ndarray, depth: Intrinsics,
+                      color: Intrinsics) -> np.ndarray:
+    """(N,4) int x0, y0, x1, y1: the color pixels a depth pixel covers, from its color pixel
+    coordinates ``uv`` (N,2) and its footprint there: a depth pixel at depth z_d seen at z_c from the
+    color camera spans (fx_c / fx_d) (z_d / z_c) color pixels across (and likewise in y), ends
+    rounded as librealsense rounds its projected corners (x + 0.5 truncated); unclipped, -1 where
+    ``uv`` is undefined. The pinhole scale (no distortion, parallel cameras) is a first-order
+    model of the corners' projection: a D435's color lens distorts by under 1 % of that scale."""
+    scale = z_depth_mm / np.where(z_color_mm > 1e-6, z_color_mm, np.nan)
+    half_x = 0.5 * (color.fx / depth.fx) * scale
+    half_y = 0.5 * (color.fy / depth.fy) * scale
+    out = np.stack([np.floor(uv[:, 0] - half_x + 0.5), np.floor(uv[:, 1] - half_y + 0.5),
+                    np.floor(uv[:, 0] + half_x + 0.5), np.floor(uv[:, 1] + half_y + 0.5)], axis=1)
     return np.where(np.isfinite(out), out, -1).astype(np.int64)
 
 
@@ -98,7 +93,7 @@ def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: In
     inside = front & (col >= 0) & (col < color.width) & (row >= 0) & (row < color.height)
     pixel = np.full(len(pts), -1, np.int64)
     pixel[inside] = row[inside].astype(np.int64) * color.width + col[inside].astype(np.int64)
-    fp = (_color_footprints(pts, z, depth, color, T_color_depth[:3, :3]) if footprints
+    fp = (_color_footprints(uv, pts[:, 2], z, depth, color) if footprints
           else np.nan_to_num(np.stack([col, row, col, row], axis=1), nan=-1).astype(np.int64))
     # the pixel itself is always covered (rounding of a footprint narrower than a pixel)
     fp[inside, 0] = np.minimum(fp[inside, 0], col[inside])

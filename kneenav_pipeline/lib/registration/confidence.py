@@ -129,12 +129,14 @@ def rasterize_depth(points_mm: np.ndarray, intr: Intrinsics) -> np.ndarray:
 
 def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, model: PreparedModel, *,
                   depth_mm: np.ndarray | None = None, intr: Intrinsics | None = None,
-                  params: ConfidenceParams = ConfidenceParams()) -> PoseEvidence:
+                  params: ConfidenceParams = ConfidenceParams(), support: float | None = None) -> PoseEvidence:
     """The evidence for one pose and the decision. ``model``: the prepared model
     (:func:`.model.prepare_model`: its ray-casting scene renders it and gives the support's exact
-    point-to-mesh distances); ``depth_mm``+``intr``: the frame's depth aligned to ``intr``."""
+    point-to-mesh distances); ``depth_mm``+``intr``: the frame's depth aligned to ``intr``;
+    ``support``: the inlier ratio at ``params.inlier_threshold_mm`` when the caller has it."""
     pts = np.asarray(scene_points_mm, float)
-    support = model.inlier_stats(T_cam_model, pts, params.inlier_threshold_mm)[0] if len(pts) else 0.0
+    if support is None:
+        support = model.inlier_stats(T_cam_model, pts, params.inlier_threshold_mm)[0] if len(pts) else 0.0
     limit = params.max_violation_ratio
     if depth_mm is None or intr is None:
         if not len(pts) or np.median(pts[:, 2]) <= 1.0:

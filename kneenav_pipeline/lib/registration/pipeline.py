@@ -107,7 +107,9 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         for mode, T0 in candidates:
             for T in refined_candidates(T0, pts, scene_pts, model, prm, depth_mm, intrinsics):
                 ratio, rmse = model.inlier_stats(T, pts, prm.inlier_threshold_mm)
-                ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intrinsics, params=conf)
+                same = conf.inlier_threshold_mm == prm.inlier_threshold_mm      # the support is that ratio
+                ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intrinsics, params=conf,
+                                   support=ratio if same else None)
                 r = Registration(T, ratio, rmse, ev.accepted, 0.0, True, mode, len(pts),
                                  thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)
                 # an accepted pose beats any refused one; among equals, the one the depth image
