@@ -7,7 +7,8 @@ drapes, tissue, the other bone) and the simulator's true pose. Hypotheses per cl
 ``bone_registrations`` accepted or refused, ``register`` without tracking, ICP from the truth
 perturbed by 5-30 deg (twice), and ICP from the truth turned 180 deg about the viewing ray, the
 bone's long axis and their normal; each refined with depth as ``register`` does. Correct: within
-3 deg and 3 mm. Each pose the free-space test accepts also faces its strongest distinct rival
+3 deg and 3 mm (translation at the bone's knee centre; one row also scores them by the translation
+at the cloud's centroid, the measure before issue 21). Each pose the free-space test accepts also faces its strongest distinct rival
 (``lib/registration/rivals.py``). Reported: precision and recall of the new test and of the thesis
 rule, and the wrong poses the new test accepts.
 """
@@ -32,7 +33,7 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
     import pandas as pd
 
     from benchmarks.confidence_hypotheses import perturbed
-    from kneenav_pipeline.lib.camera import rotation_about
+    from kneenav_pipeline.lib.camera import invert_T, rotation_about, transform_points, translation_error_mm
     from kneenav_pipeline.lib.layout import DataLayout
     from kneenav_pipeline.lib.manifest import load_manifest
     from kneenav_pipeline.lib.mesh import load_preop_meshes
@@ -96,8 +97,12 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
                     rival = (strongest_rival(T, ev, pts, scene_pts, model, prm, cparams, depth_mm=depth,
                                              intr=intr) if ev.accepted else None)
                     rot, trans = pose_error(T, G, refs[r.bone])
+                    # the measure before issue 21: at the model point under the cloud's centroid
+                    trans_centroid = translation_error_mm(T, G, transform_points(invert_T(G), centre[None])[0])
                     rows.append({"session": s, "frame": int(k), "bone": r.bone, "source": source, "rot_err_deg": rot,
                                  "trans_err_mm": trans, "correct": rot <= 3.0 and trans <= 3.0,
+                                 "trans_err_centroid_mm": trans_centroid,
+                                 "correct_by_centroid": rot <= 3.0 and trans_centroid <= 3.0,
                                  "support": ev.support, "violation_ratio": ev.violation_ratio,
                                  "consistent_ratio": ev.consistent_ratio, "tested_pixels": ev.tested_pixels,
                                  "predicted_rot_sd_deg": ev.predicted_rot_sd_deg,
@@ -138,6 +143,11 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         p, r = conf.precision_recall(acc, correct)
         table.append({"rule": rule, "hypotheses": len(df), "correct": int(correct.sum()), "accepted": int(acc.sum()),
                       "precision": p, "recall": r, "wrong accepted": int((acc & ~correct).sum())})
+    by_centroid = df["correct_by_centroid"].to_numpy()
+    p, r = conf.precision_recall(df["accepted"].to_numpy(), by_centroid)
+    table.append({"rule": "the defaults, correct by the translation at the cloud's centroid (before issue 21)",
+                  "hypotheses": len(df), "correct": int(by_centroid.sum()), "accepted": int(df["accepted"].sum()),
+                  "precision": p, "recall": r, "wrong accepted": int((df["accepted"].to_numpy() & ~by_centroid).sum())})
     stage = df[df["source"] == "bone_registrations"]
     p, r = conf.precision_recall(stage["stage_success"].astype(bool).to_numpy(), stage["correct"].to_numpy())
     table.append({"rule": "the stage's decisions (bone_registrations.success, tracked)", "hypotheses": len(stage),

@@ -69,7 +69,7 @@ def write_demo_section(results: Path, table: dict, params) -> Path:
         f"`{params.sensor.model}`); rows: the test sessions. Registration columns: `success test` and "
         "`thesis rule` are shares of the attempted frames; `accepted and < 3 deg, < 3 mm` the share whose accepted "
         "pose is within the clinical requirement (true error); true errors are medians over accepted poses, "
-        "translation at the cloud's centroid; `floor` the session's sensor-only floor (6 spread frames per "
+        "translation at the bone's knee centre; `floor` the session's sensor-only floor (6 spread frames per "
         "bone: the true visible surface under the ground-truth mask, measured by the session's sensor without tissue "
         "or occluders, registered alike) and `/ floor` the ratio of the two medians.", "",
         result_table_markdown(table), ""])

@@ -62,7 +62,7 @@ class ConfidenceParams:
     # the margin to the strongest distinct rival (:mod:`.rivals`); inf turns the check off
     max_rival_ratio: float = 0.9          # a rival with this share of the pose's confirmed pixels: ambiguous
     distinct_deg: float = 3.0             # a rival differs by more than this rotation ...
-    distinct_mm: float = 3.0              # ... or translation at the cloud's centroid
+    distinct_mm: float = 3.0              # ... or translation at the cloud's centroid (rivals: a pose difference, not an error)
     rival_perturb_deg: float = 10.0       # rival starts: the pose turned by this and by 180 deg
     max_motion_deg: float = 20.0          # tracking: rivals farther than this from the previous frame's pose ...
     max_motion_mm: float = 30.0           # ... (a hand-held camera at 10 fps) do not compete
