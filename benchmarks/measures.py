@@ -6,8 +6,8 @@
    the bone's knee centre landmark (now, ``lib.registration.evaluation.pose_error``).
 2. The z-buffer. The analytic occluder scene (``sim.occluder``: a plane behind a square at 350 mm,
    the color camera 50 mm to the side) at the demo's and the full preset's sizes: background points
-   that stay visible where the color camera sees the square, holes in the aligned depth on the
-   square, time per frame, with one color pixel per depth point (before) and with footprints (now).
+   that stay visible where the color camera sees the square, the plane's depth drawn there in the
+   aligned depth image, time per frame, with one color pixel per depth point (before) and with footprints (now).
 3. Pair invariants at +-180 deg. Oriented pairs of the bone models' own samples, their normals
    turned by 3 deg of noise: how many of the pairs within 10 deg of the seam cross it (lost by
    unwrapped bins before; matched now), and the pose error of those matches now.
@@ -77,7 +77,7 @@ def zbuffer_rows(repeats: int) -> "pd.DataFrame":
                          "color px / depth px": round(cs[0] * cs[1] / (ds[0] * ds[1]), 2),
                          "z-buffer": "footprints (now)" if footprints else "one pixel per point (before)",
                          "plane points leaking through the square": leaked_points(dc, sees),
-                         "holes in the aligned depth on the square (px)": int(((aligned == 0) & sees).sum()),
+                         "plane depth drawn where the square is seen (px)": int(((np.abs(aligned - 600) < 1) & sees).sum()),
                          "square's color pixels": int(sees.sum()),
                          "ms/frame median (IQR)": _iqr(1000 * np.array(secs), 0)})
     return pd.DataFrame(rows)

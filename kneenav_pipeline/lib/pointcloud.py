@@ -3,12 +3,13 @@
 A depth pixel (u, v) with raw value d becomes the depth-camera point P_d = d * scale * K_d^-1 (u, v, 1)
 (undistorted with the depth stream's model), moves into the color camera by P_c = R P_d + t
 (``T_color_depth``, mm), and lands on the color pixel K_rgb * proj(P_c) (with the color stream's
-distortion). Each depth pixel covers a footprint of color pixels: its corners (u -+ 0.5, v -+ 0.5)
-at its depth land on the color grid, and every color pixel between them gets its depth, the nearest
-winning (librealsense's ``align``): the color image has 2.3x (demo) to 5.1x (full preset) as many
-pixels as the depth image, so a single pixel per depth point would leave a hidden background point
-visible unless a nearer one landed on exactly its pixel. A point is ``visible`` when no nearer
-footprint covers its own color pixel (within ``z_tol_mm``). Points the color
+distortion). Each depth pixel covers a footprint of color pixels (where its corners u -+ 0.5,
+v -+ 0.5 at its depth land on the color grid, as librealsense's ``align`` spreads it): the color
+image has up to 5.1x (full preset) as many pixels as the depth image, so a single pixel per depth
+point would leave a hidden background point visible unless a nearer one landed on exactly its
+pixel. A point is ``visible`` when no nearer footprint covers its own color pixel (within
+``z_tol_mm``); the aligned depth image draws each visible point on its own pixel
+(:func:`zbuffer_depth` says why). Points the color
 camera cannot see because a nearer surface hides them, though no nearer point lands on their very
 pixel (the band beside a foreground edge where the two cameras' parallax differs: the depth camera
 sees background that the color camera sees as the foreground), are found by a row scan like
@@ -133,21 +134,22 @@ def occluded_in_color(u: np.ndarray, v: np.ndarray, u_color: np.ndarray, shape: 
 
 def align_depth_to_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
                          T_color_depth: np.ndarray) -> np.ndarray:
-    """(Hc,Wc) float32 z-depth in mm on the color image grid (0 where no depth point lands);
-    the nearest point wins on each color pixel."""
+    """(Hc,Wc) float32 z-depth in mm on the color image grid (0 where no visible depth point
+    lands; :func:`zbuffer_depth`)."""
     return zbuffer_depth(depth_points_in_color(depth_raw, depth_scale_m, depth, color, T_color_depth), color)
 
 
 def zbuffer_depth(dc: DepthInColor, color: Intrinsics) -> np.ndarray:
-    """(Hc,Wc) float32 z-depth in mm of already projected depth points: the nearest visible
-    point's depth on each color pixel its footprint covers (librealsense's aligned depth), 0 where
-    none does."""
+    """(Hc,Wc) float32 z-depth in mm of already projected depth points: each visible point (culled
+    by the footprints) on its own color pixel, the nearest where two land on one, 0 where none does.
+    The footprints decide what is hidden, not what is drawn: a pixel that took the nearest of the
+    ~2 (demo) to 5 (full) noisy samples of its footprint would sit nearer than the surface by about
+    half the noise, and hide see-through evidence of a wrong pose (``bench confidence-scene`` on the
+    demo root, this image filled over footprints: 64 poses accepted, 41 of them wrong; drawn one
+    pixel per point: 54, 32); ``depth_at``'s 5x5 median fills the holes."""
+    zbuf = np.full(color.width * color.height, np.inf)
     ok = (dc.pixel >= 0) & dc.visible
-    if dc.footprint is None:             # single pixels (a DepthInColor made without footprints)
-        fp = np.stack([dc.pixel % color.width, dc.pixel // color.width] * 2, axis=1)
-    else:
-        fp = dc.footprint
-    zbuf = _footprint_zbuffer(fp[ok], dc.points_mm[ok, 2], color.width, color.height)
+    np.minimum.at(zbuf, dc.pixel[ok], dc.points_mm[ok, 2])
     zbuf[~np.isfinite(zbuf)] = 0.0
     return zbuf.reshape(color.height, color.width).astype(np.float32)
 

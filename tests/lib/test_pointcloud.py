@@ -94,9 +94,10 @@ def test_no_background_point_leaks_through_an_occluder(depth_size, color_size):
     # the box's points stay visible where the color camera sees it, and the plane beside it too
     assert dc.visible[~plane & inside].mean() > 0.99
     assert dc.visible[plane & inside & ~sees_box.ravel()[np.maximum(dc.pixel, 0)]].mean() > 0.95
-    # the aligned depth (librealsense's footprints) puts the box, never the plane, where the color
-    # camera sees the box (2 px in from its outline: footprints are rounded to whole pixels), with
-    # no holes on it
+    # the aligned depth puts the box, never the plane, where the color camera sees the box (2 px in
+    # from its outline: footprints are rounded to whole pixels); one pixel per visible point, so at
+    # 5.1x the color pixels most of the box's pixels are holes, which depth_at's median fills
     aligned = align_depth_to_color(raw, 0.001, depth, color, T)
     inner = cv2.erode(sees_box.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
-    assert (np.abs(aligned[inner] - 350) < 1).all()
+    drawn = aligned[inner][aligned[inner] > 0]
+    assert len(drawn) > 100 and (np.abs(drawn - 350) < 1).all()
