@@ -144,9 +144,9 @@ def zbuffer_depth(dc: DepthInColor, color: Intrinsics) -> np.ndarray:
     by the footprints) on its own color pixel, the nearest where two land on one, 0 where none does.
     The footprints decide what is hidden, not what is drawn: a pixel that took the nearest of the
     ~2 (demo) to 5 (full) noisy samples of its footprint would sit nearer than the surface by about
-    half the noise, and hide see-through evidence of a wrong pose (``bench confidence-scene`` on the
-    demo root, this image filled over footprints: 64 poses accepted, 41 of them wrong; drawn one
-    pixel per point: 54, 32); ``depth_at``'s 5x5 median fills the holes."""
+    half the noise, and hide see-through evidence of a wrong pose (``bench confidence-scene`` on one
+    demo root: with this image filled over footprints 64 poses accepted, 41 of them wrong; with the
+    one-pixel z-buffer 54 and 32); ``depth_at``'s 5x5 median fills the holes."""
     zbuf = np.full(color.width * color.height, np.inf)
     ok = (dc.pixel >= 0) & dc.visible
     np.minimum.at(zbuf, dc.pixel[ok], dc.points_mm[ok, 2])
