@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..lib.camera import look_at, make_T
+from ..lib.camera import look_at, make_T, rotation_about
 from . import shapes, tissue
 from .bones import BoneModel
 
@@ -39,13 +39,6 @@ class SceneObject:
     plate_mm: float = 0.0
     motion: Callable[[float], np.ndarray | None] | None = None   # T_world_obj(t), None = absent
     wound: Callable[[np.ndarray], np.ndarray] | None = None       # SDF of the opening (tissue)
-
-
-def _rot(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    axis = np.asarray(axis, float)
-    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle_rad).as_matrix()
 
 
 def _frame_from_z(z: np.ndarray, up_hint=np.array([0.0, 0.0, 1.0])) -> np.ndarray:
@@ -144,7 +137,7 @@ class KneeScene:
         """The tibia rotates about the flexion axis (x, through the posterior condyle centres) and
         slides ``subluxation_mm`` anteriorly (+y of its own frame)."""
         pivot = np.array([0.0, -8.0, -4.0])
-        R = _rot([1.0, 0, 0], -np.radians(flexion_deg))
+        R = rotation_about([1.0, 0, 0], -flexion_deg)
         T_ext = make_T(t=[0.0, -2.0, -26.0])       # tibia frame at extension: plateau under condyles
         return make_T(t=pivot) @ make_T(R) @ make_T(t=-pivot) @ T_ext @ make_T(t=[0.0, subluxation_mm, 0.0])
 
@@ -311,7 +304,7 @@ class KneeScene:
         for k, (t0, t1) in enumerate(self._events(0.4, 1.0)):
             near = tgt + np.array([-self.lateral * 42.0, 58.0, 20.0])
             far = near + np.array([-self.lateral * 200.0, 120.0, 60.0])
-            R = _rot([0, 1.0, 0], np.radians(70.0 * self.lateral)) @ _rot([1.0, 0, 0], np.radians(-30.0))
+            R = rotation_about([0, 1.0, 0], 70.0 * self.lateral) @ rotation_about([1.0, 0, 0], -30.0)
             self._add(name=f"retractor_{k}", material="metal", vertices=rv, faces=rf, parent="world",
                       motion=self._interval_motion(far, near, R, t0, t1))
         sv, sf = shapes.cylinder(18.0, 130.0)
