@@ -31,7 +31,6 @@ class DepthInColor:
     uv: np.ndarray             # (N,2) their color pixel coordinates (float)
     pixel: np.ndarray          # (N,) linear color pixel index (row * width + col), -1 outside
     visible: np.ndarray        # (N,) bool: no nearer footprint on its color pixel (within z_tol_mm)
-    footprint: np.ndarray | None = None   # (N,4) int color pixels x0, y0, x1, y1 (inclusive) it covers
 
 
 def _footprint_zbuffer(footprint: np.ndarray, z: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -68,8 +67,8 @@ def _color_footprints(uv: np.ndarray, z_color_mm: np.ndarray, z_depth_mm: np.nda
 
 def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
                           T_color_depth: np.ndarray, *, z_tol_mm: float = 3.0, footprints: bool = True) -> DepthInColor:
-    """Every valid depth pixel as a color-frame point with its color pixel, its footprint on the
-    color grid and its z-buffer visibility.
+    """Every valid depth pixel as a color-frame point with its color pixel and its z-buffer
+    visibility (culled by each point's footprint on the color grid).
 
     ``depth_raw``: (Hd,Wd) uint16 raw units (``depth_scale_m`` metres each, 0 = no depth).
     A point is ``visible`` when it is within ``z_tol_mm`` of the nearest footprint covering its
@@ -108,7 +107,7 @@ def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: In
     visible[inside] = pts[inside, 2] <= zbuf[pixel[inside]] + z_tol_mm
     color_x_mm = float(np.linalg.solve(T_color_depth, np.array([0.0, 0.0, 0.0, 1.0]))[0])
     visible &= ~occluded_in_color(u, v, uv[:, 0], d.shape, color_x_mm)
-    return DepthInColor(pts, uv, pixel, visible, fp)
+    return DepthInColor(pts, uv, pixel, visible)
 
 
 def occluded_in_color(u: np.ndarray, v: np.ndarray, u_color: np.ndarray, shape: tuple[int, int],

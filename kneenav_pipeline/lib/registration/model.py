@@ -154,12 +154,6 @@ class ModelCache:
         self.capacity = capacity
         self._models: OrderedDict[tuple, PreparedModel] = OrderedDict()
 
-    def __len__(self) -> int:
-        return len(self._models)
-
-    def clear(self) -> None:
-        self._models.clear()
-
     def get(self, model_mesh, params: RegistrationParams) -> PreparedModel:
         from scipy.spatial import cKDTree
 
