@@ -1,5 +1,5 @@
 """The ``kneenav`` command's parser and dispatch (the verbs live in :mod:`.verbs`, :mod:`.bench`,
-:mod:`.bop`, :mod:`.sensor`, :mod:`.demo`). Thin by design.
+:mod:`.bop`, :mod:`.sensor`, :mod:`.demo`, :mod:`.predict`). Thin by design.
 
 Bad input prints one line (``kneenav: error: ...``) and exits 2; ``--debug`` shows tracebacks.
 """
@@ -16,6 +16,8 @@ from . import verbs
 from .bench import BENCHES, cmd_bench
 from .bop import add_parsers as add_bop_parsers
 from .bop import cmd_bop, cmd_bop_eval
+from .predict import add_parsers as add_predict_parsers
+from .predict import cmd_predict
 from .sensor import add_parsers as add_sensor_parsers
 from .sensor import cmd_sensor_quality
 
@@ -107,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("results", parents=[common], help="the result table of a data root")
     p.add_argument("--json", metavar="PATH", help="write JSON here ('-' for stdout)")
 
+    add_predict_parsers(sub, common)
     add_bop_parsers(sub, common)
 
     p = sub.add_parser("config", parents=[common], help="validate assets_config/*.yaml")
@@ -124,7 +127,7 @@ def cmd_demo(args) -> int:
 VERBS = {"sensor-quality": cmd_sensor_quality, "bop": cmd_bop, "bop-eval": cmd_bop_eval, "demo": cmd_demo,
          "simulate": verbs.cmd_simulate, "sessions": verbs.cmd_sessions, "materialize": verbs.cmd_materialize,
          "ui": verbs.cmd_ui, "daemon": verbs.cmd_daemon, "bench": cmd_bench, "results": verbs.cmd_results,
-         "config": verbs.cmd_config}
+         "config": verbs.cmd_config, "predict": cmd_predict}
 
 
 def _one_line_warnings(show):

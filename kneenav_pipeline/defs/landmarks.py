@@ -80,7 +80,8 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
         raise InputError("no train-role session has landmark_labels: materialize landmark_labels first")
     base = {"batch_size": p.batch_size, "seed": p.seed, "augment": p.augment}
     tables = _session_tables(layout, subject_of)
-    keys = [lm.key for lm in landmark_list(next(iter(tables.values()))[0])]
+    kinds = {lm.key: lm.kind for lm in landmark_list(next(iter(tables.values()))[0])}
+    keys = list(kinds)
     if p.search_landmark not in keys:
         raise InputError(f"search landmark {p.search_landmark!r} is not among the landmarks {keys}")
     configs = sample_configs(p.search_space, p.trials, p.seed, base, head="sigmoid", num_classes=1)
@@ -97,7 +98,7 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
     version = f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{fp}"
     folder = layout.model_dir("landmarks", version)
     index = train_landmark_models(samples, cfg, folder, min_visible_frames=p.min_visible_frames, vgg11_weights=vgg,
-                                  device=compute.torch_device(), log=context.log.info,
+                                  device=compute.torch_device(), log=context.log.info, kinds=kinds,
                                   extra={"sessions": sorted(subject_of), "search_best": summary.iloc[0].to_dict()})
     rows = [{"landmark": k, "trained": k in index["models"], "reason": index["skipped"].get(k, ""),
              "frames": index["models"].get(k, {}).get("frames", len(samples[k])),

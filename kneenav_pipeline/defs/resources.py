@@ -46,8 +46,6 @@ class FFmpegResource(ConfigurableResource):
     binary: str = ""
 
     def exe(self) -> str:
-        if self.binary:
-            return self.binary
-        import imageio_ffmpeg
+        from ..lib.frames import ffmpeg_executable
 
-        return imageio_ffmpeg.get_ffmpeg_exe()
+        return ffmpeg_executable(self.binary or None)

@@ -14,6 +14,7 @@ import shutil
 import tempfile
 import warnings
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -22,22 +23,43 @@ from .errors import KneeNavError
 from .recording import Recording
 
 
-def _slot_stream(frames, src_fps: float, slots: list):
-    """Yield raw frames at a constant rate on the recording clock; ``slots[k]`` = (frame, t_ns)."""
+def rate_slots(frames, src_fps: float) -> Iterator[tuple[int, object]]:
+    """(slot, frame) on a constant-rate grid of the recording clock: slot = round((t - t0) *
+    src_fps); a dropped frame's slot gets the previous frame again, a duplicate timestamp keeps
+    the first. What the ingest pipes to FFmpeg, one slot per raw frame."""
     t0 = None
     last = None
+    n = 0
     for f in frames:
         if t0 is None:
             t0 = f.t_ns
         slot = int(round((f.t_ns - t0) * src_fps / 1e9))
-        while last is not None and len(slots) < slot:     # dropped frames: repeat the previous one
-            slots.append(slots[-1])
-            yield last
-        if len(slots) > slot:                              # duplicate timestamp: keep the first
+        while last is not None and n < slot:     # dropped frames: repeat the previous one
+            yield n, last
+            n += 1
+        if n > slot:                              # duplicate timestamp: keep the first
             continue
-        last = memoryview(np.ascontiguousarray(f.pixels)).cast("B")
+        last = f
+        yield n, f
+        n += 1
+
+
+def fixed_rate_frames(frames, src_fps: float, fps: float) -> Iterator[tuple[int, object]]:
+    """(k, frame): the frames FFmpeg's fps filter keeps as outputs k = 0, 1, ... from the slots of
+    :func:`rate_slots` (output k is slot :func:`kept_source_frame`), without running FFmpeg; ends
+    at the last slot (FFmpeg may repeat the last frame once more at the very end)."""
+    k = 0
+    for n, f in rate_slots(frames, src_fps):
+        while kept_source_frame(k, src_fps, fps) == n:
+            yield k, f
+            k += 1
+
+
+def _slot_stream(frames, src_fps: float, slots: list):
+    """Yield raw frames at a constant rate on the recording clock; ``slots[k]`` = (frame, t_ns)."""
+    for _, f in rate_slots(frames, src_fps):
         slots.append((f.frame_number, f.t_ns))
-        yield last
+        yield memoryview(np.ascontiguousarray(f.pixels)).cast("B")
 
 
 def _widen_pipe(stream, nbytes: int) -> None:
@@ -48,6 +70,15 @@ def _widen_pipe(stream, nbytes: int) -> None:
         fcntl.fcntl(stream.fileno(), getattr(fcntl, "F_SETPIPE_SZ", 1031), min(max(nbytes, 1 << 16), 1 << 20))
     except (OSError, ImportError, ValueError):
         pass  # not Linux, or above /proc/sys/fs/pipe-max-size: the default pipe works, slower
+
+
+def ffmpeg_executable(ffmpeg_exe: str | None = None) -> str:
+    """``ffmpeg_exe`` when given, else imageio-ffmpeg's static FFmpeg build."""
+    if ffmpeg_exe:
+        return ffmpeg_exe
+    import imageio_ffmpeg
+
+    return imageio_ffmpeg.get_ffmpeg_exe()
 
 
 def kept_source_frame(k: int, src_fps: float, fps: float) -> int:
@@ -73,10 +104,7 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
 
     from .recording import RecordingWarning, open_recording
 
-    if ffmpeg_exe is None:
-        import imageio_ffmpeg
-
-        ffmpeg_exe = imageio_ffmpeg.get_ffmpeg_exe()
+    ffmpeg_exe = ffmpeg_executable(ffmpeg_exe)
     color = rec.stream("color")
     src_fps = color.fps or 30.0
     out_dir = Path(out_dir)

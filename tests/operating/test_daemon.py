@@ -13,7 +13,6 @@ import sys
 import time
 
 import pandas as pd
-import pytest
 import yaml
 
 from kneenav_pipeline.lib.discovery import latest_model_version
@@ -21,8 +20,8 @@ from kneenav_pipeline.lib.layout import DataLayout
 from tests.conftest import copy_root, kneenav_env
 from tests.operating.conftest import kneenav_dagster, run_failure, wait_for
 
-# About 5 minutes on 2 cores (a session run, a training, a reprocessing run): `make test-all` runs it.
-pytestmark = pytest.mark.slow
+# Runs in every CI run: about 2.5 minutes on 2 cores beyond the shared ci cohort (a 1 s session run,
+# a one-epoch training, the first reprocessing run; the schedule's cron ticks once a minute).
 
 NEW = "s04"
 
@@ -63,7 +62,7 @@ def test_daemon_runs_new_recordings_and_reprocesses_on_a_new_model(ci_cohort_mat
     old_version = latest_model_version(layout, "segmentation")
     log = artifacts_dir / "kneenav_daemon.log"
     with kneenav_dagster(root, "daemon", log, KNEENAV_REPROCESS_CRON="* * * * *",
-                         KNEENAV_SENSOR_INTERVAL_S="5") as (_, instance):
+                         KNEENAV_SENSOR_INTERVAL_S="2") as (_, instance):
         t_drop = time.time()
         _drop_new_session(layout, "s03", NEW)
 

@@ -34,6 +34,7 @@ FEMUR = ("knee_centre", "whitesides_line", "medial_epicondyle", "lateral_epicond
          "posterior_lateral_condyle")
 TIBIA = ("knee_centre", "ap_axis", "medial_plateau", "lateral_plateau")
 KNOWN = {"femur": FEMUR, "tibia": TIBIA}
+KNOWN_LINES = ("whitesides_line", "ap_axis")    # the lines among the known landmarks
 
 
 @dataclass

@@ -178,24 +178,35 @@ def error_boxplot_png(table, path: Path, title: str) -> Path | None:
     return write_figure_png(fig, path)
 
 
+LANDMARK_COLOURS_BGR = {"reference": (0, 200, 0), "dl": (0, 0, 230), "geometric": (230, 120, 0)}
+
+
+def draw_landmarks(img_bgr: np.ndarray, drawn: dict) -> np.ndarray:
+    """Draw ``drawn`` {key: {method: (k,2) px}} on a BGR image in place (reference green,
+    deep-learning red, geometric blue; lines as segments, points as circles); returns it."""
+    import cv2
+
+    for key, preds in drawn.items():
+        for method, g in preds.items():
+            if method not in LANDMARK_COLOURS_BGR or g is None:
+                continue
+            pts = np.round(np.asarray(g)).astype(int)
+            colour = LANDMARK_COLOURS_BGR[method]
+            if len(pts) == 2:
+                cv2.line(img_bgr, tuple(map(int, pts[0])), tuple(map(int, pts[1])), colour, 2, cv2.LINE_AA)
+            else:
+                cv2.circle(img_bgr, tuple(map(int, pts[0])), 4, colour, 2, cv2.LINE_AA)
+    return img_bgr
+
+
 def overlay_png(rgb: np.ndarray, drawn: dict, path: Path) -> Path:
-    """Reference (green), deep-learning (red) and geometric (blue) landmarks drawn on a frame
-    (like thesis figures 5.5/5.6): lines as segments, points as circles."""
+    """Reference, deep-learning and geometric landmarks drawn on a frame (like thesis figures
+    5.5/5.6, :func:`draw_landmarks`), written as PNG."""
     import cv2
 
     from ..atomic import atomic_path
 
-    img = np.ascontiguousarray(rgb[..., ::-1].copy())
-    colour = {"reference": (0, 200, 0), "dl": (0, 0, 230), "geometric": (230, 120, 0)}
-    for key, preds in drawn.items():
-        for method, g in preds.items():
-            if method not in colour or g is None:
-                continue
-            pts = np.round(np.asarray(g)).astype(int)
-            if len(pts) == 2:
-                cv2.line(img, tuple(map(int, pts[0])), tuple(map(int, pts[1])), colour[method], 2, cv2.LINE_AA)
-            else:
-                cv2.circle(img, tuple(map(int, pts[0])), 4, colour[method], 2, cv2.LINE_AA)
+    img = draw_landmarks(np.ascontiguousarray(rgb[..., ::-1].copy()), drawn)
     with atomic_path(path) as tmp:
         cv2.imwrite(str(tmp), img)
     return Path(path)

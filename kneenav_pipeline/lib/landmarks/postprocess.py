@@ -71,6 +71,13 @@ def fit_line(prob: np.ndarray, threshold: float = 0.5, min_pixels: int = 3) -> L
     return LineFit(c, direction, np.stack([c + t.min() * direction, c + t.max() * direction]), len(xy))
 
 
+def support_confidence(prob: np.ndarray, threshold: float = 0.5) -> float:
+    """Mean probability over the largest component of ``prob >= threshold`` (the pixels a fit
+    uses); NaN when no pixel reaches the threshold."""
+    s = _support(prob, threshold, 1)
+    return float("nan") if s is None else float(s[1].mean())
+
+
 def fit_point(prob: np.ndarray, threshold: float = 0.5, min_pixels: int = 1) -> np.ndarray | None:
     """(2,) probability-weighted centroid (u, v) of the largest component, px; None on a miss."""
     s = _support(prob, threshold, min_pixels)

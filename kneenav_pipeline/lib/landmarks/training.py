@@ -37,9 +37,10 @@ def model_folder_name(key: str) -> str:
 
 def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_visible_frames: int,
                           vgg11_weights: str | None = None, device: str = "auto", log=print,
-                          extra: dict | None = None) -> dict:
+                          extra: dict | None = None, kinds: dict[str, str] | None = None) -> dict:
     """Train one model per landmark key on its samples; write the checkpoints and ``index.json``
-    under ``out_dir`` (a version folder) atomically per model; returns the index."""
+    under ``out_dir`` (a version folder) atomically per model; returns the index. ``kinds``:
+    {key: "point" | "line"}, recorded so that a prediction knows how to read each map."""
     import shutil
 
     from ..segmentation.train import fingerprint, save_checkpoint, train_model
@@ -63,7 +64,8 @@ def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_v
         folder = save_checkpoint(out_dir / model_folder_name(key), res.model, cfg,
                                  metrics={"history": res.history}, data_fingerprint=fp,
                                  extra={"landmark": key, "frames": len(train), "positive_frames": positives})
-        index["models"][key] = {"folder": folder.name, "frames": len(train), "positive_frames": positives,
+        index["models"][key] = {"folder": folder.name, "kind": (kinds or {}).get(key, landmark_kind({}, key)),
+                                "frames": len(train), "positive_frames": positives,
                                 "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
                                 "data_fingerprint": fp}
     write_text_atomic(out_dir / "index.json", json.dumps(index, indent=2, default=float) + "\n")
@@ -89,6 +91,15 @@ def load_landmark_models(folder: Path, device: str = "auto") -> tuple[dict, dict
             raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
         models[key] = (model, cfg)
     return models, index
+
+
+def landmark_kind(index: dict, key: str) -> str:
+    """"point" or "line": a version's recorded kind of landmark ``key`` ("bone/name"); for versions
+    trained before kinds were recorded, "line" for the known lines (Whiteside's line, the AP axis)."""
+    from .definitions import KNOWN_LINES
+
+    kind = index.get("models", {}).get(key, {}).get("kind")
+    return kind or ("line" if key.split("/")[-1] in KNOWN_LINES else "point")
 
 
 def landmark_config(cfg):

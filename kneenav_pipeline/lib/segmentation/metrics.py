@@ -32,6 +32,14 @@ def iou_dice(pred: np.ndarray, label: np.ndarray, classes=(1, 2)) -> dict[int, t
     return out
 
 
+def bone_scores(pred: np.ndarray, ref: np.ndarray, prefix: str = "") -> dict[str, float]:
+    """``{prefix}iou_femur``, ``dice_femur``, ``iou_tibia``, ``dice_tibia`` of a 3-class mask
+    against its reference (:func:`iou_dice`; the columns of every per-frame table that scores masks)."""
+    s = iou_dice(pred, ref)
+    return {f"{prefix}iou_femur": s[1][0], f"{prefix}dice_femur": s[1][1],
+            f"{prefix}iou_tibia": s[2][0], f"{prefix}dice_tibia": s[2][1]}
+
+
 def metric_rows(preds, labels, frame_ids, classes=(1, 2)) -> list[dict]:
     """Rows (frame, bone, iou, dice) for paired masks."""
     rows = []

@@ -71,9 +71,25 @@ def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, dev
     :func:`predict_probabilities`."""
     probs = predict_probabilities(model, images, input_size, device=device, batch_size=batch_size, roi=roi,
                                   boxes=boxes)
-    if getattr(model, "head", "softmax") == "sigmoid":
-        return [(p[0] >= 0.5).astype(np.uint8) for p in probs]
-    return [p.argmax(0).astype(np.uint8) for p in probs]
+    return [class_mask(p, getattr(model, "head", "softmax")) for p in probs]
+
+
+def class_mask(prob: np.ndarray, head: str = "softmax") -> np.ndarray:
+    """(H,W) uint8 class mask of (C,H,W) probabilities: argmax (softmax head), or probability
+    >= 0.5 of the one channel (sigmoid head)."""
+    if head == "sigmoid":
+        return (prob[0] >= 0.5).astype(np.uint8)
+    return prob.argmax(0).astype(np.uint8)
+
+
+def class_confidence(prob: np.ndarray, mask: np.ndarray, classes=(1, 2)) -> dict[int, float]:
+    """{class: mean probability of that class over the pixels the mask gives it} (NaN where the
+    mask has none): how sure the network is of what it segmented, per class."""
+    out = {}
+    for c in classes:
+        sel = mask == c
+        out[c] = float(prob[c][sel].mean()) if sel.any() else float("nan")
+    return out
 
 
 def evaluate(model, samples: list[Sample], cfg: TrainConfig, device=None) -> dict:

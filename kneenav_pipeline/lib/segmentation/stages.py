@@ -17,7 +17,7 @@ from ..atomic import Generation, atomic_path
 from ..errors import InputError
 from ..layout import DataLayout
 from .labels import load_label, read_manual_labels, read_mask_png
-from .metrics import iou_dice
+from .metrics import bone_scores
 from .search import split_for_propagation
 from ..images import read_rgb
 from .config import Sample, TrainConfig
@@ -42,12 +42,6 @@ def truth_masks(layout: DataLayout, session: str) -> dict[int, Path]:
     """{recording frame number: simulator ground-truth mask path}; empty for real sessions."""
     d = layout.sim_ground_truth_dir(session) / "masks"
     return {int(p.stem): p for p in d.glob("*.png")} if d.is_dir() else {}
-
-
-def _bone_scores(pred: np.ndarray, ref: np.ndarray, prefix: str) -> dict:
-    s = iou_dice(pred, ref)
-    return {f"{prefix}iou_femur": s[1][0], f"{prefix}dice_femur": s[1][1],
-            f"{prefix}iou_tibia": s[2][0], f"{prefix}dice_tibia": s[2][1]}
 
 
 def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: TrainConfig, *, k: int,
@@ -106,9 +100,9 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
                    "source": "manual" if manual_mask is not None else "propagated", "held_out": i in held,
                    "femur_px": int((final == 1).sum()), "tibia_px": int((final == 2).sum())}
             if i in held:
-                row.update(_bone_scores(pred, manual_mask, "agree_"))
+                row.update(bone_scores(pred, manual_mask, "agree_"))
             if number_of[i] in truth:
-                row.update(_bone_scores(final, read_mask_png(truth[number_of[i]]), "truth_"))
+                row.update(bone_scores(final, read_mask_png(truth[number_of[i]]), "truth_"))
             rows.append(row)
     table = gen.commit(pd.DataFrame(rows), "label_path", legacy=tuple(f.name for f in out_dir.glob("[0-9]*.png")))
     summary = {"manual_labels": len(manual), "trained_on": len(train), "held_out": len(held),
@@ -182,7 +176,7 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
                    "femur_px": int((pred == 1).sum()),
                    "tibia_px": int((pred == 2).sum()), "reference": kind}
             if ref is not None:
-                row.update(_bone_scores(pred, ref, ""))
+                row.update(bone_scores(pred, ref, ""))
             if start + j in show:
                 with atomic_path(out_dir / "overlays" / name) as tmp:
                     cv2.imwrite(str(tmp), np.ascontiguousarray(overlay(rgb, pred, ref)[..., ::-1]))
