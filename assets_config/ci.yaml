@@ -18,4 +18,5 @@ landmarks:
   batch_size: 2
   min_visible_frames: 2
   search_space: {epochs: [1], input_size: [[64, 96]], decoder_filters: [16]}
+  heatmap: {epochs: 1, input_size: [64, 96], decoder_filters: 16}
   overlays: 2

@@ -28,3 +28,6 @@ landmarks:
   batch_size: 4
   # 4 epochs (8 until 2026-12-15): the tibia's A-P axis is now visible and trains a model too
   search_space: {epochs: [4], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
+  # one network per bone on the knee crop, at the binary models' input size (the crop is seen at
+  # about 2.5x the whole frame's scale); 12 epochs: 20 and 30 did not do better on s03 (2026-12-15)
+  heatmap: {epochs: 12, input_size: [96, 128], decoder_filters: 16}

@@ -1,4 +1,19 @@
-# Anatomical landmarks: labels, per-landmark U-Nets, predictions (thesis chapter 5)
+# Anatomical landmarks: labels, the landmark networks, predictions (thesis chapter 5)
+# binary: the thesis's U-Net per landmark | heatmap: one network per bone, Gaussian heatmaps on the knee
+# crop. `kneenav bench landmarks` trains both on the same frames; on the demo root (2 training
+# subjects, 2026-12-15) heatmap did not beat binary, so binary stays the default
+method: binary
+heatmap:
+  epochs: 8
+  learning_rate: 3.0e-4
+  dropout: 0.3
+  decoder_filters: 32
+  input_size: [256, 320]
+  sigma_px: 2.0           # target Gaussian, px of the network input
+  roi_share: 1.0
+  roi_margin: 0.35
+  min_peak: 0.3           # a map whose peak is lower finds nothing
+  init_from_segmentation: true   # start from the bone segmentation model (needs its decoder filters)
 band_width_px: 9          # label band of a line landmark, px at the frame's resolution
 disc_radius_px: 8         # label disc of a point landmark, px
 depth_tolerance_mm: 5.0   # a landmark is visible where the measured depth agrees within this

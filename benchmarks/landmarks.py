@@ -1,17 +1,26 @@
-"""`kneenav bench landmarks`: the deep-learning and geometric landmark methods side by side.
+"""`kneenav bench landmarks`: the learned landmark routes side by side with the geometric and the
+fused one, on a materialized data root (``--data``; ``kneenav demo`` makes one).
 
-Reads the ``landmark_predictions`` tables of the test sessions of a data root where the landmark
-stage has run (``kneenav demo`` makes one; ``--data`` or KNEENAV_DATA, default ``data/demo``) and
-writes, per landmark and method, the scored frames, failures, the median error with its
-inter-quartile range (px; for lines the mean endpoint distance to the fitted line, as the thesis),
-the median angle (lines) and the median error in mm, beside the thesis's Whiteside's-line numbers;
-and a box plot of the pixel errors (benchmarks/landmarks_errors.png).
+Both learned methods are trained here, in one run, on the root's train-role sessions with the
+same labels (``train_landmark_version``; models in a temporary folder, the root is not changed):
+``heatmap`` (one network per bone, Gaussian heatmaps on the knee crop, every knee shown as a right
+knee, started from the bone segmentation model) and ``binary`` (the thesis's sigmoid U-Net per
+landmark, configured by its leave-one-subject-out search), each with the root's preset
+(``--preset``). Each is applied to the test sessions (``predict_landmarks``, the asset's own
+code). Reported per landmark and route: scored frames, failures, the median error with its
+inter-quartile range in px (lines: the mean endpoint distance to the fitted line, as the thesis)
+and in mm, the median angle (lines), beside the thesis's Whiteside's-line numbers; the geometric
+route (the registered model's landmarks) and the fused one (geometric where the frame's
+registration passed the success test, else the network's). And the training time of each method,
+per landmark it trained. A box plot of the pixel errors: benchmarks/landmarks_errors.png.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import tempfile
+import time
 from datetime import date
 from pathlib import Path
 
@@ -20,6 +29,7 @@ from kneenav_pipeline.lib.results import write_results_section
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
 THESIS = {"femur/whitesides_line": "DL 4.94 px median; 7.25 px between two acquisitions by one surgeon"}
+METHODS = ("heatmap", "binary")
 
 
 def _iqr(s) -> str:
@@ -30,59 +40,98 @@ def _iqr(s) -> str:
 
 
 def comparison_rows(tables) -> list[dict]:
-    """Rows per (bone, landmark, method) over the concatenated prediction tables."""
+    """Rows per (bone, landmark, route) over the concatenated prediction tables (``method`` the
+    route: ``dl heatmap``, ``dl binary``, ``geometric``, ``fused heatmap``, ...)."""
     rows = []
     scored = tables[tables["reference_visible"]]
     for (bone, name, method), g in scored.groupby(["bone", "landmark", "method"]):
         ok = g[g["detected"]]
         key = f"{bone}/{name}"
-        rows.append({"landmark": key, "method": method, "sessions": g["session"].nunique(), "frames": len(g),
+        rows.append({"landmark": key, "route": method, "sessions": g["session"].nunique(), "frames": len(g),
                      "failures": int((~g["detected"]).sum()), "error px median (IQR)": _iqr(ok["err_px"]),
                      "angle deg median": f"{ok['angle_deg'].median():.1f}" if ok["angle_deg"].notna().any() else "-",
                      "error mm median (IQR)": _iqr(ok["err_mm"]), "thesis": THESIS.get(key, "")})
-    order = {"dl": 0, "geometric": 1}
-    return sorted(rows, key=lambda r: (r["landmark"], order.get(r["method"], 2), r["method"]))
+    order = {"dl heatmap": 0, "dl binary": 1, "geometric": 2, "fused heatmap": 3, "fused binary": 4}
+    return sorted(rows, key=lambda r: (r["landmark"], order.get(r["route"], 5), r["route"]))
 
 
-def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS, data: str | None = None,
-        progress=print) -> str:
-    import pandas as pd
-
-    from kneenav_pipeline.lib.landmarks.evaluation import error_boxplot_png
-    from kneenav_pipeline.lib.layout import DataLayout
+def _test_sessions(layout) -> list[str]:
     from kneenav_pipeline.lib.manifest import load_manifest
 
+    return [s for s in layout.session_keys() if load_manifest(layout.manifest_path(s)).role == "test"
+            and layout.table_path("landmark_labels", s).exists() and layout.table_path("bone_masks", s).exists()]
+
+
+def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS, data: str | None = None,
+        preset: str | None = None, progress=print) -> str:
+    import pandas as pd
+
+    from kneenav_pipeline.config import stage_params
+    from kneenav_pipeline.lib.landmarks.evaluation import error_boxplot_png
+    from kneenav_pipeline.lib.landmarks.models import load_landmark_models
+    from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
+    from kneenav_pipeline.lib.landmarks.version import train_landmark_version
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.manifest import training_sessions
+
     root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
+    preset = preset or os.environ.get("KNEENAV_PRESET") or ("demo" if root.name.startswith("demo") else None)
     layout = DataLayout(root)
-    parts = ["## Landmarks (`kneenav bench landmarks`)", "",
-             f"Command: `kneenav bench landmarks --data {root}`; date {date.today()}; machine: {platform.machine()} "
-             f"with {os.cpu_count()} cores.", ""]
-    frames = []
-    for s in layout.session_keys() if root.is_dir() else []:
-        m = load_manifest(layout.manifest_path(s))
-        path = layout.table_path("landmark_predictions", s)
-        if m.role == "test" and path.exists():
-            frames.append(pd.read_parquet(path))
-    if not frames:
-        parts.append(f"No test session with landmark predictions under {root}: run `kneenav demo` first.")
-    else:
-        tables = pd.concat(frames, ignore_index=True)
-        progress(f"{len(tables)} prediction rows from {tables['session'].nunique()} test sessions")
-        ref = tables["reference"].iloc[0]
-        plot = error_boxplot_png(tables, Path(results).parent / "landmarks_errors.png",
-                                 "landmark errors on the test sessions (px)")
-        parts += [f"Inputs: test sessions {sorted(tables['session'].unique())} of `{root}`, models "
-                  f"{sorted(tables['model_version'].unique())}; reference: {ref} "
-                  "(the simulator's projection of the true landmark on visible bone). Scored: frames where the "
-                  "reference sees the landmark; a failure is a frame where the method gives nothing (DL: no "
-                  "pixel above the threshold; geometric: no successful registration in that frame).", "",
-                  pd.DataFrame(comparison_rows(tables)).to_markdown(index=False), ""]
-        if plot:
-            parts += [f"![landmark errors]({plot.name})", ""]
-        parts += ["Landmarks with no row were not visible in any test frame (the hand-held camera of the "
-                  "simulated sessions looks at the anterior, flexed knee: the posterior condyles and "
-                  "epicondyles are rarely on visible bone); landmarks seen in too few training frames get no "
-                  "model (landmark_model table)."]
+    t0 = time.perf_counter()
+    parts = ["## Landmarks (`kneenav bench landmarks`)", ""]
+    sessions = _test_sessions(layout) if root.is_dir() else []
+    train = training_sessions(layout, "landmark_labels") if root.is_dir() else {}
+    if not sessions or not train:
+        parts.append(f"No train and test sessions with landmark labels under {root}: run `kneenav demo` first.")
+        md = "\n".join(parts) + "\n"
+        write_results_section(results, "landmarks", md)
+        return md
+    p = stage_params("landmarks", preset)
+    tables, timing = [], []
+    with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:
+        for method in METHODS:
+            progress(f"training {method} on {sorted(train)}")
+            trained = train_landmark_version(layout, train, p, method=method, models_dir=Path(tmp) / method,
+                                             log=lambda m: None)
+            n_trained = len(trained.index["models"])
+            networks = len(trained.index.get("networks", {})) if method == "heatmap" else n_trained
+            timing.append({"method": method, "networks": networks, "landmarks trained": n_trained,
+                           "training s (all, incl. search)": round(trained.seconds, 1),
+                           "s per landmark": round(trained.seconds / max(n_trained, 1), 1)})
+            models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_peak=p.heatmap.min_peak)
+            for s in sessions:
+                def read(asset):
+                    return pd.read_parquet(layout.table_path(asset, s))
+
+                table, _, _ = predict_landmarks(
+                    layout, s, models, recording=read("recording"), frames=read("frames"),
+                    inpainted_frames=read("inpainted_frames"), landmark_labels=read("landmark_labels"),
+                    bone_registrations=read("bone_registrations"), bone_masks=read("bone_masks"), log=lambda m: None)
+                table.insert(0, "session", s)
+                # one geometric route (it does not depend on the network); dl and fused per method
+                keep = table["method"].isin(["dl", "fused"]) | ((table["method"] != "dl") & (method == METHODS[0]))
+                table = table[keep].copy()
+                table["method"] = table["method"].map(lambda m: f"{m} {method}" if m in ("dl", "fused") else m)
+                tables.append(table)
+            progress(f"{method}: {n_trained} landmarks in {trained.seconds:.0f} s")
+    tables = pd.concat(tables, ignore_index=True)
+    plot = error_boxplot_png(tables, Path(results).parent / "landmarks_errors.png",
+                             "landmark errors on the test sessions (px)")
+    ref = tables["reference"].iloc[0]
+    parts += [f"Command: `kneenav bench landmarks --data {root}`; date {date.today()}; machine: {platform.machine()} "
+              f"with {os.cpu_count()} cores, CPU; preset {preset or 'none'}; {time.perf_counter() - t0:.0f} s.", "",
+              f"Trained on {sorted(train)}, tested on {sessions}; reference: {ref} (the simulator's projection of "
+              "the true landmark on visible bone). Scored: frames where the reference sees the landmark; a failure is "
+              "a frame where the route gives nothing (learned: no peak / no pixel above the threshold; geometric: no "
+              "registration passed the success test in that frame).", "",
+              pd.DataFrame(comparison_rows(tables)).to_markdown(index=False), "",
+              "Training, both methods on the same frames in this run:", "",
+              pd.DataFrame(timing).to_markdown(index=False), ""]
+    if plot:
+        parts += [f"![landmark errors]({plot.name})", ""]
+    parts += ["Landmarks with no row were not visible in any test frame (the simulated hand-held camera looks at "
+              "the anterior, flexed knee: the posterior condyles, epicondyles and most tibial landmarks are rarely on "
+              "visible bone); landmarks seen in fewer than `min_visible_frames` training frames get no model."]
     md = "\n".join(parts) + "\n"
     write_results_section(results, "landmarks", md)
     return md

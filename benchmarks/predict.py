@@ -103,7 +103,10 @@ def run(repeats: int = 3, results: Path = RESULTS, data: str | None = None, prog
     if not sessions:
         raise InputError(f"{root} has no session with bone_masks: run `kneenav demo` (or materialize) first")
     t0 = time.perf_counter()
-    full = load_model_set(layout)
+    from kneenav_pipeline.config import stage_params
+
+    lp = stage_params("landmarks")
+    full = load_model_set(layout, landmark_threshold=lp.threshold, min_peak=lp.heatmap.min_peak)
     seg_only = load_model_set(layout, landmarks="none")
     lines, best = [], None
     for s in sessions:
@@ -126,7 +129,7 @@ def run(repeats: int = 3, results: Path = RESULTS, data: str | None = None, prog
                         best = (s, scores["name"].iloc[k])
                     shutil.rmtree(out)
                 f = np.array(fps_runs)
-                lm = f"+ {len(models.landmarks)} landmark models" if models.landmarks else "segmentation only"
+                lm = f"+ landmarks ({models.landmarks.method}, {len(models.landmarks)})" if models.landmarks else "segmentation only"
                 iou = " | ".join(f"{scores[f'iou_{b}'].median():.3f}" if f"iou_{b}" in scores else "-"
                                  for b in ("femur", "tibia"))
                 lines.append(f"| {s} | {name} | {lm} | {len(scores)} | {100 * np.mean(agree):.2f} | "

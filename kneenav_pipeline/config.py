@@ -210,7 +210,29 @@ class LandmarkSearchSpace(SearchSpace):
     decoder_filters: list[Literal[16, 32]] = [16, 32]
 
 
+class HeatmapParams(_Params):
+    """The heatmap method: one network per bone, a channel per landmark, on the knee's crop."""
+    epochs: int = Field(8, ge=1)
+    learning_rate: float = Field(3e-4, gt=0)
+    dropout: float = Field(0.3, ge=0, lt=1)
+    decoder_filters: Literal[16, 32] = 32
+    input_size: list[int] = Field(default=[256, 320], min_length=2, max_length=2,
+                                  description="(H, W) of the network input, multiples of 32")
+    sigma_px: float = Field(2.0, gt=0, description="target Gaussian, px of the network input")
+    roi_share: float = Field(1.0, ge=0, le=1, description="share of training crops of the knee box (prediction: "
+                                                          "always the crop when the frame has a bone mask)")
+    roi_margin: float = Field(0.35, ge=0, description="knee box growth each side, share of the bones' extent")
+    min_peak: float = Field(0.3, gt=0, lt=1, description="a map whose peak is lower finds nothing")
+    init_from_segmentation: bool = Field(True, description="start from the newest bone segmentation model's weights "
+                                                           "(same decoder filters), not from scratch")
+
+
 class LandmarkParams(_Params):
+    method: Literal["heatmap", "binary"] = Field(
+        "binary", description="binary: the thesis's sigmoid U-Net per landmark on the whole frame; heatmap: one "
+                              "network per bone, Gaussian heatmaps on the knee crop (kneenav bench landmarks "
+                              "compares them; on the demo's two training subjects heatmap is not better yet)")
+    heatmap: HeatmapParams = HeatmapParams()
     band_width_px: int = Field(9, ge=1, description="label band width of a line landmark (px, full frame)")
     disc_radius_px: int = Field(8, ge=1, description="label disc radius of a point landmark (px, full frame)")
     depth_tolerance_mm: float = Field(5.0, gt=0, description="visibility: |measured - landmark depth| at most this")

@@ -38,7 +38,7 @@ def cmd_bench(args) -> int:
     accepted = inspect.signature(bench.run).parameters
     if getattr(args, "data", None) and "data" in accepted:
         kwargs["data"] = args.data      # benches that read a materialized data root
-    for option, name in (("frames", "frames"), ("json", "json_path")):
+    for option, name in (("frames", "frames"), ("json", "json_path"), ("preset", "preset")):
         if getattr(args, option, None) is not None:
             if name not in accepted:
                 raise KneeNavError(f"kneenav bench {args.what} takes no --{option}")

@@ -105,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default=None, help="RESULTS.md to update (default benchmarks/RESULTS.md)")
     p.add_argument("--frames", type=int, default=None, help="floor: frames to register (default 40)")
     p.add_argument("--json", default=None, metavar="PATH", help="floor: also write the medians as JSON")
+    p.add_argument("--preset", choices=["ci", "demo"], default=None,
+                   help="landmarks: the parameter preset the root was made with (default: demo for a demo root)")
 
     p = sub.add_parser("results", parents=[common], help="the result table of a data root")
     p.add_argument("--json", metavar="PATH", help="write JSON here ('-' for stdout)")

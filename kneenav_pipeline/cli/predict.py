@@ -20,6 +20,8 @@ def add_parsers(sub, common) -> None:
     p.add_argument("--fps", type=float, default=10.0, help="frames per second taken from a video or recording (10)")
     p.add_argument("--every", type=int, default=1, help="then keep every N-th frame (1)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--side", choices=["left", "right"], default=None,
+                   help="the knee's side (landmark networks trained on right knees mirror a left one)")
     p.add_argument("--labels", metavar="DIR", help="label PNGs named like the masks: score IoU and Dice per bone")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--no-video", action="store_true", help="skip the overlay video")
@@ -47,22 +49,24 @@ def cmd_predict(args) -> int:
     from ..lib.layout import DataLayout, resolve_data_root
 
     wanted = parse_models(args.model)
+    lp = stage_params("landmarks", args.preset)
     if args.batch_size < 1:
         raise InputError("--batch-size must be >= 1")
     check_out_dir(args.out)
     footage = open_footage(args.input, fps=args.fps, every=args.every)
     layout = DataLayout(resolve_data_root(getattr(args, "data", None)))
     models = load_model_set(layout, segmentation=wanted.get("segmentation"), landmarks=wanted.get("landmarks"),
-                            device=args.device, landmark_threshold=stage_params("landmarks", args.preset).threshold)
+                            device=args.device, landmark_threshold=lp.threshold, min_peak=lp.heatmap.min_peak)
     print(f"kneenav predict: {footage.kind} {footage.path} at {footage.fps:g} fps"
           + (f", every {footage.every}" if footage.every > 1 else "")
           + f"; segmentation {models.segmentation_version}, landmarks {models.landmarks_version or 'none'}"
-          + f" ({len(models.landmarks)} models) on {models.device}", file=sys.stderr)
+          + (f" ({models.landmarks.method}, {len(models.landmarks)} landmarks)" if models.landmarks else "")
+          + f" on {models.device}", file=sys.stderr)
     with tqdm(total=footage.expected_frames, unit="frame", file=sys.stderr, dynamic_ncols=True,
               disable=None) as bar:
         run = predict_footage(footage, models, args.out, labels_dir=args.labels, batch_size=args.batch_size,
                               video=not args.no_video, progress=bar.update,
-                              command="kneenav " + " ".join(sys.argv[1:]))
+                              command="kneenav " + " ".join(sys.argv[1:]), side=args.side)
     for name, reason in run.skipped:
         print(f"kneenav predict: skipped {name}: {reason}", file=sys.stderr)
     print(f"{len(run.table)} frames in {run.seconds:.1f} s ({run.frames_per_s:.2f} frames/s) -> {run.out_dir}")

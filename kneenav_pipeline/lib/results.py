@@ -124,7 +124,7 @@ def _registration_scores(layout: DataLayout, session: str) -> dict[str, dict]:
 
 
 def _landmark_scores(layout: DataLayout, session: str) -> dict[str, dict]:
-    """{bone: {landmark: {dl_/geo_ err_px_median, err_mm_median, failures, frames}}} from the
+    """{bone: {landmark: {dl_/geo_/fused_ err_px_median, err_mm_median, failures, frames}}} from the
     landmark_predictions table, when it exists (frames where the reference sees the landmark)."""
     table = read_asset_table(layout, "landmark_predictions", session)
     if table is None or table.empty:
@@ -133,7 +133,7 @@ def _landmark_scores(layout: DataLayout, session: str) -> dict[str, dict]:
     scored = table[table["reference_visible"]]
     for (bone, name), g in scored.groupby(["bone", "landmark"]):
         entry = {"frames": int(g["frame_index"].nunique())}
-        for method, short in (("dl", "dl"), ("geometric", "geo")):
+        for method, short in (("dl", "dl"), ("geometric", "geo"), ("fused", "fused")):
             m = g[g["method"] == method]
             if m.empty:
                 continue
@@ -187,7 +187,7 @@ def result_table_markdown(table: dict) -> str:
             "floor_trans_err_mm_median": "floor trans (mm)", "reg_true_rot_to_floor": "rot / floor",
             "reg_true_trans_to_floor": "trans / floor"}
     df = pd.DataFrame([{label: row.get(key) for key, label in cols.items()} for row in table["rows"]])
-    for method in ("dl", "geo"):
+    for method in ("dl", "geo", "fused"):
         df[f"landmarks {method} px (median)"] = [
             _median([e.get(f"{method}_err_px_median") for e in row.get("landmarks", {}).values()]) for row in table["rows"]]
     df["note"] = [row_notes(row) for row in table["rows"]]
@@ -221,9 +221,9 @@ def format_result_table(table: dict) -> str:
     cols = [("session", 10), ("bone", 6), ("role", 6), ("frames", 6), ("seg_iou_median", 6),
             ("seg_dice_median", 6), ("reg_success_rate", 8), ("reg_thesis_success_rate", 9), ("reg_true_rot_err_deg_median", 9),
             ("reg_true_trans_err_mm_median", 9),
-            ("lm_dl", 9), ("lm_geo", 9)]
+            ("lm_dl", 9), ("lm_geo", 9), ("lm_fused", 9)]
     heads = ["session", "bone", "role", "frames", "IoU", "Dice", "reg ok", "thesis ok", "rot deg", "trans mm", "lm DL px",
-             "lm geo px"]
+             "lm geo px", "lm fused px"]
     lines = ["  ".join(h.ljust(w) for h, (_, w) in zip(heads, cols))]
     for row in table["rows"]:
         cells = []

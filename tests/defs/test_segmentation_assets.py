@@ -1,6 +1,8 @@
 """The segmentation, registration and landmark stages end to end on a tiny ci cohort, through
 `kneenav materialize`."""
 
+import json
+
 import cv2
 import numpy as np
 import pandas as pd
@@ -98,10 +100,25 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized, tmp_
     assert len(lm_model) == len(FEMUR) + len(TIBIA) and lm_model["trained"].any()
     assert (lm_model.loc[~lm_model["trained"], "reason"].str.contains("training frames")).all()
     version_dir = root / "models" / "landmarks" / lm_model["version"].iloc[0]
-    assert (version_dir / "index.json").exists()
+    index = json.loads((version_dir / "index.json").read_text())
+    # the default method: the thesis's binary U-Net per landmark, configured by its search
+    assert (lm_model["method"] == "binary").all() and set(index["models"]) == set(lm_model.loc[lm_model["trained"], "landmark"])
+    assert all(m["kind"] in ("point", "line") for m in index["models"].values())
     assert (root / "out" / "tables" / "landmark_model" / "search_per_fold.parquet").exists()
     preds = pd.read_parquet(tables / "landmark_predictions" / "s03.parquet")
-    assert set(preds["method"]) >= {"dl", "geometric"} and (preds["reference"] == "simulator").all()
+    assert set(preds["method"]) >= {"dl", "geometric", "fused"} and (preds["reference"] == "simulator").all()
+    # fused: the geometric prediction where the frame's registration passed, else the network's
+    wide = preds.pivot(index=["frame_index", "bone", "landmark"], columns="method", values="pred_u0") \
+        .reindex(columns=["dl", "geometric", "fused"])
+    src = preds[preds["method"] == "fused"].set_index(["frame_index", "bone", "landmark"])["source"]
+    geo_there = wide["geometric"].notna()
+    np.testing.assert_allclose(wide.loc[geo_there, "fused"], wide.loc[geo_there, "geometric"])
+    dl_only = ~geo_there & wide["dl"].notna()
+    np.testing.assert_allclose(wide.loc[dl_only, "fused"], wide.loc[dl_only, "dl"])
+    assert (src[geo_there[geo_there].index] == "geometric").all() and (src[dl_only[dl_only].index] == "dl").all()
+    assert dl_only.any() or geo_there.any()
+    dl = preds[(preds["method"] == "dl") & preds["detected"]]
+    assert dl["confidence"].between(0, 1).all()
     scored = preds[preds["reference_visible"] & preds["detected"]]
     assert len(scored) > 0 and scored["err_px"].notna().all()
     # a point's error is the distance from its prediction to the simulator's reference pixel

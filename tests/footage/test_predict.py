@@ -61,7 +61,7 @@ def test_image_folder_gives_the_pipeline_masks_and_scores(pipeline, tmp_path, ca
         shutil.copy(truth / f"{int(r.color_frame_number):06d}.png", labels / f"knee_{int(r.frame_index):04d}.png")
     out = tmp_path / "pred"
     assert main(["--data", str(layout.root), "predict", str(folder), "--out", str(out), "--labels", str(labels),
-                 "--batch-size", "3"]) == 0
+                 "--batch-size", "3", "--side", "right"]) == 0
     printed = capsys.readouterr().out
     assert "frames/s" in printed and "| femur" in printed
     assert min(_agreement(out, masks, layout, lambda i: f"knee_{i:04d}")) >= 0.999
@@ -76,7 +76,7 @@ def test_image_folder_gives_the_pipeline_masks_and_scores(pipeline, tmp_path, ca
     run = json.loads((out / "predict.json").read_text())
     assert run["models"]["segmentation"] == latest_model_version(layout, "segmentation")
     assert run["models"]["landmarks"] == latest_model_version(layout, "landmarks")
-    assert run["frames"] == len(masks) and run["frames_per_s"] > 0
+    assert run["frames"] == len(masks) and run["frames_per_s"] > 0 and run["side"] == "right"
     assert {s["bone"] for s in run["scores"]} == {"femur", "tibia"} and (out / "scores.png").is_file()
     # confidences are probabilities of what was segmented; landmark columns for every model
     seg = table[table["femur_px"] > 0]

@@ -234,7 +234,7 @@ def test_geometric_method_against_the_simulators_own_landmark_table(sim_bag):
         regs = [{"frame_index": n, "bone": b, "success": True, "T_cam_model": (offset @ truth[n][0][b]).ravel().tolist()}
                 for n in frames for b in ("femur", "tibia")]
         table, _ = predict_session(labels_table=pd.DataFrame(rows), landmarks=landmarks, images=images,
-                                   depth_of=lambda i: None, models={}, registrations=pd.DataFrame(regs), intr=intr)
+                                   depth_of=lambda i: None, models=None, registrations=pd.DataFrame(regs), intr=intr)
         scored = table[table["reference_visible"] & (table["kind"] == "point")]
         assert set(table["method"]) == {"geometric"} and len(scored) == len(rows) and scored["detected"].all()
         if offset is shift:
@@ -277,7 +277,7 @@ def test_second_observer_rows_from_a_multi_rater_landmark_file(tmp_path):
     cv2.imwrite(str(tmp_path / "f.png"), np.zeros((480, 640, 3), np.uint8))
     regs = pd.DataFrame(columns=["frame_index", "bone", "success", "T_cam_model"]).astype({"success": bool})
     table, _ = predict_session(labels_table=pd.DataFrame(rows), landmarks=landmarks, images={0: tmp_path / "f.png"},
-                               depth_of=lambda i: None, models={}, registrations=regs, intr=intr)
+                               depth_of=lambda i: None, models=None, registrations=regs, intr=intr)
     raters = table[table["method"].str.startswith("rater")]
     assert set(raters["method"]) == {f"rater{k}" for k in range(1, 6)}
     assert len(raters) == 7 * 5 and raters["detected"].all()

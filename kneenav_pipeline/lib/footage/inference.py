@@ -2,14 +2,15 @@
 
 Segmentation runs exactly as the ``bone_masks`` asset runs it (:func:`..segmentation.predict.
 predict_probabilities` with the checkpoint's input size and region of interest: the whole frame,
-then the knee's crop); landmarks as ``landmark_predictions`` runs them (each landmark's U-Net on the
-whole frame, its map read by :func:`..landmarks.postprocess.fit_line` / ``fit_point``). Nothing
-here depends on the frame's size or orientation: probabilities are resized back to each frame.
+then the knee's crop); landmarks as ``landmark_predictions`` runs them
+(:meth:`..landmarks.models.LandmarkModels.locate`, the heatmap networks on the knee crop of the
+frame's own mask). Nothing here depends on the frame's size or orientation: probabilities are
+resized back to each frame.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,36 +21,27 @@ from ..layout import DataLayout
 
 @dataclass
 class ModelSet:
-    """Loaded models: the segmentation network and its config and version; ``landmarks``
-    {"bone/name": (network, config)} with ``landmark_kinds`` {"bone/name": "point" | "line"}
-    (empty when no landmark model is used) and their version."""
+    """Loaded models: the segmentation network and its config and version; ``landmarks`` a
+    :class:`..landmarks.models.LandmarkModels` (None when no landmark model is used) and its
+    version."""
 
     segmentation: object
     segmentation_cfg: object
     segmentation_version: str
-    landmarks: dict = field(default_factory=dict)
-    landmark_kinds: dict = field(default_factory=dict)
+    landmarks: object = None
     landmarks_version: str | None = None
-    landmark_threshold: float = 0.5
     device: str = "cpu"
 
-
-@dataclass
-class LandmarkGuess:
-    """A landmark in one frame: ``points_px`` (2,2) line endpoints or (1,2) point (u, v), None
-    when the map has no pixel above the threshold; ``confidence`` the mean probability of the
-    pixels fitted (NaN on a miss)."""
-
-    kind: str
-    points_px: np.ndarray | None
-    confidence: float
+    @property
+    def landmark_keys(self) -> list[str]:
+        return self.landmarks.keys if self.landmarks is not None else []
 
 
 @dataclass
 class FramePrediction:
     """``mask`` (H,W) uint8 (0 background, 1 femur, 2 tibia) at the frame's size; ``confidence``
     {"femur", "tibia"}: mean class probability over the class's pixels (NaN without any);
-    ``landmarks`` {"bone/name": :class:`LandmarkGuess`}."""
+    ``landmarks`` {"bone/name": :class:`..landmarks.models.LandmarkGuess`}."""
 
     mask: np.ndarray
     confidence: dict
@@ -77,10 +69,11 @@ def version_folder(layout: DataLayout, name: str, wanted: str | None) -> tuple[s
 
 
 def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landmarks: str | None = None,
-                   device: str = "auto", landmark_threshold: float = 0.5) -> ModelSet:
-    """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks).
+                   device: str = "auto", landmark_threshold: float = 0.5, min_peak: float = 0.3) -> ModelSet:
+    """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks);
+    ``landmark_threshold`` / ``min_peak``: the landmark stage's reading of binary maps / heatmaps.
     InputError when there is no segmentation model, or a named version is missing."""
-    from ..landmarks.training import landmark_kind, load_landmark_models
+    from ..landmarks.models import load_landmark_models
     from ..segmentation.train import load_checkpoint, resolve_device
 
     dev = resolve_device(device)
@@ -93,41 +86,30 @@ def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landm
     if cfg.head != "softmax" or cfg.num_classes != 3:
         raise InputError(f"{folder} is not a 3-class bone segmentation model (head {cfg.head}, "
                          f"{cfg.num_classes} classes)")
-    out = ModelSet(model, cfg, version, landmark_threshold=landmark_threshold, device=dev)
+    out = ModelSet(model, cfg, version, device=dev)
     if landmarks != "none":
         found = version_folder(layout, "landmarks", landmarks)
         if found is not None:
             out.landmarks_version, lm_folder = found
-            out.landmarks, index = load_landmark_models(lm_folder, dev)
-            out.landmark_kinds = {k: landmark_kind(index, k) for k in out.landmarks}
+            out.landmarks = load_landmark_models(lm_folder, dev, threshold=landmark_threshold, min_peak=min_peak)
     return out
 
 
-def predict_frames(models: ModelSet, images: list[np.ndarray], batch_size: int = 8) -> list[FramePrediction]:
-    """Masks, class confidences and landmarks of RGB frames (any sizes, one batch)."""
-    from ..landmarks.postprocess import fit_line, fit_point, support_confidence
+def predict_frames(models: ModelSet, images: list[np.ndarray], batch_size: int = 8,
+                   side: str | None = None) -> list[FramePrediction]:
+    """Masks, class confidences and landmarks of RGB frames (any sizes, one batch); ``side``: the
+    knee's ("left" | "right"), for landmark networks trained on one side's view."""
     from ..segmentation.predict import class_confidence, class_mask, predict_probabilities
 
     cfg = models.segmentation_cfg
     probs = predict_probabilities(models.segmentation, images, cfg.input_size, device=models.device,
                                   batch_size=batch_size, roi=cfg.roi())
-    maps = {key: predict_probabilities(m, images, c.input_size, device=models.device, batch_size=batch_size)
-            for key, (m, c) in models.landmarks.items()}
+    masks = [class_mask(p, cfg.head) for p in probs]
+    guesses = models.landmarks.locate(images, masks, sides=[side] * len(images), batch_size=batch_size) \
+        if models.landmarks else \
+        [{} for _ in images]
     out = []
-    thr = models.landmark_threshold
-    for k, p in enumerate(probs):
-        mask = class_mask(p, cfg.head)
+    for p, mask, g in zip(probs, masks, guesses):
         conf = class_confidence(p, mask)
-        guesses = {}
-        for key, per_frame in maps.items():
-            heat = per_frame[k][0]
-            kind = models.landmark_kinds[key]
-            if kind == "line":
-                fit = fit_line(heat, thr)
-                pts = None if fit is None else fit.endpoints
-            else:
-                c = fit_point(heat, thr)
-                pts = None if c is None else c[None]
-            guesses[key] = LandmarkGuess(kind, pts, support_confidence(heat, thr) if pts is not None else float("nan"))
-        out.append(FramePrediction(mask, {"femur": conf[1], "tibia": conf[2]}, guesses))
+        out.append(FramePrediction(mask, {"femur": conf[1], "tibia": conf[2]}, g))
     return out

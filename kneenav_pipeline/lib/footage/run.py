@@ -70,9 +70,11 @@ def _label_scores(mask: np.ndarray, labels_dir: Path, name: str) -> tuple[dict, 
 
 
 def predict_footage(footage, models, out_dir: str | Path, *, labels_dir: str | Path | None = None,
-                    batch_size: int = 8, video: bool = True, progress=None, command: str = "") -> PredictRun:
+                    batch_size: int = 8, video: bool = True, progress=None, command: str = "",
+                    side: str | None = None) -> PredictRun:
     """Apply ``models`` (:class:`.inference.ModelSet`) to every frame of ``footage``
-    (:class:`.reader.Footage`); write the results (see :mod:`.outputs`) to ``out_dir``."""
+    (:class:`.reader.Footage`); write the results (see :mod:`.outputs`) to ``out_dir``. ``side``:
+    the knee's side, when known (landmark networks trained on one side's view mirror the other's)."""
     import pandas as pd
 
     from ..atomic import write_parquet_atomic, write_text_atomic
@@ -97,7 +99,7 @@ def predict_footage(footage, models, out_dir: str | Path, *, labels_dir: str | P
         batch = []
 
         def flush():
-            for frame, pred in zip(batch, predict_frames(models, [f.rgb for f in batch], batch_size)):
+            for frame, pred in zip(batch, predict_frames(models, [f.rgb for f in batch], batch_size, side)):
                 row = frame_row(frame, pred)
                 label = None
                 if labels_dir is not None:
@@ -131,8 +133,8 @@ def predict_footage(footage, models, out_dir: str | Path, *, labels_dir: str | P
         table = pd.DataFrame(rows)
         write_parquet_atomic(table, work / "predictions.parquet")
         run = PredictRun(out_dir, table, skipped, seconds, _summarize_scores(table, work) if labels_dir else None)
-        write_text_atomic(work / RUN_FILE, json.dumps(_run_record(footage, models, run, labels_dir, video, command),
-                                                      indent=2, default=_json_default) + "\n")
+        record = {**_run_record(footage, models, run, labels_dir, video, command), "side": side}
+        write_text_atomic(work / RUN_FILE, json.dumps(record, indent=2, default=_json_default) + "\n")
         _replace_dir(work, out_dir)
         return run
     except BaseException:
@@ -166,7 +168,7 @@ def _run_record(footage, models, run: PredictRun, labels_dir, video: bool, comma
            "input": {"path": str(Path(footage.path).absolute()), "kind": footage.kind, "fps": footage.fps,
                      "every": footage.every},
            "models": {"segmentation": models.segmentation_version, "landmarks": models.landmarks_version,
-                      "landmark_keys": sorted(models.landmarks), "device": models.device},
+                      "landmark_keys": models.landmark_keys, "device": models.device},
            "frames": len(run.table), "skipped": [{"name": n, "reason": r} for n, r in run.skipped],
            "seconds": round(run.seconds, 3), "frames_per_s": round(run.frames_per_s, 3),
            "outputs": {"masks": "masks/", "overlays": "overlays/", "table": "predictions.parquet",

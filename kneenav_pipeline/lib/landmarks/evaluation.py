@@ -1,8 +1,9 @@
 """Landmark predictions of one session by three methods, and their errors (thesis 5.1.2).
 
-Methods: ``dl`` (the per-landmark U-Nets, post-processed by :mod:`.postprocess`), ``geometric``
-(the model-frame landmark projected with the frame's own successful registration), and, where the
-landmark file carries several observers' picks, ``rater<k>`` (observer k's mean pick projected with
+Methods: ``dl`` (the landmark networks, :meth:`.models.LandmarkModels.locate`), ``geometric``
+(the model-frame landmark projected with the frame's own successful registration), ``fused`` (the
+geometric prediction where the frame's registration passed the success test, else the network's;
+``source`` says which), and, where the landmark file carries several observers' picks, ``rater<k>`` (observer k's mean pick projected with
 the reference pose: the second-observer yardstick). Reference: the simulator's projection on
 simulated sessions (``truth_*`` columns of landmark_labels), else the landmark labels themselves
 (the thesis protocol). Errors in mm: for points the 3D distance to the reference point (the DL
@@ -21,7 +22,7 @@ import numpy as np
 
 from ..camera import Intrinsics
 from .labels import geometry_error_px, reference_endpoints
-from .postprocess import fit_line, fit_point, mm_per_px, surface_point_mm
+from .postprocess import mm_per_px, surface_point_mm
 
 
 def _ref_prefix(labels_table) -> tuple[str, str]:
@@ -53,18 +54,20 @@ def _project(points_model: np.ndarray, T: np.ndarray, intr: Intrinsics):
     return (intr.project(p), p[0]) if (p[:, 2] > 1.0).all() else (None, None)
 
 
-def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: dict, registrations,
-                    intr: Intrinsics, threshold: float = 0.5, log=print):
+def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, registrations,
+                    intr: Intrinsics, bone_mask_of=None, side: str | None = None, log=print):
     """One row per (frame, landmark, method). ``images``: {frame_index: RGB path};
-    ``depth_of(frame_index)``: aligned depth (mm) or None; ``models``: {key: (model, cfg)};
-    ``landmarks``: :class:`.definitions.Landmark` list (model-frame points and raters).
+    ``depth_of(frame_index)``: aligned depth (mm) or None; ``models``: a
+    :class:`.models.LandmarkModels` (None: no learned route); ``bone_mask_of(frame_index)``: the
+    frame's bone mask or None (the heatmap networks' knee crop); ``side``: the knee's side
+    ("left" | "right", for networks trained on one side's view); ``landmarks``:
+    :class:`.definitions.Landmark` list (model-frame points and raters).
 
     Returns (table, {frame_index: {key: {method: predicted (k,2) px}}}) for the overlays.
     """
     import pandas as pd
 
     from ..images import read_rgb
-    from ..segmentation.predict import predict_probabilities
 
     prefix, reference = _ref_prefix(labels_table)
     lm_of = {lm.key: lm for lm in landmarks}
@@ -76,23 +79,25 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: 
         sel = labels_table[labels_table["frame_index"] == i]
         rgb = read_rgb(images[i])
         depth_mm = depth_of(i)
-        probs = {key: predict_probabilities(m, [rgb], cfg.input_size)[0][0] for key, (m, cfg) in models.items()}
+        guesses = models.locate([rgb], [bone_mask_of(i) if bone_mask_of else None], sides=[side])[0] \
+            if models else {}
         for r in sel.itertuples(index=False):
             key, kind = f"{r.bone}/{r.landmark}", r.kind
             lm = lm_of.get(key)
             visible = bool(getattr(r, f"{prefix}visible")) if getattr(r, f"{prefix}visible") == getattr(r, f"{prefix}visible") else False
             preds, pred_3d = {}, {}
-            if key in probs:
-                if kind == "line":
-                    fit = fit_line(probs[key], threshold)
-                    preds["dl"] = None if fit is None else fit.endpoints
-                else:
-                    c = fit_point(probs[key], threshold)
-                    preds["dl"] = None if c is None else c[None]
+            if key in guesses:
+                preds["dl"] = guesses[key].points_px
             if lm is not None and (i, r.bone) in pose_of:
                 preds["geometric"], pred_3d["geometric"] = _project(lm.points_mm, pose_of[(i, r.bone)], intr)
             elif lm is not None:
                 preds["geometric"] = None
+            if "dl" in preds:
+                # fused: the registered model's landmark where this frame's registration passed the
+                # success test (its error is the registration's, ~2 px on the demo), else the network's
+                use = "geometric" if preds.get("geometric") is not None else "dl"
+                preds["fused"], pred_3d["fused"] = preds[use], pred_3d.get(use)
+                source = use if preds[use] is not None else ""
             T_ref = getattr(r, f"{prefix}T_cam_model", None)
             if lm is not None and len(lm.raters) and T_ref is not None and visible:
                 for rater in np.unique(lm.raters[:, 0]).astype(int):
@@ -103,7 +108,9 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: 
             for method, pred in preds.items():
                 row = {"frame_index": i, "bone": r.bone, "landmark": r.landmark, "kind": kind, "method": method,
                        "reference": reference, "reference_visible": visible, "detected": pred is not None,
-                       "err_px": np.nan, "angle_deg": np.nan, "err_mm": np.nan, "reason": ""}
+                       "err_px": np.nan, "angle_deg": np.nan, "err_mm": np.nan, "reason": "",
+                       "confidence": guesses[key].confidence if method == "dl" and key in guesses else np.nan,
+                       "source": source if method == "fused" else method}
                 if pred is not None:
                     row.update({"pred_u0": pred[0, 0], "pred_v0": pred[0, 1],
                                 "pred_u1": pred[-1, 0] if kind == "line" else np.nan,
@@ -112,8 +119,8 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models: 
                     row.update(_errors(kind, r, prefix, pred, depth_mm, intr, pred_3d.get(method)))
                     drawn.setdefault(i, {}).setdefault(key, {})[method] = pred
                 elif visible:
-                    row["reason"] = ("no pixel above the threshold" if method == "dl"
-                                     else "no successful registration in this frame")
+                    row["reason"] = {"dl": "the network finds nothing", "fused": "neither route finds it"}.get(
+                        method, "no successful registration in this frame")
                 elif pred is not None and method == "dl":
                     row["reason"] = "false positive: the reference is not visible"
                 rows.append(row)
@@ -155,8 +162,9 @@ def error_boxplot_png(table, path: Path, title: str) -> Path | None:
     if scored.empty:
         return None
     keys = sorted({(r.bone, r.landmark) for r in scored.itertuples(index=False)})
-    methods = sorted(scored["method"].unique(), key=lambda m: (m != "dl", m != "geometric", m))
-    colours = {"dl": "tab:red", "geometric": "tab:blue"}
+    methods = sorted(scored["method"].unique(), key=lambda m: (not m.startswith("dl"), m != "geometric", m))
+    colours = {"dl": "tab:red", "dl heatmap": "tab:red", "dl binary": "tab:orange", "geometric": "tab:blue",
+               "fused": "tab:purple", "fused heatmap": "tab:purple", "fused binary": "tab:pink"}
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(keys) * max(1, len(methods)) / 2), 4.5))
     width = 0.8 / len(methods)
     for j, method in enumerate(methods):

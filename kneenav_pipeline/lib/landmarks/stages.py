@@ -156,6 +156,71 @@ def training_samples(layout: DataLayout, session: str, labels_table, inpainted, 
     return out
 
 
+def bone_training_samples(layout: DataLayout, session: str, labels_table, inpainted, bone: str,
+                          propagated_labels, mirror: bool = False) -> tuple[list, dict[str, list[int]], dict[str, int]]:
+    """A heatmap network's samples of one bone in one session: every frame where the bone is
+    labelled and posed. Channels: one per point landmark, two per line (its ends), in bit order;
+    a sample's ``points`` are the labels' pixels of each channel (None where the landmark is not
+    labelled in that frame); its crop is placed by the frame's bone label; flipped left-right when
+    ``mirror`` (a left knee shown as a right one). Returns (samples, {key: its channels}, {key:
+    frames where the landmark is labelled})."""
+    from ..segmentation.config import Sample
+
+    sel = labels_table[labels_table["bone"] == bone]
+    first = sel.drop_duplicates("landmark").sort_values("bit")
+    channels, n = {}, 0
+    for r in first.itertuples(index=False):
+        width = 2 if r.kind == "line" else 1
+        channels[f"{bone}/{r.landmark}"] = list(range(n, n + width))
+        n += width
+    has_bone = set(propagated_labels.loc[propagated_labels[f"{bone}_px"] > 0, "frame_index"].astype(int))
+    label_of = dict(zip(propagated_labels["frame_index"].astype(int), propagated_labels["label_path"]))
+    img_dir, lab_dir = layout.asset_dir("inpainted_frames", session), layout.asset_dir("landmark_labels", session)
+    bones_dir = layout.asset_dir("propagated_labels", session)
+    path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
+    samples, positives = [], {k: 0 for k in channels}
+    for i, g in sel.groupby("frame_index"):
+        i = int(i)
+        if i not in has_bone or i not in path_of or (g["pose"] == "none").all():
+            continue
+        points = [None] * n
+        for r in g.itertuples(index=False):
+            key = f"{r.bone}/{r.landmark}"
+            if r.label_px > 0 and bool(r.visible):
+                positives[key] += 1
+                ends = [(r.u0, r.v0), (r.u1, r.v1)] if r.kind == "line" else [(r.u0, r.v0)]
+                for c, pt in zip(channels[key], ends):
+                    points[c] = (float(pt[0]), float(pt[1]))
+        samples.append(Sample(img_dir / path_of[i], lab_dir / g["mask_path"].iloc[0], f"{session}/{i}",
+                              roi_mask=bones_dir / label_of[i], mirror=mirror, points=tuple(points)))
+    return samples, channels, positives
+
+
+def predict_landmarks(layout: DataLayout, session: str, models, *, recording, frames, inpainted_frames,
+                      landmark_labels, bone_registrations, bone_masks, log=print):
+    """:func:`.evaluation.predict_session` on a session of the layout with ``models``
+    (:class:`.models.LandmarkModels`): its frames, aligned depth, bone masks (the heatmap crop),
+    registrations and knee side. Returns (table, drawn, {frame_index: image path})."""
+    from ..recording import stream_intrinsics
+    from ..segmentation.labels import read_mask_png
+    from .evaluation import predict_session
+
+    masks_dir = layout.asset_dir("bone_masks", session)
+    mask_path = {int(r.frame_index): masks_dir / r.mask_path for r in bone_masks.itertuples(index=False)}
+    manifest, landmarks, _ = session_landmarks(layout, session)
+    img_dir = layout.asset_dir("inpainted_frames", session)
+    images = {int(r.frame_index): img_dir / r.path for r in inpainted_frames.itertuples(index=False)}
+    depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
+    frames_dir = layout.asset_dir("frames", session)
+    table, drawn = predict_session(
+        labels_table=landmark_labels, landmarks=landmarks, images=images, models=models,
+        depth_of=lambda i: aligned_depth(frames_dir, depth_path.get(i, ""), recording),
+        bone_mask_of=lambda i: read_mask_png(mask_path[i]) if i in mask_path else None,
+        registrations=bone_registrations, intr=stream_intrinsics(recording, "color"), side=manifest.knee_side,
+        log=log)
+    return table, drawn, images
+
+
 def landmark_list(labels_table) -> list[Landmark]:
     """Landmark identities (bone, name, kind) in bit order, from a landmark_labels table."""
     first = labels_table.drop_duplicates(["bone", "landmark"]).sort_values("bit")

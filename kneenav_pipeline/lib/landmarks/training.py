@@ -1,11 +1,17 @@
-"""One binary U-Net (sigmoid head) per landmark, on the segmentation code (thesis 5.1).
+"""Training the landmark networks on the segmentation code: two methods (:mod:`.models`).
 
-The hyper-parameters come from a leave-one-subject-out random search on one landmark (the thesis
+``binary`` (the thesis's 5.1, the baseline): one sigmoid U-Net per landmark. The hyper-parameters come from a leave-one-subject-out random search on one landmark (the thesis
 searched on Whiteside's line), scored by the mean over folds of the median landmark IoU on the
 validation subject; the best configuration then trains every landmark's model on all training
 sessions. A landmark visible in too few training frames gets no model (recorded with the reason).
 Checkpoints: ``models/landmarks/<version>/<bone>_<name>/`` (the segmentation checkpoint format)
 and ``index.json`` listing them and the skipped landmarks.
+
+``heatmap``: one network per bone (``heatmap`` head), a channel per point landmark and two per
+line (its ends) that is visible in enough training frames, trained once on every frame where the
+bone is labelled; checkpoints ``models/landmarks/<version>/<bone>/``; ``index.json`` maps each
+landmark to its bone's network and channels (``networks``), with ``method: heatmap``. A landmark's
+``train_seconds`` is its share of its network's training time.
 """
 
 from __future__ import annotations
@@ -50,7 +56,7 @@ def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_v
     # folder that the newest-version lookup would pick up half-written
     out_dir = final.parent / f".{final.name}.partial"
     shutil.rmtree(out_dir, ignore_errors=True)
-    index = {"models": {}, "skipped": {}, "config": cfg.to_dict(), **(extra or {})}
+    index = {"method": "binary", "models": {}, "skipped": {}, "config": cfg.to_dict(), **(extra or {})}
     for key, train in samples.items():
         positives = sum(int(np.asarray(s.label).any()) for s in train)
         if positives < min_visible_frames:
@@ -75,22 +81,58 @@ def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_v
     return index
 
 
-def load_landmark_models(folder: Path, device: str = "auto") -> tuple[dict, dict]:
-    """({landmark key: (model, TrainConfig)}, index) from a version folder."""
-    from ..segmentation.train import load_checkpoint
+def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str, list[int]]],
+                         positives: dict[str, int], cfg, out_dir: Path, *, min_visible_frames: int,
+                         kinds: dict[str, str], vgg11_weights: str | None = None, init_weights: str | None = None,
+                         device: str = "auto", log=print, extra: dict | None = None) -> dict:
+    """One heatmap network per bone: ``samples[bone]`` (their ``points`` per channel),
+    ``channels[bone]`` {key: its channels}, ``positives[key]``: training frames where the landmark
+    is labelled (fewer than ``min_visible_frames``: left out, recorded); ``init_weights``: a UNet11
+    ``model.pt`` to start from (the bone segmentation model). Written like
+    :func:`train_landmark_models` (a hidden folder renamed when complete); returns the index, whose
+    ``networks[bone]["channels"]`` maps each landmark to its output channels."""
+    import shutil
 
-    folder = Path(folder)
-    path = folder / "index.json"
-    if not path.is_file():
-        raise InputError(f"{folder} is not a landmark model version (no index.json)")
-    index = json.loads(path.read_text())
-    models = {}
-    for key, entry in index["models"].items():
-        model, cfg, _ = load_checkpoint(folder / entry["folder"], device)
-        if cfg.head != "sigmoid":
-            raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
-        models[key] = (model, cfg)
-    return models, index
+    from ..segmentation.train import fingerprint, save_checkpoint, train_model
+
+    final = Path(out_dir)
+    out_dir = final.parent / f".{final.name}.partial"
+    shutil.rmtree(out_dir, ignore_errors=True)
+    index = {"method": "heatmap", "models": {}, "networks": {}, "skipped": {}, "config": cfg.to_dict(),
+             **(extra or {})}
+    for bone, train in samples.items():
+        kept, old = {}, []
+        for key, chans in channels[bone].items():
+            if positives.get(key, 0) < min_visible_frames:
+                index["skipped"][key] = (f"visible in {positives.get(key, 0)} training frames, fewer than "
+                                         f"{min_visible_frames}")
+                log(f"{key}: no channel ({index['skipped'][key]})")
+                continue
+            kept[key] = list(range(len(old), len(old) + len(chans)))
+            old += chans
+        if not kept or not train:
+            continue
+        train = [replace(x, points=tuple(x.points[c] for c in old)) for x in train]
+        bone_cfg = replace(cfg, head="heatmap", num_classes=len(old))
+        log(f"{bone}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
+            f"({len(old)} channels)")
+        res = train_model(train, bone_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,
+                          log=lambda m: log(f"{bone}: {m}") if "step" not in m else None)
+        fp = fingerprint(train)
+        folder = save_checkpoint(out_dir / bone, res.model, bone_cfg, metrics={"history": res.history},
+                                 data_fingerprint=fp, extra={"bone": bone, "channels": kept, "frames": len(train)})
+        index["networks"][bone] = {"folder": folder.name, "channels": kept, "frames": len(train),
+                                   "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
+                                   "data_fingerprint": fp}
+        for key, chans in kept.items():
+            index["models"][key] = {"folder": folder.name, "channels": chans, "kind": kinds.get(key, landmark_kind({}, key)),
+                                    "frames": len(train), "positive_frames": positives[key],
+                                    "train_seconds": round(res.seconds / len(kept), 1)}
+    write_text_atomic(out_dir / "index.json", json.dumps(index, indent=2, default=float) + "\n")
+    if final.exists():
+        shutil.rmtree(final)
+    out_dir.rename(final)
+    return index
 
 
 def landmark_kind(index: dict, key: str) -> str:

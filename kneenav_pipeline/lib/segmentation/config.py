@@ -23,13 +23,15 @@ class TrainConfig:
     augment: bool = True
     num_classes: int = 3
     head: str = "softmax"                        # "softmax" (bones) | "sigmoid" (a landmark, num_classes 1)
+                                                 # | "heatmap" (a bone's landmarks, one channel each)
     roi_share: float = 0.0                       # share of training crops of the knee ROI; > 0: two-pass prediction
     roi_margin: float = 0.35                     # ROI box growth each side, share of the bones' extent
     class_weights: str = "none"                  # "none" | "inverse_sqrt": CE weighted by 1/sqrt(class share)
+    heatmap_sigma_px: float = 2.0                # heatmap head: target Gaussian, px of the network input
 
     def __post_init__(self):
-        if self.head not in ("softmax", "sigmoid"):
-            raise InputError(f"head must be softmax or sigmoid, got {self.head!r}")
+        if self.head not in ("softmax", "sigmoid", "heatmap"):
+            raise InputError(f"head must be softmax, sigmoid or heatmap, got {self.head!r}")
         if self.class_weights not in ("none", "inverse_sqrt"):
             raise InputError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
         if not 0.0 <= self.roi_share <= 1.0:
@@ -55,5 +57,8 @@ class TrainConfig:
 @dataclass
 class Sample:
     image: Path                     # RGB frame (png/jpg)
-    label: Path | np.ndarray        # (H,W) uint8 mask or its PNG path
+    label: Path | np.ndarray        # (H,W) uint8 mask or its PNG path (heatmap head: the landmark label, for reference)
     key: str = ""                   # "session/frame_index", for reports
+    roi_mask: Path | np.ndarray | None = None   # heatmap head: the bone label that places the knee's crop
+    mirror: bool = False            # flip left and right (a left knee seen as a right one)
+    points: tuple | None = None     # heatmap head: per channel the target pixel (u, v) of the frame, or None

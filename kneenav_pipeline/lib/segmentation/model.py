@@ -49,15 +49,16 @@ class _Decoder(nn.Module):
 class UNet11(nn.Module):
     """TernausNet UNet11. ``forward`` returns logits (N, num_classes, H, W).
 
-    ``head``: "softmax" (mutually exclusive classes: background/femur/tibia) or "sigmoid" (one
-    independent channel per landmark); it only changes :meth:`probabilities`.
+    ``head``: "softmax" (mutually exclusive classes: background/femur/tibia), "sigmoid" (one
+    independent channel: a landmark's mask) or "heatmap" (one independent channel per landmark
+    of a bone, trained on Gaussian heatmaps); it only changes :meth:`probabilities`.
     """
 
     def __init__(self, num_classes: int = 3, num_filters: int = 32, dropout: float = 0.0,
                  freeze_encoder: bool = False, head: str = "softmax"):
         super().__init__()
-        if head not in ("softmax", "sigmoid"):
-            raise ValueError(f"head must be softmax or sigmoid, got {head!r}")
+        if head not in ("softmax", "sigmoid", "heatmap"):
+            raise ValueError(f"head must be softmax, sigmoid or heatmap, got {head!r}")
         self.num_classes, self.num_filters, self.head = num_classes, num_filters, head
         self.encoder = vgg11_features()
         f = num_filters
@@ -139,6 +140,25 @@ def load_vgg11_weights(model: UNet11, path: str | Path) -> int:
                              f"{tuple(expected[k].shape)}")
     model.encoder.load_state_dict(features)
     return len(features)
+
+
+def load_unet_weights(model: UNet11, path: str | Path) -> int:
+    """Start ``model`` from another UNet11's weights (a ``model.pt`` state dict, e.g. the bone
+    segmentation checkpoint: its encoder and decoder already know the knee): every tensor of the
+    same name and shape is copied, the output layer (another number of channels) is not. Returns
+    the number copied; ValueError with one line when the file holds none."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"weights file {path} cannot be read by torch.load: {str(e).splitlines()[0]}") from None
+    own = model.state_dict()
+    same = {k: v for k, v in state.items() if k in own and not k.startswith("final.") and v.shape == own[k].shape} \
+        if isinstance(state, dict) else {}
+    if not same:
+        raise ValueError(f"weights file {path} holds no tensor of this UNet11 (another architecture or filters)")
+    model.load_state_dict(same, strict=False)
+    return len(same)
 
 
 def to_tensor(rgb: np.ndarray, size: tuple[int, int]):

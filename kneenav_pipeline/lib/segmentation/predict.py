@@ -14,9 +14,10 @@ from .labels import load_label
 from .config import Sample, TrainConfig
 
 
-def _probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[int, int], dev,
+def probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[int, int], dev,
                             batch_size: int) -> list[np.ndarray]:
-    """One pass of the network: (C,H,W) probabilities resized back to each image (bilinear)."""
+    """One pass of the network over whole images: (C,H,W) probabilities resized back to each
+    image (bilinear); ``dev`` the torch device, ``input_size`` (H, W) of the network."""
     import cv2
     import torch
 
@@ -48,7 +49,7 @@ def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int
 
     dev = device or next(model.parameters()).device
     model.eval()
-    coarse = _probabilities_at_input(model, images, input_size, dev, batch_size)
+    coarse = probabilities_at_input(model, images, input_size, dev, batch_size)
     if roi is None:
         return coarse
     h, w = input_size
@@ -59,7 +60,7 @@ def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int
         todo = [k for k, b in enumerate(boxes)
                 if b is not None and b != (0, 0, images[k].shape[1], images[k].shape[0])]
         crops = [images[k][boxes[k][1]:boxes[k][3], boxes[k][0]:boxes[k][2]] for k in todo]
-        for k, fine in zip(todo, _probabilities_at_input(model, crops, input_size, dev, batch_size)):
+        for k, fine in zip(todo, probabilities_at_input(model, crops, input_size, dev, batch_size)):
             coarse[k] = paste_probabilities(coarse[k], fine, boxes[k])
     return coarse
 

@@ -1,9 +1,10 @@
 """Training and checkpoints of the bone segmentation and landmark networks (prediction:
 :mod:`.predict`).
 
-Two heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes, the
-thesis's, optionally with class-weighted CE) and "sigmoid" (one binary landmark channel; loss BCE +
-(1 - soft Dice)). Adam, albumentations augmentation, deterministic for a seed (torch, numpy and
+Three heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes,
+the thesis's, optionally with class-weighted CE), "sigmoid" (one binary landmark channel; loss BCE +
+(1 - soft Dice)) and "heatmap" (one channel per landmark of a bone, Gaussian targets and their
+weighted BCE: :mod:`.heatmaps`; the crops are placed by the bone label). Adam, albumentations augmentation, deterministic for a seed (torch, numpy and
 albumentations seeded; one process). Images are resized to the configured input size (H, W;
 multiples of 32) and normalised with the ImageNet statistics the VGG11 encoder expects; predictions
 are resized back to the frame. With ``roi_share > 0`` a share of the training images are crops of
@@ -71,11 +72,14 @@ def _augmenter(cfg: TrainConfig):
     # a mirrored knee is the other side's knee: it swaps medial and lateral, so landmark (sigmoid)
     # models train without horizontal flips; bone classes do not care
     flips = [A.HorizontalFlip(p=0.5)] if cfg.head == "softmax" else []
+    # heatmap targets are points: moved with the image as keypoints (kept when they leave it)
+    points = A.KeypointParams(format="xy", label_fields=["channels"], remove_invisible=False) \
+        if cfg.head == "heatmap" else None
     return A.Compose([
         *flips,
         A.Affine(translate_percent=(-0.08, 0.08), scale=(0.85, 1.15), rotate=(-15, 15), p=0.7),
         A.RandomBrightnessContrast(brightness_limit=0.2, contrast_limit=0.2, p=0.5),
-    ], seed=cfg.seed)
+    ], keypoint_params=points, seed=cfg.seed)
 
 
 class TrainingDataset:
@@ -88,34 +92,74 @@ class TrainingDataset:
         self.rng = np.random.default_rng(cfg.seed)     # ROI crops (one process: deterministic order)
         self.roi = cfg.roi()
 
-    def _crop(self, rgb: np.ndarray, label: np.ndarray):
-        """A jittered knee-ROI crop for ``roi_share`` of the samples (drawn for every sample, so the
-        stream does not depend on which frames have bone)."""
+    def _crop_box(self, place: np.ndarray) -> tuple[int, int, int, int] | None:
+        """A jittered knee-ROI box (around ``place``'s nonzero pixels) for ``roi_share`` of the
+        samples, else None (drawn for every sample, so the stream does not depend on which frames
+        have bone)."""
         from .roi import jitter_box, mask_box
 
         u = self.rng.random()
         if self.roi is None or u >= self.cfg.roi_share:
-            return rgb, label
+            return None
         h, w = self.cfg.input_size
-        box = mask_box(label, w / h, self.roi)
+        box = mask_box(place, w / h, self.roi)
+        return None if box is None else jitter_box(box, place.shape[:2], self.rng)
+
+    def _crop(self, rgb: np.ndarray, label: np.ndarray):
+        box = self._crop_box(label)
         if box is None:
             return rgb, label
-        x0, y0, x1, y1 = jitter_box(box, label.shape[:2], self.rng)
+        x0, y0, x1, y1 = box
         return rgb[y0:y1, x0:x1], label[y0:y1, x0:x1]
 
     def __len__(self):
         return len(self.samples)
 
+    def _heatmap_item(self, s: Sample):
+        """(image, (C,h,w) targets) of a heatmap sample: its points mirrored, cropped, resized and
+        augmented with the image, then drawn as Gaussians (:func:`.heatmaps.gaussian_heatmaps`)."""
+        import cv2
+
+        from .heatmaps import gaussian_heatmaps
+
+        if s.points is None:
+            raise InputError(f"heatmap sample {s.key or s.image} has no target points")
+        rgb = read_rgb(s.image)
+        H, W = rgb.shape[:2]
+        place = load_label(s.roi_mask) if s.roi_mask is not None else np.ones((H, W), np.uint8)
+        if place.shape != (H, W):
+            place = cv2.resize(place, (W, H), interpolation=cv2.INTER_NEAREST)
+        pts = [(c, float(p[0]), float(p[1])) for c, p in enumerate(s.points) if p is not None and np.all(np.isfinite(p))]
+        if s.mirror:
+            rgb, place = np.ascontiguousarray(rgb[:, ::-1]), np.ascontiguousarray(place[:, ::-1])
+            pts = [(c, W - 1 - u, v) for c, u, v in pts]
+        x0, y0, x1, y1 = self._crop_box(place) or (0, 0, W, H)
+        h, w = self.cfg.input_size
+        sx, sy = w / (x1 - x0), h / (y1 - y0)
+        rgb = cv2.resize(rgb[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_AREA)
+        # pixel centres map to pixel centres: (u + 0.5) * scale - 0.5
+        xy = [((u - x0 + 0.5) * sx - 0.5, (v - y0 + 0.5) * sy - 0.5) for _, u, v in pts]
+        chans = [c for c, _, _ in pts]
+        if self.aug is not None:
+            out = self.aug(image=rgb, keypoints=np.array(xy, np.float32).reshape(-1, 2), channels=chans)
+            rgb, xy, chans = out["image"], [tuple(k[:2]) for k in out["keypoints"]], [int(c) for c in out["channels"]]
+        return rgb, gaussian_heatmaps(zip(chans, xy), len(s.points), (h, w), self.cfg.heatmap_sigma_px)
+
     def __getitem__(self, i):
         import cv2
         import torch
 
+        from .model import to_tensor
+
         s = self.samples[i]
+        h, w = self.cfg.input_size
+        if self.cfg.head == "heatmap":
+            rgb, target = self._heatmap_item(s)
+            return to_tensor(rgb, (h, w)), torch.from_numpy(target)
         rgb, label = read_rgb(s.image), load_label(s.label)
         if label.shape != rgb.shape[:2]:
             label = cv2.resize(label, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
         rgb, label = self._crop(rgb, label)
-        h, w = self.cfg.input_size
         rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
         if self.cfg.head == "sigmoid":
             # thin landmark bands and discs survive the downscale by area coverage, not nearest pixel
@@ -125,8 +169,6 @@ class TrainingDataset:
         if self.aug is not None:
             out = self.aug(image=rgb, mask=label)
             rgb, label = out["image"], out["mask"]
-        from .model import to_tensor
-
         return to_tensor(rgb, (h, w)), torch.from_numpy(label.astype(np.int64))
 
 
@@ -170,26 +212,35 @@ def bce_dice_loss(logits, target, max_pos_weight: float = 50.0):
 
 
 def _loss(logits, target, cfg: TrainConfig):
+    if cfg.head == "heatmap":
+        from .heatmaps import heatmap_loss
+
+        return heatmap_loss(logits, target)
     if cfg.head == "sigmoid":
         return bce_dice_loss(logits, target)
     return dice_ce_loss(logits, target, cfg.num_classes, cfg.class_weights)
 
 
-def build_model(cfg: TrainConfig, vgg11_weights: str | None = None):
-    from .model import UNet11, load_vgg11_weights
+def build_model(cfg: TrainConfig, vgg11_weights: str | None = None, init_weights: str | None = None):
+    """A UNet11 for ``cfg``: its encoder from ImageNet VGG11 weights, or every layer but the
+    output from another UNet11's ``model.pt`` (``init_weights``), when given."""
+    from .model import UNet11, load_unet_weights, load_vgg11_weights
 
     model = UNet11(num_classes=cfg.num_classes, num_filters=cfg.decoder_filters, dropout=cfg.dropout,
                    freeze_encoder=cfg.freeze_encoder, head=cfg.head)
-    if vgg11_weights:
-        try:
+    try:
+        if init_weights:
+            load_unet_weights(model, init_weights)
+        elif vgg11_weights:
             load_vgg11_weights(model, vgg11_weights)
-        except ValueError as e:
-            raise InputError(str(e)) from None
+    except ValueError as e:
+        raise InputError(str(e)) from None
     return model
 
 
 def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | None = None,
-                vgg11_weights: str | None = None, device: str = "auto", log=print) -> TrainResult:
+                vgg11_weights: str | None = None, init_weights: str | None = None, device: str = "auto",
+                log=print) -> TrainResult:
     """Train a UNet11 on ``train``; evaluate on ``val`` after each epoch when given.
 
     ``log(str)`` receives per-step progress and per-epoch metrics.
@@ -203,7 +254,7 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
     dev = resolve_device(device)
     if cfg.freeze_encoder and not vgg11_weights:
         log("warning: freeze_encoder with no vgg11_weights keeps a randomly initialised encoder frozen")
-    model = build_model(cfg, vgg11_weights).to(dev)
+    model = build_model(cfg, vgg11_weights, init_weights).to(dev)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate)
     ds = TrainingDataset(train, cfg, augment=cfg.augment)
     gen = torch.Generator().manual_seed(cfg.seed)

@@ -1,0 +1,130 @@
+"""A landmark model version, loaded: the networks of either method and the one way to apply them.
+
+Two methods (``index.json`` field ``method``):
+
+- ``binary`` (the thesis's, the baseline): one sigmoid U-Net per landmark on the whole frame, its
+  map thresholded (``threshold``) and read by :func:`.postprocess.fit_line` / ``fit_point``;
+  confidence: the mean probability of the fitted pixels.
+- ``heatmap``: one network per bone with a channel per point landmark and two per line (its
+  ends), on the knee's crop, read by :mod:`.heatmap` (peak, sub-pixel centroid; a line is the
+  segment between its ends); confidence: the peak (a line's: the lower of its ends').
+
+:meth:`LandmarkModels.locate` is what the ``landmark_predictions`` asset and ``kneenav predict``
+both call.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+
+@dataclass
+class LandmarkGuess:
+    """A landmark in one frame: ``points_px`` (2,2) line endpoints or (1,2) point (u, v), None when
+    the method finds nothing; ``confidence`` in [0, 1] (NaN on a miss)."""
+
+    kind: str
+    points_px: np.ndarray | None
+    confidence: float
+
+
+@dataclass
+class LandmarkModels:
+    """``method``; ``networks``: binary {key: (model, cfg)}, heatmap {bone: (model, cfg, {key:
+    channels})};
+    ``kinds`` {key: "point" | "line"}; ``threshold`` (binary maps) or ``min_peak`` (heatmaps)."""
+
+    method: str
+    networks: dict
+    kinds: dict
+    threshold: float = 0.5
+    min_peak: float = 0.3
+    index: dict = field(default_factory=dict)
+
+    @property
+    def keys(self) -> list[str]:
+        return sorted(self.kinds)
+
+    def __len__(self) -> int:
+        return len(self.kinds)
+
+    def locate(self, images: list[np.ndarray], bone_masks: list | None = None, *, sides: list | None = None,
+               batch_size: int = 8) -> list[dict[str, LandmarkGuess]]:
+        """{key: :class:`LandmarkGuess`} per RGB frame; ``bone_masks`` (H,W) 0/1/2 per frame (or
+        None) place the heatmap networks' knee crop (the binary networks see the whole frame);
+        ``sides`` ("left" | "right" | None per frame): networks trained on one side's view
+        (``canonical_side`` in the index) see the other side's frames mirrored, and their answers
+        are mirrored back; None: the frame is taken as it is."""
+        out = [dict() for _ in images]
+        if self.method == "heatmap":
+            from .heatmap import bone_box, heatmaps, read_point
+
+            masks = list(bone_masks) if bone_masks is not None else [None] * len(images)
+            canonical = self.index.get("canonical_side")
+            flip = [bool(canonical and side and side != canonical) for side in (sides or [None] * len(images))]
+            images = [np.ascontiguousarray(im[:, ::-1]) if f else im for im, f in zip(images, flip)]
+            masks = [np.ascontiguousarray(m[:, ::-1]) if f and m is not None else m for m, f in zip(masks, flip)]
+            for bone, (model, cfg, channels) in self.networks.items():
+                boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in masks]
+                for k, maps in enumerate(heatmaps(model, cfg, images, boxes, batch_size=batch_size)):
+                    for key, chans in channels.items():
+                        ends = [read_point(maps[c], self.min_peak) for c in chans]
+                        if any(pt is None for pt, _ in ends):
+                            out[k][key] = LandmarkGuess(self.kinds[key], None, float("nan"))
+                            continue
+                        pts = np.array([pt for pt, _ in ends], float)
+                        if flip[k]:
+                            pts[:, 0] = images[k].shape[1] - 1 - pts[:, 0]
+                        out[k][key] = LandmarkGuess(self.kinds[key], pts, min(conf for _, conf in ends))
+            return out
+        from ..segmentation.predict import predict_probabilities
+        from .postprocess import fit_line, fit_point, support_confidence
+
+        for key, (model, cfg) in self.networks.items():
+            for k, p in enumerate(predict_probabilities(model, images, cfg.input_size, batch_size=batch_size)):
+                heat = p[0]
+                if self.kinds[key] == "line":
+                    fit = fit_line(heat, self.threshold)
+                    pts = None if fit is None else fit.endpoints
+                else:
+                    c = fit_point(heat, self.threshold)
+                    pts = None if c is None else c[None]
+                conf = support_confidence(heat, self.threshold) if pts is not None else float("nan")
+                out[k][key] = LandmarkGuess(self.kinds[key], pts, conf)
+        return out
+
+
+def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
+                         min_peak: float = 0.3) -> LandmarkModels:
+    """The models of a version folder (``index.json`` and a checkpoint per network)."""
+    from ..segmentation.train import load_checkpoint
+    from .training import landmark_kind
+
+    folder = Path(folder)
+    path = folder / "index.json"
+    if not path.is_file():
+        raise InputError(f"{folder} is not a landmark model version (no index.json)")
+    index = json.loads(path.read_text())
+    method = index.get("method", "binary")
+    kinds = {key: landmark_kind(index, key) for key in index["models"]}
+    networks: dict = {}
+    if method == "heatmap":
+        for bone, entry in index["networks"].items():
+            model, cfg, _ = load_checkpoint(folder / entry["folder"], device)
+            channels = {k: list(c) for k, c in entry["channels"].items()}
+            if cfg.head != "heatmap" or cfg.num_classes != sum(len(c) for c in channels.values()):
+                raise InputError(f"{folder / entry['folder']} is not the {bone} heatmap network of its index")
+            networks[bone] = (model, cfg, channels)
+    else:
+        for key, entry in index["models"].items():
+            model, cfg, _ = load_checkpoint(folder / entry["folder"], device)
+            if cfg.head != "sigmoid":
+                raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
+            networks[key] = (model, cfg)
+    return LandmarkModels(method, networks, kinds, threshold, min_peak, index)

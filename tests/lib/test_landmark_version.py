@@ -1,0 +1,48 @@
+"""Both landmark methods trained from a materialized root and applied the one way
+(`LandmarkModels.locate`): the heatmap networks (default) and the thesis's binary baseline."""
+
+import numpy as np
+import pandas as pd
+
+from kneenav_pipeline.config import stage_params
+from kneenav_pipeline.lib.images import read_rgb
+from kneenav_pipeline.lib.landmarks.models import load_landmark_models
+from kneenav_pipeline.lib.landmarks.version import train_landmark_version
+from kneenav_pipeline.lib.layout import DataLayout
+from kneenav_pipeline.lib.manifest import training_sessions
+from kneenav_pipeline.lib.segmentation.labels import read_mask_png
+
+
+def test_both_methods_train_and_locate(ci_cohort_materialized, tmp_path):
+    layout = DataLayout(ci_cohort_materialized)
+    p = stage_params("landmarks", "ci")
+    sessions = training_sessions(layout, "landmark_labels")
+    inpainted = pd.read_parquet(layout.table_path("inpainted_frames", "s03"))
+    masks = pd.read_parquet(layout.table_path("bone_masks", "s03"))
+    img_dir, mask_dir = layout.asset_dir("inpainted_frames", "s03"), layout.asset_dir("bone_masks", "s03")
+    images = [read_rgb(img_dir / x) for x in inpainted["path"][:3]]
+    bone = [read_mask_png(mask_dir / x) for x in masks["mask_path"][:3]]
+    found = {}
+    for method in ("heatmap", "binary"):
+        trained = train_landmark_version(layout, sessions, p, method=method, models_dir=tmp_path / method,
+                                         log=lambda m: None)
+        assert trained.index.get("method", "binary") == method and trained.folder.is_dir()
+        assert all(r["method"] == method for r in trained.rows)
+        assert (trained.per_fold is not None) == (method == "binary")      # only the baseline searches
+        models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_peak=p.heatmap.min_peak)
+        assert models.method == method and models.keys == sorted(trained.index["models"])
+        assert set(models.kinds.values()) <= {"point", "line"}
+        guesses = models.locate(images, bone)
+        assert len(guesses) == 3 and all(set(g) == set(models.keys) for g in guesses)
+        for g in guesses:
+            for key, guess in g.items():
+                assert guess.kind == models.kinds[key]
+                if guess.points_px is not None:
+                    assert guess.points_px.shape == ((2, 2) if guess.kind == "line" else (1, 2))
+                    assert 0.0 <= guess.confidence <= 1.0
+                else:
+                    assert np.isnan(guess.confidence)
+        found[method] = trained
+    # one network per bone against one per landmark
+    assert len(found["heatmap"].index["networks"]) <= 2
+    assert len({m["folder"] for m in found["binary"].index["models"].values()}) == len(found["binary"].index["models"])
