@@ -6,8 +6,6 @@ Dagster assets in ``defs/landmarks.py`` only wire them.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from ..atomic import Generation

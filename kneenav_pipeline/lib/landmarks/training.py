@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import write_text_atomic
-from ..errors import InputError
 
 
 def summarize_landmark_search(per_fold):
