@@ -55,13 +55,6 @@ def comparison_rows(tables) -> list[dict]:
     return sorted(rows, key=lambda r: (r["landmark"], order.get(r["route"], 5), r["route"]))
 
 
-def _test_sessions(layout) -> list[str]:
-    from kneenav_pipeline.lib.manifest import load_manifest
-
-    return [s for s in layout.session_keys() if load_manifest(layout.manifest_path(s)).role == "test"
-            and layout.table_path("landmark_labels", s).exists() and layout.table_path("bone_masks", s).exists()]
-
-
 def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS, data: str | None = None,
         preset: str | None = None, progress=print) -> str:
     import pandas as pd
@@ -72,14 +65,14 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
     from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
     from kneenav_pipeline.lib.landmarks.version import train_landmark_version
     from kneenav_pipeline.lib.layout import DataLayout
-    from kneenav_pipeline.lib.manifest import training_sessions
+    from kneenav_pipeline.lib.manifest import test_sessions, training_sessions
 
     root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
     preset = preset or os.environ.get("KNEENAV_PRESET") or ("demo" if root.name.startswith("demo") else None)
     layout = DataLayout(root)
     t0 = time.perf_counter()
     parts = ["## Landmarks (`kneenav bench landmarks`)", ""]
-    sessions = _test_sessions(layout) if root.is_dir() else []
+    sessions = test_sessions(layout, "landmark_labels", "bone_masks") if root.is_dir() else []
     train = training_sessions(layout, "landmark_labels") if root.is_dir() else {}
     if not sessions or not train:
         parts.append(f"No train and test sessions with landmark labels under {root}: run `kneenav demo` first.")
@@ -87,6 +80,9 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
         write_results_section(results, "landmarks", md)
         return md
     p = stage_params("landmarks", preset)
+    inputs = {s: {a: pd.read_parquet(layout.table_path(a, s)) for a in
+                  ("recording", "frames", "inpainted_frames", "landmark_labels", "bone_registrations", "bone_masks")}
+              for s in sessions}
     tables, timing = [], []
     with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:
         for method in METHODS:
@@ -100,13 +96,7 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
                            "s per landmark": round(trained.seconds / max(n_trained, 1), 1)})
             models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_peak=p.heatmap.min_peak)
             for s in sessions:
-                def read(asset):
-                    return pd.read_parquet(layout.table_path(asset, s))
-
-                table, _, _ = predict_landmarks(
-                    layout, s, models, recording=read("recording"), frames=read("frames"),
-                    inpainted_frames=read("inpainted_frames"), landmark_labels=read("landmark_labels"),
-                    bone_registrations=read("bone_registrations"), bone_masks=read("bone_masks"), log=lambda m: None)
+                table, _, _ = predict_landmarks(layout, s, models, **inputs[s], log=lambda m: None)
                 table.insert(0, "session", s)
                 # one geometric route (it does not depend on the network); dl and fused per method
                 keep = table["method"].isin(["dl", "fused"]) | ((table["method"] != "dl") & (method == METHODS[0]))

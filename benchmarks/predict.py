@@ -37,11 +37,11 @@ CODECS = {"lossless RGB": ("-c:v", "libx264rgb", "-qp", "0"),
 
 
 def _test_sessions(layout) -> list[str]:
-    from kneenav_pipeline.lib.manifest import load_manifest
+    """The test sessions with bone masks, else the last session that has them."""
+    from kneenav_pipeline.lib.manifest import test_sessions
 
-    keys = [s for s in layout.session_keys() if layout.table_path("bone_masks", s).is_file()]
-    test = [s for s in keys if load_manifest(layout.manifest_path(s)).role == "test"]
-    return test or keys[-1:]
+    return test_sessions(layout, "bone_masks") or \
+        [s for s in layout.session_keys() if layout.table_path("bone_masks", s).is_file()][-1:]
 
 
 def _clips(layout, session: str, work: Path) -> tuple[dict, Path, list]:

@@ -36,6 +36,43 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def replace_dir(new: str | os.PathLike, dest: str | os.PathLike) -> Path:
+    """Rename the finished folder ``new`` onto ``dest``: an existing ``dest`` is moved aside first
+    and removed after, so ``dest`` is always the old folder or the new one, never a mix."""
+    import shutil
+
+    new, dest = Path(new), Path(dest)
+    old = None
+    if dest.exists():
+        old = dest.parent / f".{dest.name}.old-{os.getpid()}"
+        shutil.rmtree(old, ignore_errors=True)
+        dest.rename(old)
+    new.rename(dest)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return dest
+
+
+@contextlib.contextmanager
+def built_dir(dest: str | os.PathLike, tag: str = "partial") -> Iterator[Path]:
+    """Yield an empty hidden folder beside ``dest`` (``.<name>.<tag>-<pid>``) to build a folder
+    in; on success it replaces ``dest`` (:func:`replace_dir`), on any exception it is removed and
+    ``dest`` is left as it was. The hidden name keeps newest-version lookups off a half-built one."""
+    import shutil
+
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    work = dest.parent / f".{dest.name}.{tag}-{os.getpid()}"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir()
+    try:
+        yield work
+        replace_dir(work, dest)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+
+
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically; returns the path."""
     with atomic_path(path) as tmp:

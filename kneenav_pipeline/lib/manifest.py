@@ -142,3 +142,9 @@ def training_sessions(layout, with_table: str) -> dict[str, str]:
         if m.role == "train" and path.exists() and pq.ParquetFile(path).metadata.num_rows > 0:
             out[s] = m.subject
     return out
+
+
+def test_sessions(layout, *with_tables: str) -> list[str]:
+    """The test-role sessions whose ``with_tables`` asset tables all exist, in key order."""
+    keys = [s for s in layout.session_keys() if all(layout.table_path(t, s).is_file() for t in with_tables)]
+    return [s for s in keys if load_manifest(layout.manifest_path(s)).role == "test"]

@@ -90,7 +90,6 @@ class OverlayVideo:
         self._exe = ffmpeg_exe
         self._proc = None
         self.size: tuple[int, int] | None = None
-        self.frames = 0
 
     def add(self, rgb: np.ndarray) -> None:
         if self._proc is None:
@@ -111,7 +110,13 @@ class OverlayVideo:
             self._proc.stdin.write(np.ascontiguousarray(frame).tobytes())
         except BrokenPipeError:
             self.close()
-        self.frames += 1
+
+    def abort(self) -> None:
+        """Stop FFmpeg without waiting for a finished file (the run failed; its folder goes)."""
+        if self._proc is not None:
+            proc, self._proc = self._proc, None
+            proc.kill()
+            proc.wait()
 
     def close(self) -> None:
         if self._proc is None:

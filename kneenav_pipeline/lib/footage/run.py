@@ -14,8 +14,6 @@ labels, the median scores.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,7 +75,7 @@ def predict_footage(footage, models, out_dir: str | Path, *, labels_dir: str | P
     the knee's side, when known (landmark networks trained on one side's view mirror the other's)."""
     import pandas as pd
 
-    from ..atomic import write_parquet_atomic, write_text_atomic
+    from ..atomic import built_dir, write_parquet_atomic, write_text_atomic
     from .inference import predict_frames
     from .outputs import OverlayVideo, frame_row, overlay_image, write_rgb_png
     from ..segmentation.stages import write_mask_png
@@ -87,15 +85,12 @@ def predict_footage(footage, models, out_dir: str | Path, *, labels_dir: str | P
     labels_dir = Path(labels_dir).expanduser() if labels_dir else None
     if labels_dir is not None and not labels_dir.is_dir():
         raise InputError(f"--labels {labels_dir} is not a folder")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    work = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    shutil.rmtree(work, ignore_errors=True)
-    (work / "masks").mkdir(parents=True)
-    (work / "overlays").mkdir()
-    writer = OverlayVideo(work / "overlay.mp4", footage.frame_rate) if video else None
     rows, skipped = [], []
     t0 = time.perf_counter()
-    try:
+    with built_dir(out_dir) as work:
+        (work / "masks").mkdir()
+        (work / "overlays").mkdir()
+        writer = OverlayVideo(work / "overlay.mp4", footage.frame_rate) if video else None
         batch = []
 
         def flush():
@@ -115,15 +110,20 @@ def predict_footage(footage, models, out_dir: str | Path, *, labels_dir: str | P
                 progress(len(batch))
             batch.clear()
 
-        for frame in footage.frames():
-            if frame.rgb is None:
-                skipped.append((frame.name, frame.problem))
-                continue
-            batch.append(frame)
-            if len(batch) == batch_size:
+        try:
+            for frame in footage.frames():
+                if frame.rgb is None:
+                    skipped.append((frame.name, frame.problem))
+                    continue
+                batch.append(frame)
+                if len(batch) == batch_size:
+                    flush()
+            if batch:
                 flush()
-        if batch:
-            flush()
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
         if writer is not None:
             writer.close()
         seconds = time.perf_counter() - t0
@@ -133,18 +133,9 @@ def predict_footage(footage, models, out_dir: str | Path, *, labels_dir: str | P
         table = pd.DataFrame(rows)
         write_parquet_atomic(table, work / "predictions.parquet")
         run = PredictRun(out_dir, table, skipped, seconds, _summarize_scores(table, work) if labels_dir else None)
-        record = {**_run_record(footage, models, run, labels_dir, video, command), "side": side}
+        record = _run_record(footage, models, run, labels_dir, video, command, side)
         write_text_atomic(work / RUN_FILE, json.dumps(record, indent=2, default=_json_default) + "\n")
-        _replace_dir(work, out_dir)
-        return run
-    except BaseException:
-        if writer is not None:
-            try:
-                writer.close()
-            except Exception:
-                pass
-        shutil.rmtree(work, ignore_errors=True)
-        raise
+    return run
 
 
 def _summarize_scores(table, work: Path):
@@ -163,13 +154,13 @@ def _summarize_scores(table, work: Path):
     return summarize(long)
 
 
-def _run_record(footage, models, run: PredictRun, labels_dir, video: bool, command: str) -> dict:
+def _run_record(footage, models, run: PredictRun, labels_dir, video: bool, command: str, side: str | None) -> dict:
     rec = {"command": command, "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
            "input": {"path": str(Path(footage.path).absolute()), "kind": footage.kind, "fps": footage.fps,
                      "every": footage.every},
            "models": {"segmentation": models.segmentation_version, "landmarks": models.landmarks_version,
                       "landmark_keys": models.landmark_keys, "device": models.device},
-           "frames": len(run.table), "skipped": [{"name": n, "reason": r} for n, r in run.skipped],
+           "side": side, "frames": len(run.table), "skipped": [{"name": n, "reason": r} for n, r in run.skipped],
            "seconds": round(run.seconds, 3), "frames_per_s": round(run.frames_per_s, 3),
            "outputs": {"masks": "masks/", "overlays": "overlays/", "table": "predictions.parquet",
                        "video": "overlay.mp4" if video else None}}
@@ -184,15 +175,3 @@ def _json_default(v):
     if isinstance(v, (np.floating, np.integer)):
         return v.item()
     return str(v)
-
-
-def _replace_dir(new: Path, dest: Path) -> None:
-    """Rename ``new`` onto ``dest``; an existing ``dest`` is moved aside first and removed after."""
-    old = None
-    if dest.exists():
-        old = dest.parent / f".{dest.name}.old-{os.getpid()}"
-        shutil.rmtree(old, ignore_errors=True)
-        dest.rename(old)
-    new.rename(dest)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomic import write_text_atomic
+from ..atomic import built_dir, write_text_atomic
 
 
 def summarize_landmark_search(per_fold):
@@ -46,37 +46,30 @@ def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_v
     """Train one model per landmark key on its samples; write the checkpoints and ``index.json``
     under ``out_dir`` (a version folder) atomically per model; returns the index. ``kinds``:
     {key: "point" | "line"}, recorded so that a prediction knows how to read each map."""
-    import shutil
-
     from ..segmentation.train import fingerprint, save_checkpoint, train_model
 
-    final = Path(out_dir)
+    index = {"method": "binary", "models": {}, "skipped": {}, "config": cfg.to_dict(), **(extra or {})}
     # built under a hidden name and renamed when complete: a killed run never leaves a version
     # folder that the newest-version lookup would pick up half-written
-    out_dir = final.parent / f".{final.name}.partial"
-    shutil.rmtree(out_dir, ignore_errors=True)
-    index = {"method": "binary", "models": {}, "skipped": {}, "config": cfg.to_dict(), **(extra or {})}
-    for key, train in samples.items():
-        positives = sum(int(np.asarray(s.label).any()) for s in train)
-        if positives < min_visible_frames:
-            index["skipped"][key] = f"visible in {positives} training frames, fewer than {min_visible_frames}"
-            log(f"{key}: no model ({index['skipped'][key]})")
-            continue
-        log(f"{key}: training on {len(train)} frames ({positives} with the landmark visible)")
-        res = train_model(train, cfg, vgg11_weights=vgg11_weights, device=device,
-                          log=lambda m: log(f"{key}: {m}") if "step" not in m else None)
-        fp = fingerprint(train)
-        folder = save_checkpoint(out_dir / model_folder_name(key), res.model, cfg,
-                                 metrics={"history": res.history}, data_fingerprint=fp,
-                                 extra={"landmark": key, "frames": len(train), "positive_frames": positives})
-        index["models"][key] = {"folder": folder.name, "kind": (kinds or {}).get(key, landmark_kind({}, key)),
-                                "frames": len(train), "positive_frames": positives,
-                                "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
-                                "data_fingerprint": fp}
-    write_text_atomic(out_dir / "index.json", json.dumps(index, indent=2, default=float) + "\n")
-    if final.exists():
-        shutil.rmtree(final)
-    out_dir.rename(final)
+    with built_dir(out_dir) as work:
+        for key, train in samples.items():
+            positives = sum(int(np.asarray(s.label).any()) for s in train)
+            if positives < min_visible_frames:
+                index["skipped"][key] = f"visible in {positives} training frames, fewer than {min_visible_frames}"
+                log(f"{key}: no model ({index['skipped'][key]})")
+                continue
+            log(f"{key}: training on {len(train)} frames ({positives} with the landmark visible)")
+            res = train_model(train, cfg, vgg11_weights=vgg11_weights, device=device,
+                              log=lambda m: log(f"{key}: {m}") if "step" not in m else None)
+            fp = fingerprint(train)
+            folder = save_checkpoint(work / model_folder_name(key), res.model, cfg,
+                                     metrics={"history": res.history}, data_fingerprint=fp,
+                                     extra={"landmark": key, "frames": len(train), "positive_frames": positives})
+            index["models"][key] = {"folder": folder.name, "kind": (kinds or {}).get(key, landmark_kind({}, key)),
+                                    "frames": len(train), "positive_frames": positives,
+                                    "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
+                                    "data_fingerprint": fp}
+        write_text_atomic(work / "index.json", json.dumps(index, indent=2, default=float) + "\n")
     return index
 
 
@@ -90,47 +83,41 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
     ``model.pt`` to start from (the bone segmentation model). Written like
     :func:`train_landmark_models` (a hidden folder renamed when complete); returns the index, whose
     ``networks[bone]["channels"]`` maps each landmark to its output channels."""
-    import shutil
-
     from ..segmentation.train import fingerprint, save_checkpoint, train_model
 
-    final = Path(out_dir)
-    out_dir = final.parent / f".{final.name}.partial"
-    shutil.rmtree(out_dir, ignore_errors=True)
     index = {"method": "heatmap", "models": {}, "networks": {}, "skipped": {}, "config": cfg.to_dict(),
              **(extra or {})}
-    for bone, train in samples.items():
-        kept, old = {}, []
-        for key, chans in channels[bone].items():
-            if positives.get(key, 0) < min_visible_frames:
-                index["skipped"][key] = (f"visible in {positives.get(key, 0)} training frames, fewer than "
-                                         f"{min_visible_frames}")
-                log(f"{key}: no channel ({index['skipped'][key]})")
+    with built_dir(out_dir) as work:
+        for bone, train in samples.items():
+            kept, old = {}, []
+            for key, chans in channels[bone].items():
+                if positives.get(key, 0) < min_visible_frames:
+                    index["skipped"][key] = (f"visible in {positives.get(key, 0)} training frames, fewer than "
+                                             f"{min_visible_frames}")
+                    log(f"{key}: no channel ({index['skipped'][key]})")
+                    continue
+                kept[key] = list(range(len(old), len(old) + len(chans)))
+                old += chans
+            if not kept or not train:
                 continue
-            kept[key] = list(range(len(old), len(old) + len(chans)))
-            old += chans
-        if not kept or not train:
-            continue
-        train = [replace(x, points=tuple(x.points[c] for c in old)) for x in train]
-        bone_cfg = replace(cfg, head="heatmap", num_classes=len(old))
-        log(f"{bone}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
-            f"({len(old)} channels)")
-        res = train_model(train, bone_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,
-                          log=lambda m: log(f"{bone}: {m}") if "step" not in m else None)
-        fp = fingerprint(train)
-        folder = save_checkpoint(out_dir / bone, res.model, bone_cfg, metrics={"history": res.history},
-                                 data_fingerprint=fp, extra={"bone": bone, "channels": kept, "frames": len(train)})
-        index["networks"][bone] = {"folder": folder.name, "channels": kept, "frames": len(train),
-                                   "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
-                                   "data_fingerprint": fp}
-        for key, chans in kept.items():
-            index["models"][key] = {"folder": folder.name, "channels": chans, "kind": kinds.get(key, landmark_kind({}, key)),
-                                    "frames": len(train), "positive_frames": positives[key],
-                                    "train_seconds": round(res.seconds / len(kept), 1)}
-    write_text_atomic(out_dir / "index.json", json.dumps(index, indent=2, default=float) + "\n")
-    if final.exists():
-        shutil.rmtree(final)
-    out_dir.rename(final)
+            train = [replace(x, points=tuple(x.points[c] for c in old)) for x in train]
+            bone_cfg = replace(cfg, head="heatmap", num_classes=len(old))
+            log(f"{bone}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
+                f"({len(old)} channels)")
+            res = train_model(train, bone_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,
+                              log=lambda m: log(f"{bone}: {m}") if "step" not in m else None)
+            fp = fingerprint(train)
+            folder = save_checkpoint(work / bone, res.model, bone_cfg, metrics={"history": res.history},
+                                     data_fingerprint=fp, extra={"bone": bone, "channels": kept, "frames": len(train)})
+            index["networks"][bone] = {"folder": folder.name, "channels": kept, "frames": len(train),
+                                       "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
+                                       "data_fingerprint": fp}
+            for key, chans in kept.items():
+                index["models"][key] = {"folder": folder.name, "channels": chans,
+                                        "kind": kinds.get(key, landmark_kind({}, key)), "frames": len(train),
+                                        "positive_frames": positives[key],
+                                        "train_seconds": round(res.seconds / len(kept), 1)}
+        write_text_atomic(work / "index.json", json.dumps(index, indent=2, default=float) + "\n")
     return index
 
 

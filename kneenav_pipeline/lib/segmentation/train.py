@@ -3,9 +3,10 @@
 
 Three heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes,
 the thesis's, optionally with class-weighted CE), "sigmoid" (one binary landmark channel; loss BCE +
-(1 - soft Dice)) and "heatmap" (one channel per landmark of a bone, Gaussian targets and their
-weighted BCE: :mod:`.heatmaps`; the crops are placed by the bone label). Adam, albumentations augmentation, deterministic for a seed (torch, numpy and
-albumentations seeded; one process). Images are resized to the configured input size (H, W;
+(1 - soft Dice)) and "heatmap" (one channel per target point of a bone's landmarks, Gaussian
+targets and their weighted BCE: :mod:`.heatmaps`; the crops are placed by the bone label). Adam,
+albumentations augmentation, deterministic for a seed (torch, numpy and albumentations seeded; one
+process). Images are resized to the configured input size (H, W;
 multiples of 32) and normalised with the ImageNet statistics the VGG11 encoder expects; predictions
 are resized back to the frame. With ``roi_share > 0`` a share of the training images are crops of
 the knee region (:mod:`.roi`) and prediction runs twice: the whole frame, then the crop around the
