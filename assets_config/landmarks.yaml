@@ -4,15 +4,15 @@
 # subjects, 2026-12-15) heatmap did not beat binary, so binary stays the default
 method: binary
 heatmap:
-  epochs: 8
-  learning_rate: 3.0e-4
+  epochs: 30
+  learning_rate: 1.0e-3
   dropout: 0.3
   decoder_filters: 32
   input_size: [256, 320]
-  sigma_px: 2.0           # target Gaussian, px of the network input
+  sigma_px: 2.0           # the Gaussian the soft-argmax map is pulled toward, px of the network input
   roi_share: 1.0
   roi_margin: 0.35
-  min_peak: 0.3           # a map whose peak is lower finds nothing
+  min_presence: 0.5       # a landmark whose presence probability is lower is reported missing
   init_from_segmentation: true   # start from the bone segmentation model (needs its decoder filters)
 band_width_px: 9          # label band of a line landmark, px at the frame's resolution
 disc_radius_px: 8         # label disc of a point landmark, px

@@ -56,7 +56,10 @@ scene:
   kind: knee                           # knee | wall (a matte plane) | dry-femur (thesis Sec. 3.5.1)
   wall_distance_mm: 1740.0
   camera_distance_mm: [250.0, 600.0]   # hand-held camera, 25-60 cm from the knee
-  flexion_deg: [70.0, 100.0]           # knee flexion range through the session
+  flexion_deg: [70.0, 100.0]           # knee flexion range at the anterior station
+  # the surgeon's views, visited in a cycle (sim/camera_path.py): front; medial and lateral (the
+  # epicondyles through the gutters); distal (95-110 deg, tibia pulled forward: the plateau)
+  camera_stations: [anterior, medial, distal, lateral]
   occluders: true
   markers: true
   marker_size_mm: 20.0

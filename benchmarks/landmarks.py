@@ -94,7 +94,7 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
             timing.append({"method": method, "networks": networks, "landmarks trained": n_trained,
                            "training s (all, incl. search)": round(trained.seconds, 1),
                            "s per landmark": round(trained.seconds / max(n_trained, 1), 1)})
-            models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_peak=p.heatmap.min_peak)
+            models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence)
             for s in sessions:
                 table, _, _ = predict_landmarks(layout, s, models, **inputs[s], log=lambda m: None)
                 table.insert(0, "session", s)

@@ -106,7 +106,7 @@ def run(repeats: int = 3, results: Path = RESULTS, data: str | None = None, prog
     from kneenav_pipeline.config import stage_params
 
     lp = stage_params("landmarks")
-    full = load_model_set(layout, landmark_threshold=lp.threshold, min_peak=lp.heatmap.min_peak)
+    full = load_model_set(layout, landmark_threshold=lp.threshold, min_presence=lp.heatmap.min_presence)
     seg_only = load_model_set(layout, landmarks="none")
     lines, best = [], None
     for s in sessions:

@@ -70,7 +70,12 @@ class SceneParams(_Params):
     kind: Literal["knee", "wall", "dry-femur"] = "knee"
     wall_distance_mm: float = Field(1740.0, gt=105.0, description="wall scene: the camera's distance")
     camera_distance_mm: list[float] = Field(default=[250.0, 600.0], min_length=2, max_length=2)
-    flexion_deg: list[float] = Field(default=[70.0, 100.0], min_length=2, max_length=2)
+    flexion_deg: list[float] = Field(default=[70.0, 100.0], min_length=2, max_length=2,
+                                     description="knee flexion at the anterior station")
+    camera_stations: list[Literal["anterior", "medial", "distal", "lateral"]] = Field(
+        default=["anterior", "medial", "distal", "lateral"], min_length=1,
+        description="the surgeon's views the camera cycles through (sim/camera_path.py); [anterior]: the "
+                    "first round's front-only path")
     occluders: bool = True
     markers: bool = True
     marker_size_mm: float = Field(20.0, gt=0)
@@ -212,17 +217,19 @@ class LandmarkSearchSpace(SearchSpace):
 
 class HeatmapParams(_Params):
     """The heatmap method: one network per bone, a channel per landmark, on the knee's crop."""
-    epochs: int = Field(8, ge=1)
-    learning_rate: float = Field(3e-4, gt=0)
+    epochs: int = Field(30, ge=1)
+    learning_rate: float = Field(1e-3, gt=0)
     dropout: float = Field(0.3, ge=0, lt=1)
     decoder_filters: Literal[16, 32] = 32
     input_size: list[int] = Field(default=[256, 320], min_length=2, max_length=2,
                                   description="(H, W) of the network input, multiples of 32")
-    sigma_px: float = Field(2.0, gt=0, description="target Gaussian, px of the network input")
+    sigma_px: float = Field(2.0, gt=0, description="the Gaussian the soft-argmax map is pulled toward, px of the "
+                                                  "network input")
     roi_share: float = Field(1.0, ge=0, le=1, description="share of training crops of the knee box (prediction: "
                                                           "always the crop when the frame has a bone mask)")
     roi_margin: float = Field(0.35, ge=0, description="knee box growth each side, share of the bones' extent")
-    min_peak: float = Field(0.3, gt=0, lt=1, description="a map whose peak is lower finds nothing")
+    min_presence: float = Field(0.5, gt=0, lt=1, description="a landmark whose presence probability is lower is "
+                                                          "reported missing")
     init_from_segmentation: bool = Field(True, description="start from the newest bone segmentation model's weights "
                                                            "(same decoder filters), not from scratch")
 

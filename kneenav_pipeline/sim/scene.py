@@ -21,6 +21,7 @@ import numpy as np
 from ..lib.camera import look_at, make_T, rotation_about
 from . import shapes, tissue
 from .bones import BoneModel
+from .camera_path import DEFAULT_STATIONS, STATIONS, blended, station_weights
 
 LABELS = {"femur": 1, "tibia": 2}
 
@@ -87,7 +88,7 @@ class KneeScene:
                  flexion_deg: tuple[float, float], camera_distance_mm: tuple[float, float],
                  marker_ids: dict[str, int], dictionary: str, marker_size_mm: float,
                  occluders: bool = True, markers: bool = True, kind: str = "knee",
-                 wall_distance_mm: float = 1740.0):
+                 wall_distance_mm: float = 1740.0, stations=DEFAULT_STATIONS):
         self.femur, self.tibia = femur, tibia
         self.side = femur.side
         self.seconds = float(seconds)
@@ -101,6 +102,12 @@ class KneeScene:
         self.kind, self.wall_distance_mm = kind, float(wall_distance_mm)
         # the tibia's exposure, per subject, from a child stream (the other draws stay as they were)
         self.exposure = tissue.draw_exposure(rng.spawn(1)[0])
+        # the camera's stations (:mod:`.camera_path`), where this subject's cycle starts: a child stream too
+        unknown = sorted(set(stations) - set(STATIONS))
+        if unknown or not stations:
+            raise ValueError(f"camera stations must be among {sorted(STATIONS)}, got {list(stations)!r}")
+        self.stations = tuple(stations)
+        self._station_offset = float(rng.spawn(1)[0].uniform(0, len(self.stations)))
         self.objects: list[SceneObject] = []
         if kind == "wall":
             self._build_wall()
@@ -120,15 +127,22 @@ class KneeScene:
             self._build_occluders()
 
     # ------------------------------------------------------------ kinematics
+    def station(self, t: float) -> dict:
+        """The camera path's station parameters at ``t`` (:func:`.camera_path.blended`)."""
+        return blended(station_weights(t, self.seconds, self.stations, self._station_offset), self.lateral,
+                       self.flexion)
+
     def flexion_deg(self, t: float) -> float:
-        lo, hi = self.flexion
+        st = self.station(t)
+        lo, hi = st["flex_lo"], st["flex_hi"]
         return lo + (hi - lo) * 0.5 * (1 - np.cos(2 * np.pi * t / self._flex_period + self._phase[0]))
 
     def subluxation_mm(self, t: float) -> float:
         """The tibia's anterior translation (mm): a retractor behind the plateau pulls it forward to
-        expose it, and the assistant's pull comes and goes."""
+        expose it, and the assistant's pull comes and goes; pulled further for the distal view."""
         e = self.exposure
-        return e["subluxation_mm"] * 0.5 * (1 - np.cos(2 * np.pi * t / e["subluxation_period_s"] + e["subluxation_phase"]))
+        pull = e["subluxation_mm"] * 0.5 * (1 - np.cos(2 * np.pi * t / e["subluxation_period_s"] + e["subluxation_phase"]))
+        return pull + self.station(t)["subluxation"]
 
     def T_world_tibia_anat(self, t: float) -> np.ndarray:
         return self.T_world_tibia_anat_at(self.flexion_deg(t), self.subluxation_mm(t))
@@ -167,8 +181,9 @@ class KneeScene:
         return np.array([0.0, 10.0, -22.0])
 
     def T_world_cam(self, t: float) -> np.ndarray:
-        """A hand-held camera: slow drift of distance, azimuth and elevation, plus a little shake
-        (the wall's camera stands still; around the dry femur it sweeps wider)."""
+        """A hand-held camera at the path's stations (:mod:`.camera_path`): slow drift of distance,
+        azimuth and elevation around the station's, plus a little shake (the wall's camera stands
+        still; around the dry femur it sweeps wider)."""
         p = self._phase
         if self.kind == "wall":
             return look_at(self._wall_centre + self._wall_normal * self.wall_distance_mm, self._wall_centre,
@@ -182,12 +197,13 @@ class KneeScene:
             shake = 1.0 * np.array([np.sin(7.1 * t + p[5]), np.sin(6.3 * t + p[6]), np.sin(5.7 * t + p[7])])
             return look_at(self.target() + d * direction + shake, self.target(), np.array([0.0, 0.0, 1.0]))
         lo, hi = self.cam_dist
+        st = self.station(t)
         d = lo + (hi - lo) * (0.5 + 0.35 * np.sin(0.45 * t + p[1]) + 0.15 * np.sin(1.3 * t + p[2]))
-        az = np.radians(18.0 * np.sin(0.3 * t + p[3]))
-        el = np.radians(38.0 + 14.0 * np.sin(0.37 * t + p[4]))
+        az = np.radians(st["az"] + st["az_swing"] * np.sin(0.3 * t + p[3]))
+        el = np.radians(st["el"] + st["el_swing"] * np.sin(0.37 * t + p[4]))
         direction = np.array([np.sin(az), np.cos(az) * np.cos(el), -np.cos(az) * np.sin(el)])
         shake = 1.5 * np.array([np.sin(7.1 * t + p[5]), np.sin(6.3 * t + p[6]), np.sin(5.7 * t + p[7])])
-        target = self.target() + np.array([6.0 * np.sin(0.5 * t + p[2]), 0.0, 8.0 * np.sin(0.4 * t + p[3])])
+        target = st["target"] + np.array([6.0 * np.sin(0.5 * t + p[2]), 0.0, 8.0 * np.sin(0.4 * t + p[3])])
         up = np.array([0.25 * np.sin(0.2 * t + p[6]), 0.0, 1.0])
         return look_at(target + d * direction + shake, target, up)
 

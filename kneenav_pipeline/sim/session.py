@@ -86,7 +86,7 @@ def simulate_session(layout: DataLayout, session: str, spec: SubjectSpec, params
                       marker_ids=spec.marker_ids, dictionary=params.scene.aruco_dictionary,
                       marker_size_mm=params.scene.marker_size_mm, occluders=params.scene.occluders,
                       markers=params.scene.markers, kind=params.scene.kind,
-                      wall_distance_mm=params.scene.wall_distance_mm)
+                      wall_distance_mm=params.scene.wall_distance_mm, stations=params.scene.camera_stations)
     # depth is exposed this long after the color frame's mid-exposure (and stamped so)
     depth_offset_ns = int(round(sp.color_depth_offset_ms * 1e6)) if sensor.realistic else DEPTH_TIME_OFFSET_NS
     readout_s = sp.color_readout_ms / 1000.0 if sensor.realistic else 0.0

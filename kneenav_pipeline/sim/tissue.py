@@ -31,7 +31,8 @@ def envelopes(r: np.random.Generator, e: dict) -> list[dict]:
     surgical opening; ``r`` draws the femoral wound, ``e`` is the subject's :func:`draw_exposure`.
 
     The opening is a medial parapatellar arthrotomy with the patella everted: it exposes the
-    distal femur widely and, on the tibia, the anterior half of the plateau and the proximal
+    distal femur widely (proximally to the anterior cortex, and at the epicondyles through the
+    retracted medial and lateral gutters) and, on the tibia, the anterior half of the plateau and the proximal
     anterior cortex down to ~15 mm below the joint line, through the skin in front of the
     tibia. The menisci and the infrapatellar fat pad (:func:`tibial_soft_tissue`) partly
     cover that rim. The tibial opening's size varies per subject (``exposure``); through the
@@ -40,11 +41,19 @@ def envelopes(r: np.random.Generator, e: dict) -> list[dict]:
     fw_c = np.array([0.0, 22.0, -24.0 + r.uniform(-4, 4)])
     fw_r = np.array([38.0 + r.uniform(-4, 4), 42.0, 48.0 + r.uniform(-5, 5)])
     r.uniform(-4, 4)     # the first round's tibial draw, kept so the later draws stay the same
-    tw_c = np.array([0.0, 24.0, e["wound_z_mm"]])
-    tw_r = np.array([e["wound_half_width_mm"], 28.0, e["wound_half_height_mm"]])
+    # the well reaches the plateau's middle (y -16): with the tibia pulled forward the surgeon sees
+    # the whole plateau but its posterior rim
+    tw_c = np.array([0.0, 20.0, e["wound_z_mm"]])
+    tw_r = np.array([e["wound_half_width_mm"], 36.0, e["wound_half_height_mm"]])
 
     def thigh_wound(p):
-        return shapes.ellipsoid_sdf(p, fw_c, fw_r)
+        # the arthrotomy, its proximal extension over the anterior cortex, and the medial and
+        # lateral gutters held open by retractors (the epicondyles are seen through them)
+        d = shapes.ellipsoid_sdf(p, fw_c, fw_r)
+        d = np.minimum(d, shapes.ellipsoid_sdf(p, np.array([0.0, 30.0, 62.0]), np.array([28.0, 40.0, 40.0])))
+        for side in (-1.0, 1.0):
+            d = np.minimum(d, shapes.ellipsoid_sdf(p, np.array([side * 50.0, -6.0, 8.0]), np.array([22.0, 24.0, 24.0])))
+        return d
 
     def thigh(p):
         d = shapes.capsule_sdf(p, np.array([0.0, -6.0, 45.0]), np.array([0.0, -10.0, 260.0]), 60.0)
@@ -102,4 +111,4 @@ def everted_patella(lateral: float) -> dict:
     v, f = shapes.implicit(sdf, [-24, -14, -27], [24, 14, 27], 2.0)
     R = rotation_about([0, 0, 1.0], 90.0 * lateral)
     return dict(name="patella", material="patella", vertices=v, faces=f, parent="femur",
-                T_parent_obj=make_T(R, [lateral * 80.0, 40.0, 5.0]))
+                T_parent_obj=make_T(R, [lateral * 82.0, 38.0, 32.0]))

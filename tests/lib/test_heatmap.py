@@ -1,25 +1,70 @@
-"""Heatmap landmarks: targets, the sub-pixel reading, and a network of the heatmap head that
-learns to find a point it is shown."""
+"""Heatmap landmarks: targets, the soft-argmax reading and presence, and a network of the heatmap
+head that learns to find a point it is shown."""
 
 import cv2
 import numpy as np
+import torch
 
-from kneenav_pipeline.lib.landmarks.heatmap import heatmaps, read_point
-from kneenav_pipeline.lib.segmentation.heatmaps import gaussian_heatmaps
-
-
-def _gaussian(shape, u, v, sigma):
-    vv, uu = np.mgrid[: shape[0], : shape[1]]
-    return np.exp(-((uu - u) ** 2 + (vv - v) ** 2) / (2 * sigma ** 2)).astype(np.float32)
+from kneenav_pipeline.lib.landmarks.heatmap import bone_box, locate_points
+from kneenav_pipeline.lib.segmentation.heatmaps import (gaussian_maps, heatmap_loss, point_targets,
+                                                         presence_logits, soft_argmax)
 
 
-def test_targets_are_gaussians_on_the_points_and_empty_elsewhere():
-    t = gaussian_heatmaps([(0, (20.4, 15.0)), (2, (70.0, 10.0))], 3, (40, 60), sigma_px=2.0)
-    assert t.shape == (3, 40, 60) and t[1].max() == 0
-    assert np.unravel_index(np.argmax(t[0]), t[0].shape) == (15, 20) and np.isclose(t[0, 15, 20], np.exp(-0.16 / 8))
-    assert np.isclose(t[0, 15, 22], np.exp(-1.6 ** 2 / 8), atol=1e-6)
-    # a point outside the grid leaves a tail, not a peak on the edge
-    assert t[2].max() < 0.01
+def test_targets_are_the_points_inside_the_grid():
+    t = point_targets([(0, (20.4, 15.0)), (2, (70.0, 10.0))], 3, (40, 60))
+    assert t.shape == (3, 3) and t.dtype == np.float32
+    assert np.allclose(t[0], [20.4, 15.0, 1.0]) and not t[1].any()
+    # a point outside the grid is not visible: no target on the edge
+    assert not t[2].any()
+
+
+def test_soft_argmax_and_presence_by_hand():
+    """Two pixels of equal logit: the expectation is their midpoint; a level shift of the logits
+    moves only the presence (log of the mean exp-logit)."""
+    logits = torch.full((1, 1, 4, 6), -30.0)
+    logits[0, 0, 1, 2] = logits[0, 0, 3, 4] = 5.0
+    uv, prob = soft_argmax(logits)
+    assert torch.allclose(uv[0, 0], torch.tensor([3.0, 2.0]), atol=1e-6)
+    assert torch.isclose(prob.sum(), torch.tensor(1.0))
+    assert torch.isclose(presence_logits(logits)[0, 0], torch.tensor(float(np.log(2 * np.exp(5.0) / 24))), atol=1e-4)
+    assert torch.allclose(soft_argmax(logits + 7.0)[0], uv)
+    assert torch.isclose(presence_logits(logits + 7.0)[0, 0] - presence_logits(logits)[0, 0], torch.tensor(7.0))
+
+
+def test_the_loss_is_lowest_on_the_target():
+    """A map shaped like the target's Gaussian on the point scores lower than the same map 3 px
+    off, and an invisible channel costs only its presence."""
+    target = torch.tensor([[[12.0, 9.0, 1.0], [0.0, 0.0, 0.0]]])
+    g = gaussian_maps(target[..., :2], (20, 30), 2.0)
+    on = torch.log(g + 1e-9)
+    off = torch.roll(on, 3, dims=-1)
+    assert heatmap_loss(on, target, 2.0) < heatmap_loss(off, target, 2.0)
+    assert torch.isclose(g.flatten(2).sum(-1), torch.ones(1, 2)).all()
+    assert torch.allclose(soft_argmax(on)[0][0, 0], torch.tensor([12.0, 9.0]), atol=1e-3)
+
+
+def test_points_are_mapped_back_into_the_box():
+    """A network that always answers the input's centre answers the box's centre in the frame."""
+    class Centre(torch.nn.Module):
+        head = "heatmap"
+
+        def __init__(self):
+            super().__init__()
+            self.p = torch.nn.Parameter(torch.zeros(1))
+
+        def forward(self, x):
+            n, _, h, w = x.shape
+            out = torch.full((n, 1, h, w), -50.0)
+            out[:, :, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1] = 10.0
+            return out
+
+    class Cfg:
+        input_size = (32, 64)
+
+    img = np.zeros((100, 200, 3), np.uint8)
+    (uv, presence), (uv_whole, _) = locate_points(Centre(), Cfg(), [img, img], [(40, 20, 120, 60), None])
+    assert np.allclose(uv[0], [79.5, 39.5], atol=1e-4) and presence[0] > 0.9
+    assert np.allclose(uv_whole[0], [99.5, 49.5], atol=1e-4)
 
 
 def test_training_moves_the_points_with_the_image(tmp_path):
@@ -38,20 +83,9 @@ def test_training_moves_the_points_with_the_image(tmp_path):
         ds = TrainingDataset([Sample(tmp_path / "img.png", tmp_path / "img.png", roi_mask=bone, mirror=mirror,
                                      points=((50.0, 40.0), None))], cfg, augment=False)
         x, target = ds[0]
-        assert target.shape == (2, 64, 96) and float(target[1].max()) == 0.0
-        peak = np.unravel_index(int(target[0].argmax()), (64, 96))
+        assert target.shape == (2, 3) and float(target[1, 2]) == 0.0 and float(target[0, 2]) == 1.0
         bright = np.unravel_index(int(x.sum(0).argmax()), (64, 96))         # the dot in the network's input
-        assert np.hypot(peak[0] - bright[0], peak[1] - bright[1]) <= 1.5, (mirror, peak, bright)
-
-
-def test_a_point_is_read_with_sub_pixel_accuracy():
-    heat = 0.8 * _gaussian((60, 80), 31.3, 22.6, 2.5)
-    pt, conf = read_point(heat, min_peak=0.3)
-    assert np.hypot(pt[0] - 31.3, pt[1] - 22.6) < 0.05 and np.isclose(conf, heat.max())
-    assert read_point(0.2 * heat, min_peak=0.3)[0] is None
-    # a second, weaker bump away from the peak does not pull the reading
-    pt2, _ = read_point(heat + 0.5 * _gaussian((60, 80), 60.0, 40.0, 2.5), min_peak=0.3)
-    assert np.hypot(pt2[0] - 31.3, pt2[1] - 22.6) < 0.05
+        assert np.hypot(target[0, 1] - bright[0], target[0, 0] - bright[1]) <= 1.5, (mirror, target, bright)
 
 
 def test_a_heatmap_network_learns_to_find_a_point(tmp_path):
@@ -75,21 +109,12 @@ def test_a_heatmap_network_learns_to_find_a_point(tmp_path):
 
     made = [frame(k) for k in range(40)]
     train = [Sample(p[0], p[1], str(k), roi_mask=p[1], points=(uv,)) for k, (p, uv, _) in enumerate(made[:32])]
-    cfg = TrainConfig(epochs=12, learning_rate=5e-4, decoder_filters=16, input_size=(64, 96), batch_size=8,
+    cfg = TrainConfig(epochs=12, learning_rate=1e-3, decoder_filters=16, input_size=(64, 96), batch_size=8,
                       head="heatmap", num_classes=1, roi_share=1.0, augment=False, heatmap_sigma_px=1.5)
     model = train_model(train, cfg, log=lambda m: None).model
-    errors = []
-    for paths, (u, v), bone in made[32:]:
-        rgb = cv2.imread(str(paths[0]))[..., ::-1].copy()
-        from kneenav_pipeline.lib.landmarks.heatmap import bone_box
-
-        heat = heatmaps(model, cfg, [rgb], [bone_box(bone, cfg.input_size, cfg.roi())])[0][0]
-        pt, conf = read_point(heat, 0.2)
-        errors.append(np.inf if pt is None else np.hypot(pt[0] - u, pt[1] - v))
+    rgbs = [cv2.imread(str(paths[0]))[..., ::-1].copy() for paths, _, _ in made[32:]]
+    boxes = [bone_box(bone, cfg.input_size, cfg.roi()) for _, _, bone in made[32:]]
+    found = locate_points(model, cfg, rgbs, boxes)
+    errors = [np.hypot(uv[0, 0] - u, uv[0, 1] - v) for (uv, _), (_, (u, v), _) in zip(found, made[32:])]
     assert np.median(errors) < 3.0, errors
-
-
-def test_a_peak_on_the_frame_edge_is_read():
-    heat = _gaussian((30, 40), 0.0, 29.0, 2.0)
-    pt, conf = read_point(heat, 0.3)
-    assert pt is not None and pt[0] < 1.0 and pt[1] > 28.0 and np.isclose(conf, 1.0)
+    assert np.median([p[0] for _, p in found]) > 0.5

@@ -29,7 +29,7 @@ def test_both_methods_train_and_locate(ci_cohort_materialized, tmp_path):
         assert trained.index.get("method", "binary") == method and trained.folder.is_dir()
         assert all(r["method"] == method for r in trained.rows)
         assert (trained.per_fold is not None) == (method == "binary")      # only the baseline searches
-        models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_peak=p.heatmap.min_peak)
+        models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence)
         assert models.method == method and models.keys == sorted(trained.index["models"])
         assert set(models.kinds.values()) <= {"point", "line"}
         guesses = models.locate(images, bone)

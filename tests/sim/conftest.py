@@ -14,7 +14,9 @@ def tiny_params(**over):
 @pytest.fixture(scope="session")
 def sim_bag(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_bag")
-    rows = simulate_cohort(root, tiny_params(), seed=11)
+    # the sensor's depth is checked against the truth on the front view: a 0.5 s session on the
+    # whole camera path would spend much of it moving between stations
+    rows = simulate_cohort(root, tiny_params(scene={"camera_stations": ["anterior"]}), seed=11)
     return root, rows[0]
 
 
@@ -23,7 +25,8 @@ def sim_db3_trailer(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim_db3")
     # ci's 320x240 color makes 20 mm markers about 12 px wide, at the detector's limit, where the
     # camera's own sub-pixel calibration decides whether one is found; 30 mm ones are found in every frame
-    rows = simulate_cohort(root, tiny_params(format="db3", sdk_trailer=True, scene={"marker_size_mm": 30.0}),
+    rows = simulate_cohort(root, tiny_params(format="db3", sdk_trailer=True,
+                                             scene={"marker_size_mm": 30.0, "camera_stations": ["anterior"]}),
                            seed=12)
     return root, rows[0]
 

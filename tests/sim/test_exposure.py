@@ -18,7 +18,7 @@ def _scene(seed: int) -> KneeScene:
                      dictionary="DICT_4X4_50", marker_size_mm=20.0, occluders=False)
 
 
-def test_the_tibia_is_exposed_in_every_frame_at_a_third_of_the_femur():
+def test_the_tibia_is_exposed_in_nearly_every_frame_at_a_third_of_the_femur():
     intr = Intrinsics.from_hfov(320, 180, 69)
     ratios, present, soft = [], [], 0
     for seed in (1, 2, 3):
@@ -34,7 +34,9 @@ def test_the_tibia_is_exposed_in_every_frame_at_a_third_of_the_femur():
             names = {active[i][0].name for i in np.unique(hits.obj[hits.obj >= 0])}
             soft += bool(names & {"meniscus_0", "meniscus_1", "fat_pad"})
     assert 0.15 <= np.median(ratios) <= 0.6, np.round(ratios, 3)
-    assert np.mean(present) == 1.0
+    # the side stations of the camera path (:mod:`kneenav_pipeline.sim.camera_path`) can look past
+    # the tibia behind the femoral condyles
+    assert np.mean(present) >= 0.9
     assert soft >= 0.8 * len(ratios)          # the menisci or the fat pad are in view, unlabelled
 
 
@@ -43,7 +45,13 @@ def test_subjects_differ_in_exposure_and_the_tibia_slides_through_the_session():
     assert a.exposure != b.exposure
     lo = min(a.subluxation_mm(t) for t in np.linspace(0, 10, 41))
     hi = max(a.subluxation_mm(t) for t in np.linspace(0, 10, 41))
-    assert lo < 0.5 and hi > 1.5 and hi <= a.exposure["subluxation_mm"] + 1e-9
+    assert lo < 0.5 and hi > 1.5
+    # the retractor's pull comes and goes; the distal view pulls the tibia further forward
+    from kneenav_pipeline.sim.camera_path import DISTAL_SUBLUXATION_MM
+
+    assert hi <= a.exposure["subluxation_mm"] + DISTAL_SUBLUXATION_MM + 1e-9
+    anterior = [a.subluxation_mm(t) for t in np.linspace(0, 10, 41) if a.station(t)["subluxation"] == 0.0]
+    assert anterior and max(anterior) <= a.exposure["subluxation_mm"] + 1e-9
 
 
 @pytest.mark.parametrize("bone", ["tibia", "femur"])

@@ -69,9 +69,9 @@ def version_folder(layout: DataLayout, name: str, wanted: str | None) -> tuple[s
 
 
 def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landmarks: str | None = None,
-                   device: str = "auto", landmark_threshold: float = 0.5, min_peak: float = 0.3) -> ModelSet:
+                   device: str = "auto", landmark_threshold: float = 0.5, min_presence: float = 0.5) -> ModelSet:
     """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks);
-    ``landmark_threshold`` / ``min_peak``: the landmark stage's reading of binary maps / heatmaps.
+    ``landmark_threshold`` / ``min_presence``: the landmark stage's reading of binary maps / heatmaps.
     InputError when there is no segmentation model, or a named version is missing."""
     from ..landmarks.models import load_landmark_models
     from ..segmentation.train import load_checkpoint, resolve_device
@@ -91,7 +91,8 @@ def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landm
         found = version_folder(layout, "landmarks", landmarks)
         if found is not None:
             out.landmarks_version, lm_folder = found
-            out.landmarks = load_landmark_models(lm_folder, dev, threshold=landmark_threshold, min_peak=min_peak)
+            out.landmarks = load_landmark_models(lm_folder, dev, threshold=landmark_threshold,
+                                                 min_presence=min_presence)
     return out
 
 

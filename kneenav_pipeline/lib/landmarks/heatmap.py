@@ -1,16 +1,11 @@
-"""Reading a heatmap network: maps in frame pixels, and the geometry in them.
+"""Reading a heatmap network: its points in frame pixels and their presence.
 
 The network of a bone (``heatmap`` head, :mod:`..segmentation.heatmaps`) sees the knee's crop: the
 box around the frame's bone mask (:func:`..segmentation.roi.mask_box`, the segmentation stage's
-region of interest, so both bones share it) at its input size; its maps are resized back into
-the box and are 0 outside it. Without a mask with bone, the whole frame.
-
-- a point: the peak of its channel; below ``min_peak`` a miss. Sub-pixel: the centroid of the heat
-  above half the peak within ``window_px`` of it (the soft-argmax of the peak's neighbourhood).
-- a line: the segment between its two ends, each a point channel (:mod:`.models`).
-
-The confidence is the peak value (a probability: the network's own belief that the landmark is
-there).
+region of interest, so both bones share it) at its input size; without a mask with bone, the
+whole frame. Each channel's point is its soft-argmax at the input (sub-pixel), mapped back into
+the box (pixel centres to pixel centres); its confidence is the presence probability. A line is
+the segment between its two ends' points (:mod:`.models`).
 """
 
 from __future__ import annotations
@@ -28,44 +23,30 @@ def bone_box(mask: np.ndarray | None, input_size: tuple[int, int], roi) -> tuple
     return mask_box(np.asarray(mask), w / h, roi)
 
 
-def heatmaps(model, cfg, images: list[np.ndarray], boxes: list | None = None, *, device=None,
-             batch_size: int = 8) -> list[np.ndarray]:
-    """(C,H,W) float32 maps in each frame's pixels: the network on each frame's box (or the whole
-    frame where the box is None), resized back into the box, zero outside."""
-    import cv2
+def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = None, *, device=None,
+                  batch_size: int = 8) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per RGB frame ((C,2) ``u, v`` px of the frame, (C,) presence probabilities in [0, 1]): the
+    network on the frame's box (``x0, y0, x1, y1`` px, or None: the whole frame)."""
+    import torch
 
-    from ..segmentation.predict import probabilities_at_input
+    from ..segmentation.heatmaps import presence_logits, soft_argmax
+    from ..segmentation.model import to_tensor
 
     dev = device or next(model.parameters()).device
     model.eval()
+    h, w = cfg.input_size
     boxes = boxes if boxes is not None else [None] * len(images)
-    crops = [im if b is None else im[b[1]:b[3], b[0]:b[2]] for im, b in zip(images, boxes)]
+    boxes = [b or (0, 0, im.shape[1], im.shape[0]) for im, b in zip(images, boxes)]
     out = []
-    for im, b, p in zip(images, boxes, probabilities_at_input(model, crops, cfg.input_size, dev, batch_size)):
-        if b is None:
-            out.append(p)
-            continue
-        full = np.zeros((p.shape[0], *im.shape[:2]), np.float32)
-        x0, y0, x1, y1 = b
-        full[:, y0:y1, x0:x1] = np.stack([cv2.resize(c, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
-                                          for c in p])
-        out.append(full)
+    with torch.inference_mode():
+        for i in range(0, len(images), batch_size):
+            chunk = [im[b[1]:b[3], b[0]:b[2]] for im, b in zip(images[i:i + batch_size], boxes[i:i + batch_size])]
+            logits = model(torch.stack([to_tensor(c, (h, w)) for c in chunk]).to(dev))
+            uv = soft_argmax(logits)[0].cpu().numpy().astype(float)
+            presence = torch.sigmoid(presence_logits(logits)).cpu().numpy().astype(float)
+            for k, (x0, y0, x1, y1) in enumerate(boxes[i:i + batch_size]):
+                frame_uv = np.empty_like(uv[k])
+                frame_uv[:, 0] = x0 + (uv[k][:, 0] + 0.5) * (x1 - x0) / w - 0.5
+                frame_uv[:, 1] = y0 + (uv[k][:, 1] + 0.5) * (y1 - y0) / h - 0.5
+                out.append((frame_uv, presence[k]))
     return out
-
-
-def read_point(heat: np.ndarray, min_peak: float = 0.3, window_px: float = 6.0) -> tuple[np.ndarray | None, float]:
-    """((2,) (u, v) px or None, peak) of a point's map (see the module docstring)."""
-    peak = float(heat.max())
-    if peak < min_peak:
-        return None, float("nan")
-    v0, u0 = np.unravel_index(int(np.argmax(heat)), heat.shape)
-    r = int(np.ceil(window_px))
-    ys = slice(max(v0 - r, 0), min(v0 + r + 1, heat.shape[0]))
-    xs = slice(max(u0 - r, 0), min(u0 + r + 1, heat.shape[1]))
-    w = np.clip(heat[ys, xs] - 0.5 * peak, 0.0, None)
-    vv, uu = np.mgrid[ys, xs]
-    near = (uu - u0) ** 2 + (vv - v0) ** 2 <= window_px ** 2
-    w = w * near
-    if w.sum() <= 0:
-        return np.array([float(u0), float(v0)]), peak
-    return np.array([(w * uu).sum() / w.sum(), (w * vv).sum() / w.sum()]), peak

@@ -6,8 +6,9 @@ Two methods (``index.json`` field ``method``):
   map thresholded (``threshold``) and read by :func:`.postprocess.fit_line` / ``fit_point``;
   confidence: the mean probability of the fitted pixels.
 - ``heatmap``: one network per bone with a channel per point landmark and two per line (its
-  ends), on the knee's crop, read by :mod:`.heatmap` (peak, sub-pixel centroid; a line is the
-  segment between its ends); confidence: the peak (a line's: the lower of its ends').
+  ends), on the knee's crop, read by :mod:`.heatmap` (soft-argmax; a line is the segment between
+  its ends); confidence: the presence probability (a line's: the lower of its ends'); below
+  ``min_presence`` the landmark is reported missing.
 
 :meth:`LandmarkModels.locate` is what the ``landmark_predictions`` asset and ``kneenav predict``
 both call.
@@ -38,13 +39,13 @@ class LandmarkGuess:
 class LandmarkModels:
     """``method``; ``networks``: binary {key: (model, cfg)}, heatmap {bone: (model, cfg, {key:
     channels})};
-    ``kinds`` {key: "point" | "line"}; ``threshold`` (binary maps) or ``min_peak`` (heatmaps)."""
+    ``kinds`` {key: "point" | "line"}; ``threshold`` (binary maps) or ``min_presence`` (heatmaps)."""
 
     method: str
     networks: dict
     kinds: dict
     threshold: float = 0.5
-    min_peak: float = 0.3
+    min_presence: float = 0.5
     index: dict = field(default_factory=dict)
 
     @property
@@ -63,7 +64,7 @@ class LandmarkModels:
         are mirrored back; None: the frame is taken as it is."""
         out = [dict() for _ in images]
         if self.method == "heatmap":
-            from .heatmap import bone_box, heatmaps, read_point
+            from .heatmap import bone_box, locate_points
 
             masks = list(bone_masks) if bone_masks is not None else [None] * len(images)
             canonical = self.index.get("canonical_side")
@@ -72,16 +73,16 @@ class LandmarkModels:
             masks = [np.ascontiguousarray(m[:, ::-1]) if f and m is not None else m for m, f in zip(masks, flip)]
             for bone, (model, cfg, channels) in self.networks.items():
                 boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in masks]
-                for k, maps in enumerate(heatmaps(model, cfg, images, boxes, batch_size=batch_size)):
+                for k, (uv, presence) in enumerate(locate_points(model, cfg, images, boxes, batch_size=batch_size)):
                     for key, chans in channels.items():
-                        ends = [read_point(maps[c], self.min_peak) for c in chans]
-                        if any(pt is None for pt, _ in ends):
+                        conf = float(presence[chans].min())
+                        if conf < self.min_presence:
                             out[k][key] = LandmarkGuess(self.kinds[key], None, float("nan"))
                             continue
-                        pts = np.array([pt for pt, _ in ends], float)
+                        pts = uv[chans].copy()
                         if flip[k]:
                             pts[:, 0] = images[k].shape[1] - 1 - pts[:, 0]
-                        out[k][key] = LandmarkGuess(self.kinds[key], pts, min(conf for _, conf in ends))
+                        out[k][key] = LandmarkGuess(self.kinds[key], pts, conf)
             return out
         from ..segmentation.predict import predict_probabilities
         from .postprocess import fit_line, fit_point, support_confidence
@@ -101,7 +102,7 @@ class LandmarkModels:
 
 
 def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
-                         min_peak: float = 0.3) -> LandmarkModels:
+                         min_presence: float = 0.5) -> LandmarkModels:
     """The models of a version folder (``index.json`` and a checkpoint per network)."""
     from ..segmentation.train import load_checkpoint
     from .training import landmark_kind
@@ -127,4 +128,4 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
             if cfg.head != "sigmoid":
                 raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
             networks[key] = (model, cfg)
-    return LandmarkModels(method, networks, kinds, threshold, min_peak, index)
+    return LandmarkModels(method, networks, kinds, threshold, min_presence, index)

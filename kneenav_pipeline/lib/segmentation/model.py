@@ -51,7 +51,7 @@ class UNet11(nn.Module):
 
     ``head``: "softmax" (mutually exclusive classes: background/femur/tibia), "sigmoid" (one
     independent channel: a landmark's mask) or "heatmap" (one independent channel per landmark
-    of a bone, trained on Gaussian heatmaps); it only changes :meth:`probabilities`.
+    of a bone, read by its soft-argmax: :mod:`.heatmaps`); it only changes :meth:`probabilities`.
     """
 
     def __init__(self, num_classes: int = 3, num_filters: int = 32, dropout: float = 0.0,
@@ -109,6 +109,10 @@ class UNet11(nn.Module):
         return self.final(d1)
 
     def probabilities(self, logits: torch.Tensor) -> torch.Tensor:
+        """Class softmax, per-pixel sigmoid, or (heatmap) each channel's softmax over its pixels."""
+        if self.head == "heatmap":
+            n, c, h, w = logits.shape
+            return torch.softmax(logits.flatten(2), -1).view(n, c, h, w)
         return torch.softmax(logits, 1) if self.head == "softmax" else torch.sigmoid(logits)
 
 

@@ -3,8 +3,8 @@
 
 Three heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes,
 the thesis's, optionally with class-weighted CE), "sigmoid" (one binary landmark channel; loss BCE +
-(1 - soft Dice)) and "heatmap" (one channel per target point of a bone's landmarks, Gaussian
-targets and their weighted BCE: :mod:`.heatmaps`; the crops are placed by the bone label). Adam,
+(1 - soft Dice)) and "heatmap" (one channel per target point of a bone's landmarks, read by
+its soft-argmax and presence: :mod:`.heatmaps`; the crops are placed by the bone label). Adam,
 albumentations augmentation, deterministic for a seed (torch, numpy and albumentations seeded; one
 process). Images are resized to the configured input size (H, W;
 multiples of 32) and normalised with the ImageNet statistics the VGG11 encoder expects; predictions
@@ -117,11 +117,11 @@ class TrainingDataset:
         return len(self.samples)
 
     def _heatmap_item(self, s: Sample):
-        """(image, (C,h,w) targets) of a heatmap sample: its points mirrored, cropped, resized and
-        augmented with the image, then drawn as Gaussians (:func:`.heatmaps.gaussian_heatmaps`)."""
+        """(image, (C,3) targets) of a heatmap sample: its points mirrored, cropped, resized and
+        augmented with the image (:func:`.heatmaps.point_targets`)."""
         import cv2
 
-        from .heatmaps import gaussian_heatmaps
+        from .heatmaps import point_targets
 
         if s.points is None:
             raise InputError(f"heatmap sample {s.key or s.image} has no target points")
@@ -144,7 +144,7 @@ class TrainingDataset:
         if self.aug is not None:
             out = self.aug(image=rgb, keypoints=np.array(xy, np.float32).reshape(-1, 2), channels=chans)
             rgb, xy, chans = out["image"], [tuple(k[:2]) for k in out["keypoints"]], [int(c) for c in out["channels"]]
-        return rgb, gaussian_heatmaps(zip(chans, xy), len(s.points), (h, w), self.cfg.heatmap_sigma_px)
+        return rgb, point_targets(zip(chans, xy), len(s.points), (h, w))
 
     def __getitem__(self, i):
         import cv2
@@ -216,7 +216,7 @@ def _loss(logits, target, cfg: TrainConfig):
     if cfg.head == "heatmap":
         from .heatmaps import heatmap_loss
 
-        return heatmap_loss(logits, target)
+        return heatmap_loss(logits, target, cfg.heatmap_sigma_px)
     if cfg.head == "sigmoid":
         return bce_dice_loss(logits, target)
     return dice_ce_loss(logits, target, cfg.num_classes, cfg.class_weights)
