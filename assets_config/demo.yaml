@@ -29,5 +29,6 @@ landmarks:
   # 4 epochs (8 until 2026-12-15): the tibia's A-P axis is now visible and trains a model too
   search_space: {epochs: [4], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
   # one network per bone on the knee crop, at the binary models' input size (the crop is seen at
-  # about 2.5x the whole frame's scale); 12 epochs: 20 and 30 did not do better on s03 (2026-12-15)
-  heatmap: {epochs: 12, input_size: [96, 128], decoder_filters: 16}
+  # about 2.5x the whole frame's scale); 30 epochs: at 12 and 15 (lr 1e-3 and 2e-3) the soft-argmax
+  # missed by 9-10 px of the input on the training frames, at 30 by 1.9 (2026-12-15)
+  heatmap: {epochs: 30, input_size: [96, 128], decoder_filters: 16}

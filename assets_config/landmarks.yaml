@@ -1,8 +1,8 @@
 # Anatomical landmarks: labels, the landmark networks, predictions (thesis chapter 5)
-# binary: the thesis's U-Net per landmark | heatmap: one network per bone, Gaussian heatmaps on the knee
-# crop. `kneenav bench landmarks` trains both on the same frames; on the demo root (2 training
-# subjects, 2026-12-15) heatmap did not beat binary, so binary stays the default
-method: binary
+# heatmap: one network per bone on the knee crop, every landmark of the bone a channel read by its
+# soft-argmax | binary: the thesis's U-Net per landmark (the baseline). `kneenav bench landmarks`
+# trains both on the same frames
+method: heatmap
 heatmap:
   epochs: 30
   learning_rate: 1.0e-3

@@ -3,8 +3,8 @@ fused one, on a materialized data root (``--data``; ``kneenav demo`` makes one).
 
 Both learned methods are trained here, in one run, on the root's train-role sessions with the
 same labels (``train_landmark_version``; models in a temporary folder, the root is not changed):
-``heatmap`` (one network per bone, Gaussian heatmaps on the knee crop, every knee shown as a right
-knee, started from the bone segmentation model) and ``binary`` (the thesis's sigmoid U-Net per
+``heatmap`` (one network for the knee on its crop, each landmark end a channel read by its
+soft-argmax, every knee shown as a right knee, started from the bone segmentation model) and ``binary`` (the thesis's sigmoid U-Net per
 landmark, configured by its leave-one-subject-out search), each with the root's preset
 (``--preset``). Each is applied to the test sessions (``predict_landmarks``, the asset's own
 code). Reported per landmark and route: scored frames, failures, the median error with its
@@ -12,7 +12,8 @@ inter-quartile range in px (lines: the mean endpoint distance to the fitted line
 and in mm, the median angle (lines), beside the thesis's Whiteside's-line numbers; the geometric
 route (the registered model's landmarks) and the fused one (geometric where the frame's
 registration passed the success test, else the network's). And the training time of each method,
-per landmark it trained. A box plot of the pixel errors: benchmarks/landmarks_errors.png.
+per landmark it trained; the share of test frames showing each landmark; the raters' spread on
+the VSD femora as the human yardstick. A box plot of the pixel errors: benchmarks/landmarks_errors.png.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from kneenav_pipeline.lib.results import write_results_section
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
+SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
 THESIS = {"femur/whitesides_line": "DL 4.94 px median; 7.25 px between two acquisitions by one surgeon"}
 METHODS = ("heatmap", "binary")
 
@@ -47,12 +49,34 @@ def comparison_rows(tables) -> list[dict]:
     for (bone, name, method), g in scored.groupby(["bone", "landmark", "method"]):
         ok = g[g["detected"]]
         key = f"{bone}/{name}"
+        # a route that gives nothing in a frame has failed there: its error counts as infinite
+        with_misses = g["err_px"].where(g["detected"], float("inf")).median()
         rows.append({"landmark": key, "route": method, "sessions": g["session"].nunique(), "frames": len(g),
                      "failures": int((~g["detected"]).sum()), "error px median (IQR)": _iqr(ok["err_px"]),
+                     "px median, a miss failed": "miss" if with_misses == float("inf") else f"{with_misses:.2f}",
                      "angle deg median": f"{ok['angle_deg'].median():.1f}" if ok["angle_deg"].notna().any() else "-",
                      "error mm median (IQR)": _iqr(ok["err_mm"]), "thesis": THESIS.get(key, "")})
     order = {"dl heatmap": 0, "dl binary": 1, "geometric": 2, "fused heatmap": 3, "fused binary": 4}
     return sorted(rows, key=lambda r: (r["landmark"], order.get(r["route"], 5), r["route"]))
+
+
+def rater_rows(bones_dir: Path = SHARED_BONES) -> list[dict]:
+    """The human yardstick: per femoral landmark, the median and IQR (mm) of each rater's pick
+    to the mean of the other raters' (VSD femora, 5 raters x 4 trials; empty without the data)."""
+    import numpy as np
+    import pandas as pd
+
+    from kneenav_pipeline.lib.landmarks.evaluation import rater_spread_mm
+    from kneenav_pipeline.sim.bones import read_vsd_landmarks
+
+    spread: dict[str, list] = {}
+    files = sorted(Path(bones_dir).glob("vsd_*/femur_landmarks_5raters.json")) if Path(bones_dir).is_dir() else []
+    for f in files:
+        for name, picks in read_vsd_landmarks(f)[1].items():
+            spread.setdefault(f"femur/{name}", []).append(rater_spread_mm(picks))
+    return [{"landmark": k, "femora": len(v), "picks": int(sum(len(x) for x in v)),
+             "rater to the others' mean, mm median (IQR)": _iqr(pd.Series(np.concatenate(v)))}
+            for k, v in sorted(spread.items())]
 
 
 def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS, data: str | None = None,
@@ -105,6 +129,12 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
                 tables.append(table)
             progress(f"{method}: {n_trained} landmarks in {trained.seconds:.0f} s")
     tables = pd.concat(tables, ignore_index=True)
+    labels = pd.concat([inputs[s]["landmark_labels"] for s in sessions], ignore_index=True)
+    ref_col = "truth_visible" if "truth_visible" in labels else "visible"
+    visibility = (labels.assign(landmark=labels["bone"] + "/" + labels["landmark"])
+                  .groupby("landmark", as_index=False)[ref_col].mean()
+                  .rename(columns={ref_col: "share of test frames"}).round(2))
+    raters = rater_rows()
     plot = error_boxplot_png(tables, Path(results).parent / "landmarks_errors.png",
                              "landmark errors on the test sessions (px)")
     ref = tables["reference"].iloc[0]
@@ -112,16 +142,26 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
               f"with {os.cpu_count()} cores, CPU; preset {preset or 'none'}; {time.perf_counter() - t0:.0f} s.", "",
               f"Trained on {sorted(train)}, tested on {sessions}; reference: {ref} (the simulator's projection of "
               "the true landmark on visible bone). Scored: frames where the reference sees the landmark; a failure is "
-              "a frame where the route gives nothing (learned: no peak / no pixel above the threshold; geometric: no "
-              "registration passed the success test in that frame).", "",
+              "a frame where the route gives nothing (learned: presence below `min_presence` / no pixel above the "
+              "threshold; geometric: no registration passed the success test in that frame). The error columns are "
+              "over the frames a route answers; `px median, a miss failed` counts each failure as an infinite error, "
+              "so routes that answer in different frames compare on the same frames (`miss`: half or more failed).",
+              "",
               pd.DataFrame(comparison_rows(tables)).to_markdown(index=False), "",
+              "Share of the test frames in which each landmark lies on visible bone (the simulator's reference; "
+              "the camera path of `sim/camera_path.py`):", "",
+              visibility.to_markdown(index=False), "",
               "Training, both methods on the same frames in this run:", "",
               pd.DataFrame(timing).to_markdown(index=False), ""]
+    if raters:
+        parts += ["The human yardstick: real raters' picks on the VSD femora (../shared/data/bones, 5 raters x 4 "
+                  "trials), each pick's distance to the mean of the other raters' picks:", "",
+                  pd.DataFrame(raters).to_markdown(index=False), ""]
     if plot:
         parts += [f"![landmark errors]({plot.name})", ""]
-    parts += ["Landmarks with no row were not visible in any test frame (the simulated hand-held camera looks at "
-              "the anterior, flexed knee: the posterior condyles, epicondyles and most tibial landmarks are rarely on "
-              "visible bone); landmarks seen in fewer than `min_visible_frames` training frames get no model."]
+    parts += ["Landmarks with no row were not visible in any test frame (the posterior condyles face the back of "
+              "the knee: no camera position in front of it sees them before the posterior cuts); landmarks seen in "
+              "fewer than `min_visible_frames` training frames get no model."]
     md = "\n".join(parts) + "\n"
     write_results_section(results, "landmarks", md)
     return md

@@ -216,7 +216,7 @@ class LandmarkSearchSpace(SearchSpace):
 
 
 class HeatmapParams(_Params):
-    """The heatmap method: one network per bone, a channel per landmark, on the knee's crop."""
+    """The heatmap method: one network for the knee, a channel per landmark end, on the knee's crop."""
     epochs: int = Field(30, ge=1)
     learning_rate: float = Field(1e-3, gt=0)
     dropout: float = Field(0.3, ge=0, lt=1)
@@ -236,9 +236,9 @@ class HeatmapParams(_Params):
 
 class LandmarkParams(_Params):
     method: Literal["heatmap", "binary"] = Field(
-        "binary", description="binary: the thesis's sigmoid U-Net per landmark on the whole frame; heatmap: one "
-                              "network per bone, Gaussian heatmaps on the knee crop (kneenav bench landmarks "
-                              "compares them; on the demo's two training subjects heatmap is not better yet)")
+        "heatmap", description="heatmap: one network for the knee on its crop, a channel per landmark end read by "
+                               "its soft-argmax; binary: the thesis's sigmoid U-Net per landmark on the whole frame "
+                               "(the baseline; kneenav bench landmarks compares them)")
     heatmap: HeatmapParams = HeatmapParams()
     band_width_px: int = Field(9, ge=1, description="label band width of a line landmark (px, full frame)")
     disc_radius_px: int = Field(8, ge=1, description="label disc radius of a point landmark (px, full frame)")

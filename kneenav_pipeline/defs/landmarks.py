@@ -42,7 +42,7 @@ def landmark_labels(context: AssetExecutionContext, data_layout: DataLayoutResou
 
 @asset(**asset_kwargs("landmark_model"), group_name=GROUP, code_version="2", deps=[landmark_labels],
        description="The landmark networks, trained on the train-role sessions by the configured method: heatmap "
-                   "(one network per bone, a Gaussian-heatmap channel per landmark, on the knee crop) or binary (the "
+                   "(one network for the knee, a soft-argmax channel per landmark end, on the knee crop) or binary (the "
                    "thesis's sigmoid U-Net per landmark, configured by a leave-one-subject-out search on the search "
                    "landmark); checkpoints in models/landmarks/{version}/. Table: one row per landmark (trained, or "
                    "the reason it was not).")

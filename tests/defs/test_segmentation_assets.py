@@ -101,10 +101,15 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized, tmp_
     assert (lm_model.loc[~lm_model["trained"], "reason"].str.contains("training frames")).all()
     version_dir = root / "models" / "landmarks" / lm_model["version"].iloc[0]
     index = json.loads((version_dir / "index.json").read_text())
-    # the default method: the thesis's binary U-Net per landmark, configured by its search
-    assert (lm_model["method"] == "binary").all() and set(index["models"]) == set(lm_model.loc[lm_model["trained"], "landmark"])
+    # the default method: one heatmap network for the knee, each landmark its channels
+    assert (lm_model["method"] == "heatmap").all() and set(index["models"]) == set(lm_model.loc[lm_model["trained"], "landmark"])
     assert all(m["kind"] in ("point", "line") for m in index["models"].values())
-    assert (root / "out" / "tables" / "landmark_model" / "search_per_fold.parquet").exists()
+    assert set(index["networks"]) == {"knee"}
+    chans = [c for m in index["models"].values() for c in m["channels"]]
+    assert sorted(chans) == list(range(len(chans)))
+    for key, m in index["models"].items():
+        assert len(m["channels"]) == (2 if m["kind"] == "line" else 1)
+        assert m["channels"] == index["networks"]["knee"]["channels"][key]
     preds = pd.read_parquet(tables / "landmark_predictions" / "s03.parquet")
     assert set(preds["method"]) >= {"dl", "geometric", "fused"} and (preds["reference"] == "simulator").all()
     # fused: the geometric prediction where the frame's registration passed, else the network's

@@ -46,3 +46,15 @@ def test_both_methods_train_and_locate(ci_cohort_materialized, tmp_path):
     # one network per bone against one per landmark
     assert len(found["heatmap"].index["networks"]) <= 2
     assert len({m["folder"] for m in found["binary"].index["models"].values()}) == len(found["binary"].index["models"])
+
+
+def test_rater_spread_by_hand():
+    """Two raters 2 mm apart along x, one trial each, and a third at the first: each pick's
+    distance to the mean of the others' picks."""
+    import numpy as np
+
+    from kneenav_pipeline.lib.landmarks.evaluation import rater_spread_mm
+
+    picks = np.array([[1, 0.0, 0, 0], [2, 2.0, 0, 0], [3, 0.0, 0, 0]])
+    np.testing.assert_allclose(rater_spread_mm(picks), [1.0, 2.0, 1.0])
+    assert rater_spread_mm(np.array([[1, 0.0, 0, 0], [1, 1.0, 0, 0]])).size == 0

@@ -218,3 +218,15 @@ def overlay_png(rgb: np.ndarray, drawn: dict, path: Path) -> Path:
     with atomic_path(path) as tmp:
         cv2.imwrite(str(tmp), img)
     return Path(path)
+
+
+def rater_spread_mm(picks: np.ndarray) -> np.ndarray:
+    """Distances (mm) of each pick to the mean of the other raters' picks of the same landmark:
+    the human yardstick of a landmark. ``picks``: (n,4) rows ``rater, x, y, z`` (mm; several trials
+    per rater allowed); a landmark picked by fewer than two raters gives an empty array."""
+    picks = np.asarray(picks, float).reshape(-1, 4)
+    raters = np.unique(picks[:, 0])
+    if len(raters) < 2:
+        return np.zeros(0)
+    out = [np.linalg.norm(p[1:] - picks[picks[:, 0] != p[0], 1:].mean(axis=0)) for p in picks]
+    return np.asarray(out, float)

@@ -5,8 +5,8 @@ Two methods (``index.json`` field ``method``):
 - ``binary`` (the thesis's, the baseline): one sigmoid U-Net per landmark on the whole frame, its
   map thresholded (``threshold``) and read by :func:`.postprocess.fit_line` / ``fit_point``;
   confidence: the mean probability of the fitted pixels.
-- ``heatmap``: one network per bone with a channel per point landmark and two per line (its
-  ends), on the knee's crop, read by :mod:`.heatmap` (soft-argmax; a line is the segment between
+- ``heatmap``: one network for the knee with a channel per point landmark of either bone and two
+  per line (its ends), on the knee's crop, read by :mod:`.heatmap` (soft-argmax; a line is the segment between
   its ends); confidence: the presence probability (a line's: the lower of its ends'); below
   ``min_presence`` the landmark is reported missing.
 
@@ -37,8 +37,8 @@ class LandmarkGuess:
 
 @dataclass
 class LandmarkModels:
-    """``method``; ``networks``: binary {key: (model, cfg)}, heatmap {bone: (model, cfg, {key:
-    channels})};
+    """``method``; ``networks``: binary {key: (model, cfg)}, heatmap {network name ("knee"): (model,
+    cfg, {key: channels})};
     ``kinds`` {key: "point" | "line"}; ``threshold`` (binary maps) or ``min_presence`` (heatmaps)."""
 
     method: str
@@ -71,7 +71,7 @@ class LandmarkModels:
             flip = [bool(canonical and side and side != canonical) for side in (sides or [None] * len(images))]
             images = [np.ascontiguousarray(im[:, ::-1]) if f else im for im, f in zip(images, flip)]
             masks = [np.ascontiguousarray(m[:, ::-1]) if f and m is not None else m for m, f in zip(masks, flip)]
-            for bone, (model, cfg, channels) in self.networks.items():
+            for model, cfg, channels in self.networks.values():
                 boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in masks]
                 for k, (uv, presence) in enumerate(locate_points(model, cfg, images, boxes, batch_size=batch_size)):
                     for key, chans in channels.items():
@@ -120,7 +120,7 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
             model, cfg, _ = load_checkpoint(folder / entry["folder"], device)
             channels = {k: list(c) for k, c in entry["channels"].items()}
             if cfg.head != "heatmap" or cfg.num_classes != sum(len(c) for c in channels.values()):
-                raise InputError(f"{folder / entry['folder']} is not the {bone} heatmap network of its index")
+                raise InputError(f"{folder / entry['folder']} is not the {bone!r} heatmap network of its index")
             networks[bone] = (model, cfg, channels)
     else:
         for key, entry in index["models"].items():

@@ -154,24 +154,26 @@ def training_samples(layout: DataLayout, session: str, labels_table, inpainted, 
     return out
 
 
-def bone_training_samples(layout: DataLayout, session: str, labels_table, inpainted, bone: str,
-                          propagated_labels, mirror: bool = False) -> tuple[list, dict[str, list[int]], dict[str, int]]:
-    """A heatmap network's samples of one bone in one session: every frame where the bone is
-    labelled and posed. Channels: one per point landmark, two per line (its ends), in bit order;
-    a sample's ``points`` are the labels' pixels of each channel (None where the landmark is not
-    labelled in that frame); its crop is placed by the frame's bone label; flipped left-right when
-    ``mirror`` (a left knee shown as a right one). Returns (samples, {key: its channels}, {key:
-    frames where the landmark is labelled})."""
+def knee_training_samples(layout: DataLayout, session: str, labels_table, inpainted, propagated_labels,
+                          mirror: bool = False, bones=("femur", "tibia")) -> tuple[list, dict[str, list[int]], dict[str, int]]:
+    """A heatmap network's samples in one session: every frame where one of ``bones`` is labelled
+    and posed. Channels: one per point landmark of those bones, two per line (its ends), in bit
+    order; a sample's ``points`` are the labels' pixels of each channel (None where the landmark
+    is not labelled in that frame); its crop is placed by the frame's bone label (both bones: the
+    knee); flipped left-right when ``mirror`` (a left knee shown as a right one). Returns
+    (samples, {key: its channels}, {key: frames where the landmark is labelled})."""
     from ..segmentation.config import Sample
 
-    sel = labels_table[labels_table["bone"] == bone]
-    first = sel.drop_duplicates("landmark").sort_values("bit")
+    sel = labels_table[labels_table["bone"].isin(bones)]
+    first = sel.drop_duplicates(["bone", "landmark"]).sort_values("bit")
     channels, n = {}, 0
     for r in first.itertuples(index=False):
         width = 2 if r.kind == "line" else 1
-        channels[f"{bone}/{r.landmark}"] = list(range(n, n + width))
+        channels[f"{r.bone}/{r.landmark}"] = list(range(n, n + width))
         n += width
-    has_bone = set(propagated_labels.loc[propagated_labels[f"{bone}_px"] > 0, "frame_index"].astype(int))
+    has_bone = set()
+    for bone in bones:
+        has_bone |= set(propagated_labels.loc[propagated_labels[f"{bone}_px"] > 0, "frame_index"].astype(int))
     label_of = dict(zip(propagated_labels["frame_index"].astype(int), propagated_labels["label_path"]))
     img_dir, lab_dir = layout.asset_dir("inpainted_frames", session), layout.asset_dir("landmark_labels", session)
     bones_dir = layout.asset_dir("propagated_labels", session)

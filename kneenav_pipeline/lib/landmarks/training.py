@@ -7,11 +7,11 @@ sessions. A landmark visible in too few training frames gets no model (recorded 
 Checkpoints: ``models/landmarks/<version>/<bone>_<name>/`` (the segmentation checkpoint format)
 and ``index.json`` listing them and the skipped landmarks.
 
-``heatmap``: one network per bone (``heatmap`` head), a channel per point landmark and two per
-line (its ends) that is visible in enough training frames, trained once on every frame where the
-bone is labelled; checkpoints ``models/landmarks/<version>/<bone>/``; ``index.json`` maps each
-landmark to its bone's network and channels (``networks``), with ``method: heatmap``. A landmark's
-``train_seconds`` is its share of its network's training time.
+``heatmap``: one network for the knee (``heatmap`` head), a channel per point landmark of either
+bone and two per line (its ends) that is visible in enough training frames, trained once on every
+frame where a bone is labelled; checkpoint ``models/landmarks/<version>/knee/``; ``index.json``
+maps each landmark to the network and its channels (``networks``), with ``method: heatmap``. A
+landmark's ``train_seconds`` is its share of the network's training time.
 """
 
 from __future__ import annotations
@@ -77,8 +77,8 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
                          positives: dict[str, int], cfg, out_dir: Path, *, min_visible_frames: int,
                          kinds: dict[str, str], vgg11_weights: str | None = None, init_weights: str | None = None,
                          device: str = "auto", log=print, extra: dict | None = None) -> dict:
-    """One heatmap network per bone: ``samples[bone]`` (their ``points`` per channel),
-    ``channels[bone]`` {key: its channels}, ``positives[key]``: training frames where the landmark
+    """One heatmap network per entry of ``samples`` (``{"knee": [...]}``; their ``points`` per
+    channel), ``channels[name]`` {key: its channels}, ``positives[key]``: training frames where the landmark
     is labelled (fewer than ``min_visible_frames``: left out, recorded); ``init_weights``: a UNet11
     ``model.pt`` to start from (the bone segmentation model). Written like
     :func:`train_landmark_models` (a hidden folder renamed when complete); returns the index, whose

@@ -2,7 +2,8 @@
 (:mod:`.models`): what the ``landmark_model`` asset runs, and ``bench landmarks`` runs for both.
 
 ``binary``: the thesis's per-landmark U-Nets, their configuration from a leave-one-subject-out
-search on the search landmark. ``heatmap``: a network per bone with the configured ``heatmap``
+search on the search landmark. ``heatmap``: one network for the knee (every landmark of both
+bones its channels) with the configured ``heatmap``
 parameters (no search: the search scores binary masks by IoU, which says nothing of a heatmap's
 peak), started from the bone segmentation model's weights when ``init_from_segmentation`` (its
 encoder and decoder already know the knee in these frames; no download) and trained on every knee
@@ -50,7 +51,7 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
     from ..segmentation.config import TrainConfig
     from ..segmentation.search import best_config, run_search, sample_configs
     from ..segmentation.train import fingerprint
-    from .stages import bone_training_samples, landmark_list, training_samples
+    from .stages import knee_training_samples, landmark_list, training_samples
     from .training import landmark_config, summarize_landmark_search, train_heatmap_models, train_landmark_models
 
     if not subject_of:
@@ -70,19 +71,18 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
                           roi_share=h.roi_share, roi_margin=h.roi_margin, heatmap_sigma_px=h.sigma_px, **base)
         from ..manifest import load_manifest
 
-        samples, channels, positives = {}, {}, {}
+        # one network for the knee: every landmark of both bones a channel (or two), trained once
+        samples, channels, positives = {"knee": []}, {}, {}
         # every knee is shown to the network as a right knee: medial and lateral are then always on
         # the same side of the image (locate() mirrors a left knee's frames the same way)
         left = {s for s in tables if load_manifest(layout.manifest_path(s)).knee_side == "left"}
-        for bone in ("femur", "tibia"):
-            samples[bone] = []
-            for s in sorted(tables):
-                labels, inpainted, propagated = tables[s]
-                got, channels[bone], pos = bone_training_samples(layout, s, labels, inpainted, bone, propagated,
-                                                                 mirror=s in left)
-                samples[bone] += got
-                for k, n in pos.items():
-                    positives[k] = positives.get(k, 0) + n
+        for s in sorted(tables):
+            labels, inpainted, propagated = tables[s]
+            got, channels["knee"], pos = knee_training_samples(layout, s, labels, inpainted, propagated,
+                                                               mirror=s in left)
+            samples["knee"] += got
+            for k, n in pos.items():
+                positives[k] = positives.get(k, 0) + n
         fp = fingerprint([x for v in samples.values() for x in v[:1]])[:8]
         folder = models_dir / f"{time.strftime('%Y%m%dT%H%M%S', time.gmtime())}-{fp}"
         init = None
@@ -96,7 +96,7 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
         index = train_heatmap_models(samples, channels, positives, cfg, folder, min_visible_frames=p.min_visible_frames,
                                      kinds=kinds, vgg11_weights=vgg11_weights, init_weights=init, device=device,
                                      log=log, extra={**extra, "canonical_side": "right", "init_weights": init})
-        frames_of = {k: len(samples[k.split("/")[0]]) for k in kinds}
+        frames_of = {k: len(samples["knee"]) for k in kinds}
     elif method == "binary":
         if p.search_landmark not in kinds:
             raise InputError(f"search landmark {p.search_landmark!r} is not among the landmarks {sorted(kinds)}")

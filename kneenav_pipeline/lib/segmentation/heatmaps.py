@@ -16,13 +16,16 @@ convolutional neural networks"):
   the channel's mean exp-logit). The softmax ignores that level, so where and whether are
   learnt apart; the presence probability is its sigmoid.
 
-Loss (:func:`heatmap_loss`): over the visible channels, the distance between the soft-argmax and
-the target in normalised coordinates ``(u/W, v/H)`` plus the Jensen-Shannon divergence between P
+Loss (:func:`heatmap_loss`): over the visible channels, ``distance_weight`` times the distance
+between the soft-argmax and the target in normalised coordinates ``(u/W, v/H)``, plus the
+Jensen-Shannon divergence between P
 and a normalised Gaussian of ``sigma_px`` on the target (it keeps one bump: a ring of mass around
 the point would average to it too); over every channel, the binary cross-entropy of the presence
 logit against ``visible``. A heatmap of Gaussian targets trained by a per-pixel BCE (the first
-try, 2026-12-15) put its peaks on the crop's edges on the demo's 34 training frames; this loss
-gave 1.9 px median on them and 4.4 px on the unseen subject (px of a 96x128 input).
+try, 2026-12-15) put its peaks on the crop's edges on a demo root's femur frames. On the demo
+root of the four-station camera path (femur channels, 30 epochs, 96x128 input, train s01+s02,
+test s03; px of the input, median) the distance weight 1 gave 11.3 train / 12.7 test, 10 gave
+3.6 / 6.2, 30 gave 4.7 / 7.0, and 10 with hue and stronger affine augmentation 5.4 / 6.4.
 """
 
 from __future__ import annotations
@@ -77,7 +80,7 @@ def gaussian_maps(uv, shape: tuple[int, int], sigma_px: float):
     return g / g.flatten(2).sum(-1).clamp(min=1e-12)[..., None, None]
 
 
-def heatmap_loss(logits, target, sigma_px: float):
+def heatmap_loss(logits, target, sigma_px: float, distance_weight: float = 10.0):
     """The loss of the module docstring: (N,C,H,W) logits against (N,C,3) targets (scalar)."""
     import torch
     import torch.nn.functional as F
@@ -93,5 +96,5 @@ def heatmap_loss(logits, target, sigma_px: float):
     eps = 1e-12
     kl = lambda a: (a * (torch.log(a + eps) - torch.log(mid + eps))).flatten(2).sum(-1)  # noqa: E731
     js = 0.5 * (kl(prob) + kl(g))
-    located = ((dist + js) * visible).sum() / visible.sum().clamp(min=1.0)
+    located = ((distance_weight * dist + js) * visible).sum() / visible.sum().clamp(min=1.0)
     return located + F.binary_cross_entropy_with_logits(presence_logits(logits), visible)
