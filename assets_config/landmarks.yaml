@@ -12,7 +12,10 @@ heatmap:
   sigma_px: 2.0           # the Gaussian the soft-argmax map is pulled toward, px of the network input
   roi_share: 1.0
   roi_margin: 0.35
-  min_presence: 0.5       # a landmark whose presence probability is lower is reported missing
+  # a landmark whose presence probability is lower is reported missing. On the demo's unseen subject
+  # (2026-12-15) the presence separated visible from hidden landmarks only weakly (medians 0.23-0.70
+  # against 0.14-0.69): at 0.5 the network answered for none of the femur's points
+  min_presence: 0.25
   init_from_segmentation: true   # start from the bone segmentation model (needs its decoder filters)
 band_width_px: 9          # label band of a line landmark, px at the frame's resolution
 disc_radius_px: 8         # label disc of a point landmark, px

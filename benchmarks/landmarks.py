@@ -60,6 +60,30 @@ def comparison_rows(tables) -> list[dict]:
     return sorted(rows, key=lambda r: (r["landmark"], order.get(r["route"], 5), r["route"]))
 
 
+def fusion_rows(tables) -> list[dict]:
+    """Which route wins where, per learned method: the fused route's frames by source (the
+    registration passed: geometric; it did not: the network), each source's median error there,
+    and on the frames where both routes answer, how often the geometric one is the closer."""
+    import pandas as pd
+
+    rows = []
+    scored = tables[tables["reference_visible"]]
+    for method in METHODS:
+        fused = scored[(scored["method"] == f"fused {method}") & scored["detected"]]
+        for source, g in fused.groupby("source"):
+            rows.append({"learned method": method, "fused frames from": source, "frames": len(g),
+                         "error px median": round(float(g["err_px"].median()), 2)})
+        key = ["session", "frame_index", "bone", "landmark"]
+        both = scored[scored["method"] == "geometric"].merge(
+            scored[scored["method"] == f"dl {method}"], on=key, suffixes=("_geo", "_dl"))
+        both = both[both["detected_geo"] & both["detected_dl"]]
+        if len(both):
+            rows.append({"learned method": method, "fused frames from": "both answer: geometric closer",
+                         "frames": len(both), "error px median": "",
+                         "share": round(float((both["err_px_geo"] < both["err_px_dl"]).mean()), 2)})
+    return pd.DataFrame(rows).fillna("").to_dict("records") if rows else []
+
+
 def rater_rows(bones_dir: Path = SHARED_BONES) -> list[dict]:
     """The human yardstick: per femoral landmark, the median and IQR (mm) of each rater's pick
     to the mean of the other raters' (VSD femora, 5 raters x 4 trials; empty without the data)."""
@@ -153,6 +177,10 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
               visibility.to_markdown(index=False), "",
               "Training, both methods on the same frames in this run:", "",
               pd.DataFrame(timing).to_markdown(index=False), ""]
+    fusion = fusion_rows(tables)
+    if fusion:
+        parts += ["Which route wins where (the fused route takes the geometric prediction where the frame's registration "
+                  "passed the success test, else the network's):", "", pd.DataFrame(fusion).to_markdown(index=False), ""]
     if raters:
         parts += ["The human yardstick: real raters' picks on the VSD femora (../shared/data/bones, 5 raters x 4 "
                   "trials), each pick's distance to the mean of the other raters' picks:", "",

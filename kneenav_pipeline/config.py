@@ -228,7 +228,7 @@ class HeatmapParams(_Params):
     roi_share: float = Field(1.0, ge=0, le=1, description="share of training crops of the knee box (prediction: "
                                                           "always the crop when the frame has a bone mask)")
     roi_margin: float = Field(0.35, ge=0, description="knee box growth each side, share of the bones' extent")
-    min_presence: float = Field(0.5, gt=0, lt=1, description="a landmark whose presence probability is lower is "
+    min_presence: float = Field(0.25, gt=0, lt=1, description="a landmark whose presence probability is lower is "
                                                           "reported missing")
     init_from_segmentation: bool = Field(True, description="start from the newest bone segmentation model's weights "
                                                            "(same decoder filters), not from scratch")

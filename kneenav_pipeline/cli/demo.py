@@ -58,7 +58,7 @@ def write_demo_section(results: Path, table: dict, params) -> Path:
     import platform
     from datetime import date
 
-    from ..lib.results import result_table_markdown, write_results_section
+    from ..lib.results import landmark_table_markdown, result_table_markdown, write_results_section
 
     md = "\n".join([
         "## Demo (`kneenav demo --results benchmarks/RESULTS.md`)", "",
@@ -72,5 +72,9 @@ def write_demo_section(results: Path, table: dict, params) -> Path:
         "translation at the bone's knee centre; `floor` the session's sensor-only floor (6 spread frames per "
         "bone: the true visible surface under the ground-truth mask, measured by the session's sensor without tissue "
         "or occluders, registered alike) and `/ floor` the ratio of the two medians.", "",
-        result_table_markdown(table), ""])
+        result_table_markdown(table), "",
+        "Landmarks, per route (`landmark_predictions`; the reference is the simulator's projection of the true "
+        "landmark on visible bone; medians over the frames a route answers, px at the color resolution and mm on "
+        "the bone; a failure is a frame the route gives nothing in):", "",
+        landmark_table_markdown(table), ""])
     return write_results_section(results, "demo", md)

@@ -194,6 +194,31 @@ def result_table_markdown(table: dict) -> str:
     return df.to_markdown(index=False, floatfmt=".3g")
 
 
+def landmark_table_markdown(table: dict) -> str:
+    """Every known landmark of each row's session and bone (the 13 of
+    :mod:`.landmarks.definitions`) as a Markdown table: the frames whose reference sees it, and
+    per route (DL, geometric, fused) the median error in px and mm over the frames it answers
+    and its failures; ``not seen`` where no frame shows it on visible bone."""
+    import pandas as pd
+
+    from .landmarks.definitions import KNOWN
+
+    out = []
+    for row in table["rows"]:
+        lms = row.get("landmarks") or {}
+        for name in KNOWN[row["bone"]]:
+            e = lms.get(name)
+            cells = {"session": row["session"], "landmark": f"{row['bone']}/{name}",
+                     "seen in frames": f"{e['frames']} of {row.get('frames')}" if e else "not seen"}
+            for short, label in (("dl", "DL"), ("geo", "geometric"), ("fused", "fused")):
+                px, mm = (e or {}).get(f"{short}_err_px_median"), (e or {}).get(f"{short}_err_mm_median")
+                fails = (e or {}).get(f"{short}_failures")
+                cells[f"{label} px / mm"] = "-" if px is None else f"{px:.2f} / {mm:.2f}" if mm is not None else f"{px:.2f} / -"
+                cells[f"{label} failures"] = "-" if fails is None else fails
+            out.append(cells)
+    return pd.DataFrame(out).to_markdown(index=False) if out else ""
+
+
 def _median(values) -> float | None:
     values = [v for v in values if v is not None]
     return float(statistics.median(values)) if values else None

@@ -69,7 +69,7 @@ def version_folder(layout: DataLayout, name: str, wanted: str | None) -> tuple[s
 
 
 def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landmarks: str | None = None,
-                   device: str = "auto", landmark_threshold: float = 0.5, min_presence: float = 0.5) -> ModelSet:
+                   device: str = "auto", landmark_threshold: float = 0.5, min_presence: float = 0.25) -> ModelSet:
     """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks);
     ``landmark_threshold`` / ``min_presence``: the landmark stage's reading of binary maps / heatmaps.
     InputError when there is no segmentation model, or a named version is missing."""

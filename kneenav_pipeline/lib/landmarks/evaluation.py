@@ -92,12 +92,12 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
                 preds["geometric"], pred_3d["geometric"] = _project(lm.points_mm, pose_of[(i, r.bone)], intr)
             elif lm is not None:
                 preds["geometric"] = None
-            if "dl" in preds:
+            if "dl" in preds or "geometric" in preds:
                 # fused: the registered model's landmark where this frame's registration passed the
                 # success test (its error is the registration's, ~2 px on the demo), else the network's
                 use = "geometric" if preds.get("geometric") is not None else "dl"
-                preds["fused"], pred_3d["fused"] = preds[use], pred_3d.get(use)
-                source = use if preds[use] is not None else ""
+                preds["fused"], pred_3d["fused"] = preds.get(use), pred_3d.get(use)
+                source = use if preds.get(use) is not None else ""
             T_ref = getattr(r, f"{prefix}T_cam_model", None)
             if lm is not None and len(lm.raters) and T_ref is not None and visible:
                 for rater in np.unique(lm.raters[:, 0]).astype(int):

@@ -45,7 +45,7 @@ class LandmarkModels:
     networks: dict
     kinds: dict
     threshold: float = 0.5
-    min_presence: float = 0.5
+    min_presence: float = 0.25
     index: dict = field(default_factory=dict)
 
     @property
@@ -102,7 +102,7 @@ class LandmarkModels:
 
 
 def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
-                         min_presence: float = 0.5) -> LandmarkModels:
+                         min_presence: float = 0.25) -> LandmarkModels:
     """The models of a version folder (``index.json`` and a checkpoint per network)."""
     from ..segmentation.train import load_checkpoint
     from .training import landmark_kind
