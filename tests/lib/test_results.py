@@ -28,3 +28,20 @@ def test_a_bone_no_frame_shows_and_one_never_accepted_are_told_apart():
                    landmarks={"x": {}})
     assert row_notes(unseen).startswith("segmentation: no frame's reference shows this bone")
     assert row_notes(refused) == "registration: no frame passed the success test"
+
+
+def test_the_landmark_table_lists_every_known_landmark_of_each_bone():
+    from kneenav_pipeline.lib.landmarks.definitions import FEMUR, TIBIA
+    from kneenav_pipeline.lib.results import landmark_table_markdown
+
+    table = {"rows": [
+        {"session": "s03", "bone": "femur", "frames": 20,
+         "landmarks": {"whitesides_line": {"frames": 17, "dl_err_px_median": 7.5, "dl_err_mm_median": 5.9,
+                                           "dl_failures": 1, "geo_err_px_median": 2.0, "geo_err_mm_median": None,
+                                           "geo_failures": 11}}},
+        {"session": "s03", "bone": "tibia", "frames": 20, "landmarks": {}}]}
+    md = landmark_table_markdown(table).splitlines()
+    assert len(md) == 2 + len(FEMUR) + len(TIBIA)
+    line = next(x for x in md if "femur/whitesides_line" in x)
+    assert "17 of 20" in line and "7.50 / 5.90" in line and "2.00 / -" in line and "| 11 " in line
+    assert sum("not seen" in x for x in md) == len(FEMUR) + len(TIBIA) - 1
