@@ -15,9 +15,12 @@ PROJECT = Path(__file__).resolve().parents[2]
 
 
 def test_definitions_load_and_hold_every_design_asset():
-    with DagsterInstance.ephemeral():       # a live defs-state storage (tests/conftest.py explains)
+    # a live defs-state storage (tests/conftest.py explains), held by name until the end: one CI
+    # run (2026-12-15) still found its weakref dead here, depending on GC timing
+    with DagsterInstance.ephemeral() as instance:
         Definitions.validate_loadable(defs)
         graph = defs.resolve_asset_graph()
+        assert instance is not None
     keys = {k.to_user_string() for k in graph.get_all_asset_keys()}
     assert set(DESIGN_ASSET_KEYS) <= keys
 

@@ -80,7 +80,8 @@ def test_image_folder_gives_the_pipeline_masks_and_scores(pipeline, tmp_path, ca
     assert {s["bone"] for s in run["scores"]} == {"femur", "tibia"} and (out / "scores.png").is_file()
     # confidences are probabilities of what was segmented; landmark columns for every model
     seg = table[table["femur_px"] > 0]
-    assert seg["femur_confidence"].between(0.34, 1.0).all()
+    # the mean probability of the class each pixel was given: above 1/3 for 3 classes by construction
+    assert ((seg["femur_confidence"] > 1 / 3) & (seg["femur_confidence"] <= 1.0)).all()
     assert table.loc[table["femur_px"] == 0, "femur_confidence"].isna().all()
     for key in run["models"]["landmark_keys"]:
         assert f"{key.replace('/', '_')}_confidence" in table
