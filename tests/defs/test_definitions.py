@@ -2,7 +2,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from dagster import AssetKey, DagsterInstance, Definitions, DynamicPartitionsDefinition
+from dagster import AssetKey, DagsterInstance, DynamicPartitionsDefinition
 
 from kneenav_pipeline.definitions import ALL_ASSETS, build_definitions, defs
 
@@ -15,13 +15,20 @@ PROJECT = Path(__file__).resolve().parents[2]
 
 
 def test_definitions_load_and_hold_every_design_asset():
-    # a live defs-state storage (tests/conftest.py explains), held by name until the end: one CI
-    # run (2026-12-15) still found its weakref dead here, depending on GC timing
-    with DagsterInstance.ephemeral() as instance:
-        Definitions.validate_loadable(defs)
-        graph = defs.resolve_asset_graph()
-        assert instance is not None
-    keys = {k.to_user_string() for k in graph.get_all_asset_keys()}
+    """Loaded as `dagster dev` loads them, in a fresh interpreter: in this process Dagster's
+    process-wide defs-state storage can point at an instance another test left to the garbage
+    collector (tests/conftest.py explains; the full CI run of 2026-12-15 hit it here every time)."""
+    import json
+
+    code = ("import json; from dagster import DagsterInstance, Definitions; "
+            "from kneenav_pipeline.definitions import defs\n"
+            "with DagsterInstance.ephemeral():\n"
+            "    Definitions.validate_loadable(defs)\n"
+            "    keys = [k.to_user_string() for k in defs.resolve_asset_graph().get_all_asset_keys()]\n"
+            "print(json.dumps(sorted(keys)))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=PROJECT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    keys = set(json.loads(out.stdout.strip().splitlines()[-1]))
     assert set(DESIGN_ASSET_KEYS) <= keys
 
 
