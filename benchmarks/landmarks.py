@@ -25,11 +25,11 @@ import time
 from datetime import date
 from pathlib import Path
 
+from benchmarks.registration import SHARED_BONES
 from kneenav_pipeline.lib.results import write_results_section
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
-SHARED_BONES = REPO.parent / "shared" / "data" / "bones"
 THESIS = {"femur/whitesides_line": "DL 4.94 px median; 7.25 px between two acquisitions by one surgeon"}
 METHODS = ("heatmap", "binary")
 

@@ -116,12 +116,12 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
     kinds = {key: landmark_kind(index, key) for key in index["models"]}
     networks: dict = {}
     if method == "heatmap":
-        for bone, entry in index["networks"].items():
+        for name, entry in index["networks"].items():
             model, cfg, _ = load_checkpoint(folder / entry["folder"], device)
             channels = {k: list(c) for k, c in entry["channels"].items()}
             if cfg.head != "heatmap" or cfg.num_classes != sum(len(c) for c in channels.values()):
-                raise InputError(f"{folder / entry['folder']} is not the {bone!r} heatmap network of its index")
-            networks[bone] = (model, cfg, channels)
+                raise InputError(f"{folder / entry['folder']} is not the {name!r} heatmap network of its index")
+            networks[name] = (model, cfg, channels)
     else:
         for key, entry in index["models"].items():
             model, cfg, _ = load_checkpoint(folder / entry["folder"], device)

@@ -82,15 +82,15 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
     is labelled (fewer than ``min_visible_frames``: left out, recorded); ``init_weights``: a UNet11
     ``model.pt`` to start from (the bone segmentation model). Written like
     :func:`train_landmark_models` (a hidden folder renamed when complete); returns the index, whose
-    ``networks[bone]["channels"]`` maps each landmark to its output channels."""
+    ``networks[name]["channels"]`` maps each landmark to its output channels."""
     from ..segmentation.train import fingerprint, save_checkpoint, train_model
 
     index = {"method": "heatmap", "models": {}, "networks": {}, "skipped": {}, "config": cfg.to_dict(),
              **(extra or {})}
     with built_dir(out_dir) as work:
-        for bone, train in samples.items():
+        for name, train in samples.items():
             kept, old = {}, []
-            for key, chans in channels[bone].items():
+            for key, chans in channels[name].items():
                 if positives.get(key, 0) < min_visible_frames:
                     index["skipped"][key] = (f"visible in {positives.get(key, 0)} training frames, fewer than "
                                              f"{min_visible_frames}")
@@ -101,15 +101,15 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
             if not kept or not train:
                 continue
             train = [replace(x, points=tuple(x.points[c] for c in old)) for x in train]
-            bone_cfg = replace(cfg, head="heatmap", num_classes=len(old))
-            log(f"{bone}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
+            net_cfg = replace(cfg, head="heatmap", num_classes=len(old))
+            log(f"{name}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
                 f"({len(old)} channels)")
-            res = train_model(train, bone_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,
-                              log=lambda m: log(f"{bone}: {m}") if "step" not in m else None)
+            res = train_model(train, net_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,
+                              log=lambda m: log(f"{name}: {m}") if "step" not in m else None)
             fp = fingerprint(train)
-            folder = save_checkpoint(work / bone, res.model, bone_cfg, metrics={"history": res.history},
-                                     data_fingerprint=fp, extra={"bone": bone, "channels": kept, "frames": len(train)})
-            index["networks"][bone] = {"folder": folder.name, "channels": kept, "frames": len(train),
+            folder = save_checkpoint(work / name, res.model, net_cfg, metrics={"history": res.history},
+                                     data_fingerprint=fp, extra={"network": name, "channels": kept, "frames": len(train)})
+            index["networks"][name] = {"folder": folder.name, "channels": kept, "frames": len(train),
                                        "train_seconds": round(res.seconds, 1), "final_loss": res.history[-1]["loss"],
                                        "data_fingerprint": fp}
             for key, chans in kept.items():

@@ -3,7 +3,7 @@
 
 Three heads share the code: "softmax" (bone classes; loss CE + (1 - soft Dice) over the classes,
 the thesis's, optionally with class-weighted CE), "sigmoid" (one binary landmark channel; loss BCE +
-(1 - soft Dice)) and "heatmap" (one channel per target point of a bone's landmarks, read by
+(1 - soft Dice)) and "heatmap" (one channel per target point of the knee's landmarks, read by
 its soft-argmax and presence: :mod:`.heatmaps`; the crops are placed by the bone label). Adam,
 albumentations augmentation, deterministic for a seed (torch, numpy and albumentations seeded; one
 process). Images are resized to the configured input size (H, W;
@@ -73,7 +73,8 @@ def _augmenter(cfg: TrainConfig):
     # a mirrored knee is the other side's knee: it swaps medial and lateral, so landmark (sigmoid)
     # models train without horizontal flips; bone classes do not care
     flips = [A.HorizontalFlip(p=0.5)] if cfg.head == "softmax" else []
-    # heatmap targets are points: moved with the image as keypoints (kept when they leave it)
+    # heatmap targets are points: moved with the image as keypoints (kept when they leave it;
+    # heatmaps.point_targets then marks them not visible)
     points = A.KeypointParams(format="xy", label_fields=["channels"], remove_invisible=False) \
         if cfg.head == "heatmap" else None
     return A.Compose([
