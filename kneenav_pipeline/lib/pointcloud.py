@@ -285,6 +285,11 @@ def depth_at(depth_mm: np.ndarray, uv_px: np.ndarray, window: int = 5) -> np.nda
     vals[vals <= 0] = np.nan
     inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     out = np.full(len(u), np.nan)
-    ok = inside & np.isfinite(vals).any(axis=1)
-    out[ok] = np.nanmedian(vals[ok], axis=1)
+    k = np.isfinite(vals).sum(axis=1)
+    ok = inside & (k > 0)
+    # the median of each row's valid values: sorted, NaNs last, the middle one or two of the k valid
+    # (the same as np.nanmedian, about 10x faster on (n, 25) rows)
+    srt, k = np.sort(vals[ok], axis=1), k[ok]
+    rows = np.arange(len(k))
+    out[ok] = 0.5 * (srt[rows, (k - 1) // 2] + srt[rows, k // 2])
     return out

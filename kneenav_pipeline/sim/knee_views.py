@@ -51,9 +51,11 @@ def knee_depth_views(femur: BoneModel, tibia: BoneModel, bone: str, n_views: int
                      intr: Intrinsics | None = None, seconds: float = 10.0, leak_fraction: float = 0.1,
                      min_pixels: int = 150, sensor_model: str = "d435",
                      flexion_deg: tuple[float, float] = (70.0, 100.0),
-                     camera_distance_mm: tuple[float, float] = (250.0, 600.0)) -> list[DepthView]:
+                     camera_distance_mm: tuple[float, float] = (250.0, 600.0),
+                     times_s=None) -> list[DepthView]:
     """Up to ``n_views`` views of ``bone`` ("femur" | "tibia") at times spread over a simulated
-    session of ``seconds`` (subject exposure and camera path from ``seed``); a time at which fewer
+    session of ``seconds`` (subject exposure and camera path from ``seed``), or at ``times_s`` (s;
+    then ``n_views`` is ignored: a 10 fps sequence for tracking); a time at which fewer
     than ``min_pixels`` of the bone return depth (an occluder, the camera's angle) is skipped.
     Default depth camera: 848x480, 87 deg. Points in the camera frame, mm; ``T_cam_model`` maps the
     pre-op model into it."""
@@ -72,7 +74,8 @@ def knee_depth_views(femur: BoneModel, tibia: BoneModel, bone: str, n_views: int
     lamp = scene.target() + 900.0 * scene.look.light_dir
     rays = intr.pixel_rays()
     out = []
-    for t in np.linspace(0.0, seconds, n_views, endpoint=False) + rng.uniform(0, seconds / max(n_views, 1)):
+    spread = np.linspace(0.0, seconds, n_views, endpoint=False) + rng.uniform(0, seconds / max(n_views, 1))
+    for t in (spread if times_s is None else np.asarray(times_s, float)):
         rc, active = renderer.build(float(t))
         T_world_cam = scene.T_world_cam(float(t))
         hits = renderer.cast(rc, intr, T_world_cam)

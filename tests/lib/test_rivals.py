@@ -59,12 +59,14 @@ def test_register_refuses_a_pose_that_a_symmetric_bone_makes_ambiguous():
     off = replace(conf, max_rival_ratio=np.inf)   # without the margin the pose passes
     assert register(view.points_mm, ell, depth_mm=view.depth_mm, intrinsics=view.intr, confidence=off).success
     # tracking: the previous frame's pose rules out the 180 deg counterpart (a bone does not turn
-    # that far in a frame): the tracked pose stays the true one, and no 180 deg rival competes.
-    # (Rivals within a few degrees still do: this smooth ellipsoid's rotation about the ray is loose.)
+    # that far in a frame), and a tracked pose faces no rival search (tracking.py's rule): it stays
+    # in the true pose's basin. This smooth ellipsoid's rotation about the ray is loose: robust ICP
+    # from the truth settles 3.6 deg off it (Open3D's ICP too, measured), which the rival search,
+    # before that rule, pulled back within 3 deg.
     tracked = register(view.points_mm, ell, init=view.T_cam_model, depth_mm=view.depth_mm, intrinsics=view.intr,
                        confidence=conf)
-    assert tracked.mode == "tracked" and "180 deg" not in tracked.reason, tracked.reason
-    assert rotation_error_deg(tracked.T_scene_model, view.T_cam_model) < 3.0
+    assert tracked.mode == "tracked" and tracked.success and "not searched" in tracked.evidence.rival
+    assert rotation_error_deg(tracked.T_scene_model, view.T_cam_model) < 5.0
 
 
 def test_the_rival_search_finds_the_true_pose_from_a_pose_ten_degrees_off():

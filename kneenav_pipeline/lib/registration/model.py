@@ -24,7 +24,8 @@ class PreparedModel:
     """``points``/``normals``: (N,3) samples about ``model_spacing_mm`` apart with outward normals
     (the search and ICP use them); ``table``: their hashed pairs; ``dense_tree``: a cKDTree on 1 mm
     samples (fast approximate distances for hypothesis scoring); ``raycaster``: the mesh's Open3D
-    RaycastingScene (exact distances, rendering); ``bbox``: (8,3) bounding-box corners."""
+    RaycastingScene (exact distances, rendering); ``bbox``: (8,3) bounding-box corners. :attr:`grid` looks up
+    ``points`` for ICP and the hypothesis scores."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -33,6 +34,20 @@ class PreparedModel:
     mesh: object
     raycaster: object
     bbox: np.ndarray
+    _grid: object = None
+
+    @property
+    def grid(self):
+        """The nearest of ``points`` to any model-frame point (:class:`.icp.NearestSampleGrid`), built
+        on first use. ICP pairs the scene with these samples, as Open3D's ICP on them did: on 1 mm
+        samples, fewer correct poses passed the test on a 10 fps femur sequence (26 of 40 against 27)."""
+        if self._grid is None:
+            from .icp import NearestSampleGrid
+
+            from scipy.spatial import cKDTree
+
+            self._grid = NearestSampleGrid(self.points, self.normals, cKDTree(self.points))
+        return self._grid
 
     def surface_distance_mm(self, T_scene_model: np.ndarray, scene_points_mm: np.ndarray) -> np.ndarray:
         """(N,) exact distance (mm) of each scene point (camera frame) to the posed mesh surface."""

@@ -121,27 +121,31 @@ def build_pair_table(points: np.ndarray, normals: np.ndarray, band_mm: tuple[flo
 
 def lookup(table: PairTable, L, t1, t2, phi, max_hits: int, rng: np.random.Generator):
     """For each scene base, model pairs in its bin and the neighbouring bins (3^4); at most
-    ``max_hits`` per base (sampled). Returns (base index, model i, model j) arrays."""
+    ``max_hits`` per base (drawn uniformly, with replacement, where it has more). Returns (base
+    index, model i, model j) arrays."""
     q = table.quantizer
     bL, b1, b2, bp = q.bins(L, t1, t2, phi)
     offs = np.array(np.meshgrid(*[[-1, 0, 1]] * 4, indexing="ij")).reshape(4, -1).T
-    base_idx, mi, mj = [], [], []
-    for k in range(len(L)):
-        cand = q.key(bL[k] + offs[:, 0], b1[k] + offs[:, 1], b2[k] + offs[:, 2], q.wrap_phi(bp[k] + offs[:, 3]))
-        lo = np.searchsorted(table.keys, cand, "left")
-        hi = np.searchsorted(table.keys, cand, "right")
-        hits = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi) if b > a]) if (hi > lo).any() else None
-        if hits is None:
-            continue
-        if len(hits) > max_hits:
-            hits = rng.choice(hits, max_hits, replace=False)
-        base_idx.append(np.full(len(hits), k))
-        mi.append(table.i[hits])
-        mj.append(table.j[hits])
-    if not base_idx:
-        z = np.zeros(0, np.int64)
-        return z, z, z
-    return np.concatenate(base_idx), np.concatenate(mi), np.concatenate(mj)
+    keys = q.key(bL[:, None] + offs[None, :, 0], b1[:, None] + offs[None, :, 1], b2[:, None] + offs[None, :, 2],
+                 q.wrap_phi(bp[:, None] + offs[None, :, 3]))                 # (bases, 81)
+    lo = np.searchsorted(table.keys, keys, "left")
+    count = np.searchsorted(table.keys, keys, "right") - lo                  # (bases, 81)
+    cum = np.cumsum(count, axis=1)
+    total = cum[:, -1]
+    # per base, max_hits of its hits drawn uniformly (with replacement: a repeated hypothesis costs
+    # a little scoring, and a base with fewer hits than that takes each once): a draw r in
+    # [0, total) falls in the bin whose cumulative count first exceeds it, at offset r - (count before)
+    few = total <= max_hits
+    draws = np.where(few[:, None], np.arange(max_hits)[None, :], np.floor(rng.random((len(L), max_hits))
+                                                                          * total[:, None]).astype(np.int64))
+    valid = draws < total[:, None]
+    bin_ = (draws[:, :, None] >= cum[:, None, :]).sum(axis=2)               # (bases, max_hits)
+    bin_ = np.minimum(bin_, count.shape[1] - 1)
+    rows = np.arange(len(L))[:, None]
+    before = np.where(bin_ > 0, cum[rows, np.maximum(bin_ - 1, 0)], 0)
+    hits = lo[rows, bin_] + draws - before
+    base = np.broadcast_to(rows, draws.shape)
+    return base[valid].astype(np.int64), table.i[hits[valid]], table.j[hits[valid]]
 
 
 def poses_from_matches(q1, qn1, q2, qn2, p1, pn1, p2, pn2) -> np.ndarray:

@@ -10,7 +10,9 @@ import numpy as np
 @dataclass(frozen=True)
 class RegistrationParams:
     """Lengths in mm. The global search's bases and hits, the hypothesis scoring subset, the
-    inlier threshold (mm) and the thesis's minimum inlier ratio, ICP's Tukey scale (2 sigma)."""
+    inlier threshold (mm) and the thesis's minimum inlier ratio, ICP's Tukey scale (2 sigma); the
+    random subset of the cloud that ranks candidate poses (``support_points``: the exact point-to-mesh
+    distance is the costliest step of judging a pose; the reported ratio uses every point)."""
 
     voxel_mm: float = 3.0               # scene voxel size
     model_spacing_mm: float = 3.5       # model sample spacing
@@ -24,6 +26,7 @@ class RegistrationParams:
     icp_iterations: int = 40
     refine_top: int = 3
     min_points: int = 100
+    support_points: int = 2000          # candidates are ranked on this many scene points; the result's ratio on all
     seed: int = 0
 
 

@@ -1,8 +1,9 @@
 """``register``: the stages composed, in the order the cloud passes them.
 
 check (units, degeneracy) -> model (:mod:`.model`, cached) -> scene (:mod:`.scene`: voxels,
-normals) -> tracked start or global search (:mod:`.search`) -> refinement (:mod:`.refine`: ICP,
-depth) -> evidence (:mod:`.confidence`) -> rivals (:mod:`.rivals`). Camera frame, mm.
+normals) -> with a previous pose, tracking (:mod:`.tracking`: ICP, depth refinement, the test;
+done when it passes) -> else the global search (:mod:`.search`) -> refinement (:mod:`.refine`:
+ICP, depth) -> evidence (:mod:`.confidence`) -> rivals (:mod:`.rivals`). Camera frame, mm.
 """
 
 from __future__ import annotations
@@ -19,17 +20,19 @@ from .refine import icp, refine_with_depth
 from .rivals import strongest_rival
 from .scene import cloud_problem, prepare_scene
 from .search import global_hypotheses
+from .tracking import track_pose
 
 
 def _settle_rivals(best: Registration, pts, scene_pts, model: PreparedModel, prm: RegistrationParams,
-                   conf: ConfidenceParams, depth_mm, intr, prior=None, max_rounds: int = 3) -> Registration:
+                   conf: ConfidenceParams, depth_mm, intr, prior=None, max_rounds: int = 3,
+                   support_pts=None) -> Registration:
     """The accepted pose against its strongest distinct rival (:mod:`.rivals`): a rival the depth
     image confirms more replaces it (then faces its own rivals); one that comes within
     ``conf.max_rival_ratio`` of it makes the frame ambiguous, and the pose is refused. ``prior``:
     the previous frame's pose, for a tracked pose."""
     for _ in range(max_rounds):
         rival = strongest_rival(best.T_scene_model, best.evidence, pts, scene_pts, model, prm, conf,
-                                depth_mm=depth_mm, intr=intr, prior=prior)
+                                depth_mm=depth_mm, intr=intr, prior=prior, support_pts=support_pts)
         if rival is None:
             best.evidence.rival_ratio = 0.0
             return best
@@ -38,13 +41,40 @@ def _settle_rivals(best: Registration, pts, scene_pts, model: PreparedModel, prm
                                f"{rival.ratio:.0%} of the confirmed pixels")
         if rival.ratio <= 1.0:
             break
-        ratio, rmse = model.inlier_stats(rival.T_scene_model, pts, prm.inlier_threshold_mm)
+        ratio, rmse = model.inlier_stats(rival.T_scene_model, support_pts if support_pts is not None else pts,
+                                         prm.inlier_threshold_mm)
         best = Registration(rival.T_scene_model, ratio, rmse, True, 0.0, True, best.mode, len(pts),
                             thesis_success=ratio >= prm.min_inlier_ratio, evidence=rival.evidence)
     if best.evidence.rival_ratio >= conf.max_rival_ratio:
         best.success = False
         best.evidence.accepted = False
         best.evidence.reason = f"ambiguous: a distinct pose ({best.evidence.rival}) fits the depth image about as well"
+    return best
+
+
+def support_subset(pts: np.ndarray, prm: RegistrationParams) -> np.ndarray:
+    """The fixed random subset (at most ``prm.support_points``) of the cloud that candidate poses
+    are ranked on: its inlier ratio is the cloud's to about 1 % (binomial, 2000 points)."""
+    if len(pts) <= prm.support_points:
+        return pts
+    return pts[np.random.default_rng(prm.seed + 1).choice(len(pts), prm.support_points, replace=False)]
+
+
+def _exact_support(best: Registration, pts, model: PreparedModel, prm: RegistrationParams, conf: ConfidenceParams,
+                   depth_mm, intr) -> Registration:
+    """The chosen pose's inlier ratio and RMSE over every point; the test judged again on it when
+    that moves the support across the test's minimum."""
+    ratio, rmse = model.inlier_stats(best.T_scene_model, pts, prm.inlier_threshold_mm)
+    best.inlier_ratio, best.rmse_mm, best.thesis_success = ratio, rmse, ratio >= prm.min_inlier_ratio
+    ev = best.evidence
+    if conf.inlier_threshold_mm == prm.inlier_threshold_mm and ev is not None \
+            and (ratio >= conf.min_support) != (ev.support >= conf.min_support):
+        rival_ratio, rival = ev.rival_ratio, ev.rival
+        ev = pose_evidence(best.T_scene_model, pts, model, depth_mm=depth_mm, intr=intr, params=conf, support=ratio)
+        ev.rival_ratio, ev.rival = rival_ratio, rival
+        best.evidence, best.success = ev, ev.accepted
+    elif ev is not None and conf.inlier_threshold_mm == prm.inlier_threshold_mm:
+        ev.support = ratio
     return best
 
 
@@ -96,20 +126,30 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         raise InputError(f"model mesh is {np.linalg.norm(mesh.extents):.3g} units across: metres? "
                          f"register takes millimetres (lib.mesh.load_mesh_mm converts)")
     model = prepare_model(mesh, prm)
-    scene_pts, scene_nrm = prepare_scene(pts, scene_normals, prm.voxel_mm)
+    # a tracked frame needs no scene normals (ICP uses the model's): estimated only for the search
+    scene_pts, scene_nrm = prepare_scene(pts, scene_normals, prm.voxel_mm,
+                                         with_normals=init is None or scene_normals is not None)
     rng = np.random.default_rng(prm.seed)
+    sub = support_subset(pts, prm)
+    same = conf.inlier_threshold_mm == prm.inlier_threshold_mm      # the support is the inlier ratio
     best = None
-    candidates = [("tracked", np.asarray(init, float))] if init is not None else []
-    for attempt in ("tracked", "global"):
-        if attempt == "global":
-            hyps = global_hypotheses(scene_pts, scene_nrm, model, prm, rng) if best is None or not best.success else []
-            candidates = [("global", T) for T in hyps]
+    if init is not None:
+        best = track_pose(pts, scene_pts, model, np.asarray(init, float), prm, conf, support_pts=sub,
+                          depth_mm=depth_mm, intr=intrinsics)
+        if best.success:        # no rival search on a tracked pose (tracking.py states the rule)
+            best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
+            best.seconds = time.perf_counter() - t0
+            if best.success:
+                return _noted(best, finite)
+    if best is None or not best.success:
+        if scene_nrm is None:
+            scene_pts, scene_nrm = prepare_scene(pts, None, prm.voxel_mm)
+        candidates = [("global", T) for T in global_hypotheses(scene_pts, scene_nrm, model, prm, rng)]
         for mode, T0 in candidates:
             for T in refined_candidates(T0, pts, scene_pts, model, prm, depth_mm, intrinsics):
-                ratio, rmse = model.inlier_stats(T, pts, prm.inlier_threshold_mm)
-                same = conf.inlier_threshold_mm == prm.inlier_threshold_mm      # the support is that ratio
+                ratio, rmse = model.inlier_stats(T, sub, prm.inlier_threshold_mm)
                 ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intrinsics, params=conf,
-                                   support=ratio if same else None)
+                                   support=ratio if same else model.inlier_stats(T, sub, conf.inlier_threshold_mm)[0])
                 r = Registration(T, ratio, rmse, ev.accepted, 0.0, True, mode, len(pts),
                                  thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)
                 # an accepted pose beats any refused one; among equals, the one the depth image
@@ -117,15 +157,20 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
                 rank = (r.success, round(ev.consistent_ratio, 2), r.inlier_ratio)
                 if best is None or rank > (best.success, round(best.evidence.consistent_ratio, 2), best.inlier_ratio):
                     best = r
-        candidates = []
-        if best is not None and best.success:
-            break
     if best is None:
         return failed("no pose hypothesis (no matching pair invariants)")
+    best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
     if best.success and np.isfinite(conf.max_rival_ratio):
         best = _settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics,
-                              prior=np.asarray(init, float) if best.mode == "tracked" else None)
+                              prior=np.asarray(init, float) if best.mode == "tracked" else None, support_pts=sub)
+        if len(sub) < len(pts):
+            best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
     best.seconds = time.perf_counter() - t0
+    return _noted(best, finite)
+
+
+def _noted(best: Registration, finite: np.ndarray) -> Registration:
+    """The result with its reason: the test's, and the non-finite points dropped."""
     if not best.success:
         best.reason = best.evidence.reason
     if not finite.all():

@@ -7,26 +7,22 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..pointcloud import depth_at
+from .icp import IcpSettings, point_to_plane_icp
 from .model import PreparedModel, model_depth
 from .params import RegistrationParams
 from .scene import prepare_scene
 
 
-def icp(scene_pts: np.ndarray, model: PreparedModel, T0: np.ndarray, prm: RegistrationParams) -> np.ndarray:
-    """T_scene_model after robust point-to-plane ICP from ``T0`` (Open3D; Tukey loss, k = 2
-    ``prm.sensor_sigma_mm``; correspondences within 4 x the inlier threshold). The scene is
-    registered to the model samples (their normals are exact), and the result inverted."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene_pts))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
-    tgt.normals = o3d.utility.Vector3dVector(model.normals)
-    loss = reg.TukeyLoss(k=2.0 * prm.sensor_sigma_mm)
-    res = reg.registration_icp(src, tgt, 4.0 * prm.inlier_threshold_mm, np.linalg.inv(T0),
-                               reg.TransformationEstimationPointToPlane(loss),
-                               reg.ICPConvergenceCriteria(max_iteration=prm.icp_iterations))
-    return np.linalg.inv(np.asarray(res.transformation))
+def icp(scene_pts: np.ndarray, model: PreparedModel, T0: np.ndarray, prm: RegistrationParams,
+        coarse: bool = True) -> np.ndarray:
+    """T_scene_model after robust point-to-plane ICP from ``T0`` (:mod:`.icp`: Tukey loss, k = 2
+    ``prm.sensor_sigma_mm``; correspondences within 4 x the inlier threshold; the model's cached
+    correspondence grid; coarse to fine, or without ``coarse`` only the fine stage: from a pose
+    already within a few mm, where the coarse stage's wide scale would let a loose fit slide)."""
+    settings = IcpSettings(tukey_k_mm=2.0 * prm.sensor_sigma_mm, max_corr_mm=4.0 * prm.inlier_threshold_mm,
+                           iterations=prm.icp_iterations, coarse_points=300 if coarse else 0)
+    return point_to_plane_icp(scene_pts, model.grid, T0, settings,
+                              np.random.default_rng(prm.seed))
 
 
 def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndarray, depth_mm: np.ndarray,
@@ -57,6 +53,6 @@ def refine_with_depth(T: np.ndarray, scene_points: np.ndarray, model: PreparedMo
         extra = depth_support_points(T, model.raycaster, model.bbox, depth_mm, intr)
         if len(extra) < 50:
             break
-        both, _ = prepare_scene(np.concatenate([scene_points, extra]), None, prm.voxel_mm)
+        both, _ = prepare_scene(np.concatenate([scene_points, extra]), None, prm.voxel_mm, with_normals=False)
         T = icp(both, model, T, prm)
     return T

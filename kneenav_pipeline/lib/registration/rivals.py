@@ -85,7 +85,8 @@ def rival_starts(T_scene_model: np.ndarray, model_points: np.ndarray, centre: np
 
 
 def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.ndarray, scene_pts_voxel: np.ndarray,
-                    model, prm, conf, *, depth_mm=None, intr=None, prior: np.ndarray | None = None) -> Rival | None:
+                    model, prm, conf, *, depth_mm=None, intr=None, prior: np.ndarray | None = None,
+                    support_pts: np.ndarray | None = None) -> Rival | None:
     """The distinct pose (farther than ``conf.distinct_deg`` / ``conf.distinct_mm``) that passes
     the free-space test with the most depth-confirmed pixels, from :func:`rival_starts`; None when
     no start ends at one. ``evidence``: the pose's own :class:`.confidence.PoseEvidence`;
@@ -93,7 +94,8 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
     (ICP input), ``model`` the prepared model, ``prm`` / ``conf`` the registration and test
     parameters. ``prior``: the previous frame's accepted pose when tracking; a bone does not turn
     by 180 deg between frames, so the 180 deg starts are skipped and rivals farther from the prior
-    than ``conf.max_motion_deg`` / ``conf.max_motion_mm`` do not count."""
+    than ``conf.max_motion_deg`` / ``conf.max_motion_mm`` do not count. ``support_pts``: the subset
+    of the cloud that the support is counted on (``pipeline.support_subset``; default all)."""
     from dataclasses import replace
 
     coarse = replace(prm, sensor_sigma_mm=5.0, inlier_threshold_mm=8.0)    # Tukey k = 10 mm, 32 mm reach
@@ -116,7 +118,8 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
             continue                        # back to the pose itself
         if prior is not None and _farther(T, prior, centre, conf.max_motion_deg, conf.max_motion_mm):
             continue                        # farther from the previous frame than a bone moves in one
-        ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intr, params=conf)
+        sup = model.inlier_stats(T, support_pts if support_pts is not None else pts, conf.inlier_threshold_mm)[0]
+        ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intr, params=conf, support=sup)
         if not ev.accepted:
             continue
         ratio = confirmed_pixels(ev) / own

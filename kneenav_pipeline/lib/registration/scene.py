@@ -22,15 +22,19 @@ def cloud_problem(points_mm: np.ndarray) -> str:
     return ""
 
 
-def prepare_scene(points_mm: np.ndarray, normals: np.ndarray | None, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+def prepare_scene(points_mm: np.ndarray, normals: np.ndarray | None, voxel_mm: float,
+                  with_normals: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     """(points, normals) of the cloud voxel-downsampled at ``voxel_mm``; normals kept when given,
-    else estimated (radius 2.5 voxels), and oriented toward the camera at the origin."""
+    else estimated (radius 2.5 voxels), and oriented toward the camera at the origin. Without
+    ``with_normals``: (points, None), for ICP, which uses the model's normals."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_mm, float)))
-    if normals is not None:
+    if normals is not None and with_normals:
         pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, float))
     pc = pc.voxel_down_sample(voxel_mm)
+    if not with_normals:
+        return np.asarray(pc.points), None
     if normals is None or not pc.has_normals():
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel_mm, max_nn=30))
     pc.orient_normals_towards_camera_location(np.zeros(3))
