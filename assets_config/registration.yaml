@@ -5,6 +5,7 @@ thesis_min_inlier_ratio: 0.8     # thesis: success when >= 80% of points lie wit
 min_points: 200
 depth_range_mm: [150.0, 1000.0]
 normal_radius_mm: 10.0           # cloud normals; 6 mm before the realistic sensor (bench registration calibrates)
+cloud_voxel_mm: 1.0              # clouds downsampled at 1 mm before cleaning (a 1920x1080 frame: 0.3 mm a pixel)
 icp_tukey_sigmas: 2.0            # ICP Tukey scale = 2 stereo sigmas at 400 mm (a fixed 1 mm before; bench registration)
 tracking: true
 seed: 0

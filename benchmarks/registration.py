@@ -76,7 +76,9 @@ def partial_views(n_per_bone: int, seed: int, sensor_model: str = "d435") -> lis
     return out
 
 
-def _refine(points, mesh, T0, prm):
+def refine_baseline(points, mesh, T0, prm):
+    """(T_scene_model, inlier ratio) after ours's robust ICP from a baseline's ``T0``: every
+    method's result is refined the same way."""
     from kneenav_pipeline.lib.registration import prepare_model
     from kneenav_pipeline.lib.registration.refine import icp
     from kneenav_pipeline.lib.registration.scene import prepare_scene
@@ -88,25 +90,46 @@ def _refine(points, mesh, T0, prm):
     return T, ratio
 
 
-def _fpfh(points, mesh, prm, method: str, seed: int):
+FPFH_VOXEL_MM = 2.0
+
+
+def fpfh_features(points_mm: np.ndarray, voxel_mm: float = FPFH_VOXEL_MM):
+    """(Open3D cloud voxelized at ``voxel_mm`` with normals, its FPFH features): normals within 3
+    voxels, features within 10 (registration.md's settings for bone)."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_mm, float))).voxel_down_sample(voxel_mm)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_mm, max_nn=30))
+    pc.orient_normals_towards_camera_location(np.zeros(3))
+    return pc, o3d.pipelines.registration.compute_fpfh_feature(
+        pc, o3d.geometry.KDTreeSearchParamHybrid(radius=10 * voxel_mm, max_nn=100))
+
+
+_MODEL_FEATURES: dict = {}
+
+
+def model_fpfh(mesh, prm):
+    """The model's FPFH features on the same dense samples (1 mm) that ours scores against, built
+    once per mesh as our model side is (``prepare_model``)."""
+    from kneenav_pipeline.lib.registration import prepare_model
+    from kneenav_pipeline.lib.registration.model import mesh_digest
+
+    key = mesh_digest(mesh)
+    if key not in _MODEL_FEATURES:
+        _MODEL_FEATURES[key] = fpfh_features(np.asarray(prepare_model(mesh, prm).dense_tree.data))
+    return _MODEL_FEATURES[key]
+
+
+def fpfh_register(points_mm, mesh, prm, method: str, seed: int) -> np.ndarray:
+    """T_scene_model from Open3D's FPFH matching: ``ransac`` (RANSAC with the edge-length and
+    distance checkers) or ``fgr`` (Fast Global Registration); the model's features cached."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     o3d.utility.random.seed(seed)
-    v = 2.0
-
-    def feat(pc):
-        pc = pc.voxel_down_sample(v)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * v, max_nn=30))
-        pc.orient_normals_towards_camera_location(np.zeros(3))
-        return pc, reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=10 * v, max_nn=100))
-
-    from kneenav_pipeline.lib.registration import prepare_model
-
-    # the same dense model samples (1 mm) that ours scores against
-    model_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(prepare_model(mesh, prm).dense_tree.data)))
-    src, fs = feat(model_pc)
-    tgt, ft = feat(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    v = FPFH_VOXEL_MM
+    src, fs = model_fpfh(mesh, prm)
+    tgt, ft = fpfh_features(points_mm)
     if method == "ransac":
         res = reg.registration_ransac_based_on_feature_matching(
             src, tgt, fs, ft, True, 1.5 * v, reg.TransformationEstimationPointToPoint(False), 3,
@@ -154,8 +177,8 @@ def tibia_exposure_rows(n_subjects: int, views_per_subject: int, seed: int = 7, 
                          confidence=conf)
             t_ours = time.perf_counter() - t
             t = time.perf_counter()
-            T0 = _fpfh(pts, mesh, prm, "ransac", seed=k * 100 + i)
-            T_f, ratio_f = _refine(pts, mesh, T0, prm)
+            T0 = fpfh_register(pts, mesh, prm, "ransac", seed=k * 100 + i)
+            T_f, ratio_f = refine_baseline(pts, mesh, T0, prm)
             t_f = time.perf_counter() - t
             for method, T, thesis, test, secs in (
                     ("ours (2 point+normal sets)", r.T_scene_model, r.inlier_ratio >= prm.min_inlier_ratio,
@@ -261,6 +284,9 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
     from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
     from kneenav_pipeline.lib.registration import RegistrationParams, register
 
+    from benchmarks.registration_speed import speed_markdown
+
+    speed = speed_markdown(max(2, repeats), 30, progress=progress)
     sweep = calibration_sweep(progress=progress)
     best = sweep.loc[sweep["_score"].idxmax()]
     tib = tibia_exposure_rows(max(2, repeats), 6, progress=progress)
@@ -268,6 +294,11 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
     prm = RegistrationParams()
     clouds = [(sensor, *c) for sensor in ("d435", "ideal") for c in partial_views(repeats, seed=0, sensor_model=sensor)]
     rows = []
+    for _, _, mesh, _, _ in clouds:     # the model sides, once per mesh and outside the per-cloud times
+        from kneenav_pipeline.lib.registration import prepare_model
+
+        prepare_model(mesh, prm).grid
+        model_fpfh(mesh, prm)
     for k, (sensor, name, mesh, view, knee_centre) in enumerate(clouds):
         progress(f"cloud {k + 1}/{len(clouds)} ({sensor} sensor, {name}, {len(view.points_mm)} points)")
         G = view.T_cam_model
@@ -278,8 +309,8 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
                 r = register(view.points_mm, mesh, params=prm)
                 T, ratio = r.T_scene_model, r.inlier_ratio
             else:
-                T0 = _fpfh(view.points_mm, mesh, prm, "ransac" if "RANSAC" in method else "fgr", seed=k)
-                T, ratio = _refine(view.points_mm, mesh, T0, prm)
+                T0 = fpfh_register(view.points_mm, mesh, prm, "ransac" if "RANSAC" in method else "fgr", seed=k)
+                T, ratio = refine_baseline(view.points_mm, mesh, T0, prm)
             secs = time.perf_counter() - t
             rows.append({"sensor": sensor, "method": method, "bone": name, "success": ratio >= prm.min_inlier_ratio,
                          "rot": rotation_error_deg(T, G), "trans": translation_error_mm(T, G, knee_centre),
@@ -309,7 +340,8 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         f"Input: {len(clouds) // 2} partial views ({repeats} per bone model: "
         f"{', '.join(sorted(set(df['bone'])))}), camera 300-500 mm from the knee end, 848x480 depth, "
         "10-30 % leak outliers, each measured by the realistic D435 model and, on the same camera poses, by the "
-        "ideal sensor of the first round. Every method gets the same Tukey point-to-plane ICP; success = >= 80 % of "
+        "ideal sensor of the first round. The model sides (our pair table and grid, the model's FPFH features) are "
+        "built once per mesh, outside the times. Every method gets the same Tukey point-to-plane ICP; success = >= 80 % of "
         "points within 2 mm (counted over all points, outliers included, so a cloud with 30 % leaks cannot "
         "pass even when the pose is right: see 'all clouds: rot median'); errors are true errors (median "
         "and 90th percentile over successful clouds; translation at the bone's knee centre landmark, and beside "
@@ -330,6 +362,6 @@ def run(seconds: float | None = None, repeats: int = 5, results: Path = RESULTS,
         "border leaks (tissue, meniscus, femur), 848x480 depth by the realistic D435, 250-600 mm. Correct = "
         "true error < 3 deg and < 3 mm (translation at the tibia's knee centre); per-cloud rows in "
         "`benchmarks/registration_tibia_exposures.csv`.", "",
-        tibia_exposure_summary(tib).to_markdown(index=False, floatfmt=".3g"), ""])
+        tibia_exposure_summary(tib).to_markdown(index=False, floatfmt=".3g"), "", speed])
     write_results_section(results, "registration", md)
     return md

@@ -197,6 +197,9 @@ class RegistrationParams(_Params):
     depth_range_mm: list[float] = Field(default=[150.0, 1000.0], min_length=2, max_length=2)
     normal_radius_mm: float = Field(10.0, gt=0, description="bone_point_clouds: the cloud's normals over this "
                                     "radius (kneenav bench registration calibrates it)")
+    cloud_voxel_mm: float = Field(1.0, ge=0, description="bone_point_clouds: clouds voxel-downsampled at this "
+                                  "size before cleaning, so their density is physical, not the color camera's "
+                                  "(0: every depth point)")
     icp_tukey_sigmas: float = Field(2.0, ge=0, description="ICP's Tukey scale: this many stereo sigmas of the "
                                     "recording's depth camera at 400 mm (0: a fixed 1 mm, the first round's)")
     tracking: bool = True

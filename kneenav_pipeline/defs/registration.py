@@ -12,11 +12,12 @@ from .resources import DataLayoutResource, ParamsResource
 GROUP = "registration"
 
 
-@asset(**asset_kwargs("bone_point_clouds"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
+@asset(**asset_kwargs("bone_point_clouds"), partitions_def=sessions_partitions, group_name=GROUP, code_version="3",
        description="One femur and one tibia point cloud per frame (color camera frame, mm): depth aligned to "
-                   "color (thesis eqs 3.5-3.7, z-buffered), masked by bone_masks, depth range, statistical "
-                   "outlier removal, normals toward the camera; PLY under out/bone_point_clouds/{session}/"
-                   "{bone}/. Table: points, mask area, reason when a cloud is too small.")
+                   "color (thesis eqs 3.5-3.7, z-buffered; only the depth pixels that can reach the mask's box), "
+                   "masked by bone_masks, depth range, 1 mm voxels, statistical outlier removal, normals toward "
+                   "the camera; PLY under out/bone_point_clouds/{session}/{bone}/. Table: points, mask area, "
+                   "reason when a cloud is too small.")
 def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                       recording: pd.DataFrame, frames: pd.DataFrame, bone_masks: pd.DataFrame) -> pd.DataFrame:
     from ..lib.atomic import Generation
@@ -34,7 +35,7 @@ def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutRes
     table = extract_bone_clouds(layout.asset_dir("frames", s), frames, layout.asset_dir("bone_masks", s), bone_masks,
                                 depth, color, T_color_depth, scale, gen.dir,
                                 depth_range_mm=tuple(p.depth_range_mm), min_points=p.min_points,
-                                normal_radius_mm=p.normal_radius_mm,
+                                normal_radius_mm=p.normal_radius_mm, voxel_mm=p.cloud_voxel_mm,
                                 progress=progress_logger(context, "bone_point_clouds", total, every=50))
     # the femur/ and tibia/ folders of the layout before generations go once nothing lists them
     gen.commit(table, "path", legacy=("femur", "tibia"))
@@ -49,7 +50,7 @@ def bone_point_clouds(context: AssetExecutionContext, data_layout: DataLayoutRes
     return table
 
 
-@asset(**asset_kwargs("bone_registrations"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
+@asset(**asset_kwargs("bone_registrations"), partitions_def=sessions_partitions, group_name=GROUP, code_version="3",
        description="T_cam_model per frame and bone: the 2 point+normal-sets global search and robust ICP, "
                    "tracked from the previous frame's pose when it succeeded. Table: success (the free-space "
                    "test against the frame's depth image), thesis_success (>= 80 % within 2 mm), the evidence, "

@@ -65,8 +65,41 @@ def _color_footprints(uv: np.ndarray, z_color_mm: np.ndarray, z_depth_mm: np.nda
     return np.where(np.isfinite(out), out, -1).astype(np.int64)
 
 
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) inclusive pixel box of a mask's nonzero pixels; None when it has none."""
+    ys, xs = np.nonzero(np.asarray(mask).any(axis=1)), np.nonzero(np.asarray(mask).any(axis=0))
+    if not len(ys[0]):
+        return None
+    return int(xs[0][0]), int(ys[0][0]), int(xs[0][-1]), int(ys[0][-1])
+
+
+def depth_roi_for_color_box(box: tuple[int, int, int, int], depth: Intrinsics, color: Intrinsics,
+                            T_color_depth: np.ndarray, *, z_min_mm: float = 100.0,
+                            margin: float = 0.03) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) inclusive box of the depth pixels that can land in the color ``box`` (or
+    cover it with their footprint, or hide a point that lands there) at any depth beyond
+    ``z_min_mm`` (the D435's minimum range is 105 mm). A depth pixel at depth z lands at
+    u_c = ppx_c + fx_c (x_d z + t_x) / (z + t_z) with x_d = (u_d - ppx_d) / fx_d: the baseline's
+    parallax fx_c t_x / z grows toward the near limit, so the box is widened by it on the side it
+    shifts to, plus ``margin`` of the image for the cameras' small relative rotation (under 1 deg)
+    and the lenses' distortion (under 1 %), plus 4 px of footprint."""
+    t = np.asarray(T_color_depth, float)[:3, 3]
+    shift_u = color.fx * t[0] / z_min_mm                      # color px at the near limit
+    shift_v = color.fy * t[1] / z_min_mm
+    x0, y0, x1, y1 = box
+    pad_u, pad_v = margin * color.width + 4, margin * color.height + 4
+    u_lo, u_hi = x0 - pad_u - max(shift_u, 0.0), x1 + pad_u - min(shift_u, 0.0)
+    v_lo, v_hi = y0 - pad_v - max(shift_v, 0.0), y1 + pad_v - min(shift_v, 0.0)
+    to_du = lambda u: (u - color.ppx) / color.fx * depth.fx + depth.ppx      # noqa: E731
+    to_dv = lambda v: (v - color.ppy) / color.fy * depth.fy + depth.ppy      # noqa: E731
+    # the far limit (no parallax) bounds the other side: both ends are in the widened box
+    return (max(0, int(np.floor(to_du(u_lo)))), max(0, int(np.floor(to_dv(v_lo)))),
+            min(depth.width - 1, int(np.ceil(to_du(u_hi)))), min(depth.height - 1, int(np.ceil(to_dv(v_hi)))))
+
+
 def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
-                          T_color_depth: np.ndarray, *, z_tol_mm: float = 3.0, footprints: bool = True) -> DepthInColor:
+                          T_color_depth: np.ndarray, *, z_tol_mm: float = 3.0, footprints: bool = True,
+                          roi_depth: tuple[int, int, int, int] | None = None) -> DepthInColor:
     """Every valid depth pixel as a color-frame point with its color pixel and its z-buffer
     visibility (culled by each point's footprint on the color grid).
 
@@ -75,11 +108,17 @@ def depth_points_in_color(depth_raw: np.ndarray, depth_scale_m: float, depth: In
     color pixel (points hidden from the color camera behind nearer surfaces are not).
     ``footprints=False``: each point covers its one color pixel only (the first round's z-buffer,
     which lets background leak at occluding edges; kept to measure that in ``bench measures``).
+    ``roi_depth``: (x0, y0, x1, y1) inclusive; only the depth pixels inside it are projected
+    (:func:`depth_roi_for_color_box`: those that can matter to a color box).
     """
     d = np.asarray(depth_raw)
     if d.shape != (depth.height, depth.width):
         raise ValueError(f"depth image {d.shape} does not match the depth intrinsics "
                          f"{depth.height}x{depth.width}")
+    if roi_depth is not None:
+        x0, y0, x1, y1 = roi_depth
+        d = np.zeros_like(d)
+        d[y0:y1 + 1, x0:x1 + 1] = np.asarray(depth_raw)[y0:y1 + 1, x0:x1 + 1]
     v, u = np.nonzero(d)
     z = d[v, u].astype(np.float64) * depth_scale_m * 1000.0
     ideal = depth.undistort_pixels(np.stack([u, v], axis=1).astype(np.float64))
@@ -167,15 +206,24 @@ def bone_clouds(dc: DepthInColor, mask: np.ndarray, *, labels: dict[str, int] | 
 
 
 def clean_cloud(points_mm: np.ndarray, *, nb_neighbors: int = 20, std_ratio: float = 2.0,
-                normal_radius_mm: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
-    """Statistical outlier removal, then normals (radius ``normal_radius_mm``, 30 neighbours at
-    most) oriented toward the camera at the origin. Returns (points (M,3) mm, normals (M,3))."""
+                normal_radius_mm: float = 10.0, voxel_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel downsampling at ``voxel_mm`` (0: none), statistical outlier removal, then normals
+    (radius ``normal_radius_mm``, 30 neighbours at most) oriented toward the camera at the origin.
+    Returns (points (M,3) mm, normals (M,3)). The voxels make the cloud's density physical, not the
+    color camera's: at 400 mm a 1920x1080 color pixel spans 0.3 mm and a 640x360 one 0.9 mm, so
+    without them a full-size frame's cloud has 9x the points for the same bone (and its 20
+    neighbours and 30 normal neighbours span a third of the distance); 1 mm is below the D435's
+    noise there (1.2-2.3 mm)."""
     import open3d as o3d
 
     pts = np.asarray(points_mm, np.float64)
     if len(pts) < max(nb_neighbors, 3):
         return pts.reshape(-1, 3), np.zeros((len(pts), 3))
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if voxel_mm > 0:
+        pc = pc.voxel_down_sample(voxel_mm)
+        if len(pc.points) < max(nb_neighbors, 3):
+            return np.asarray(pc.points), np.zeros((len(pc.points), 3))
     pc, _ = pc.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius_mm, max_nn=30))
     pc.orient_normals_towards_camera_location(np.zeros(3))
@@ -204,10 +252,12 @@ def write_ply(path, points_mm: np.ndarray, normals: np.ndarray | None = None) ->
 def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth: Intrinsics, color: Intrinsics,
                         T_color_depth: np.ndarray, depth_scale_m: float, out_dir, *,
                         depth_range_mm: tuple[float, float] = (150.0, 1000.0), min_points: int = 200,
-                        normal_radius_mm: float = 10.0, progress=None):
+                        normal_radius_mm: float = 10.0, voxel_mm: float = 1.0, progress=None):
     """One cleaned cloud per frame and bone (color camera frame, mm) as PLY under
     ``out_dir/<bone>/NNNNNN.ply``; returns one row per frame and bone: frame_index, bone,
-    mask_px, points (after cleaning), path ("" when none), reason (why no cloud was kept)."""
+    mask_px, points (after cleaning), path ("" when none), reason (why no cloud was kept). Only
+    the depth pixels that can land in the mask's bounding box are projected
+    (:func:`depth_roi_for_color_box`); ``voxel_mm``: :func:`clean_cloud`'s."""
     from pathlib import Path
 
     import cv2
@@ -228,17 +278,20 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
                              f"the color frames are {color.width}x{color.height}")
         dpath = depth_of.get(k, "")
         raw = cv2.imread(str(Path(frames_dir) / dpath), cv2.IMREAD_UNCHANGED) if dpath else None
-        dc = None if raw is None else depth_points_in_color(raw, depth_scale_m, depth, color, T_color_depth)
+        roi = mask_box(mask)
+        dc = None if raw is None or roi is None else depth_points_in_color(
+            raw, depth_scale_m, depth, color, T_color_depth,
+            roi_depth=depth_roi_for_color_box(roi, depth, color, T_color_depth))
         clouds = bone_clouds(dc, mask, depth_range_mm=depth_range_mm) if dc is not None else {}
         for bone, label in (("femur", 1), ("tibia", 2)):
             row = {"frame_index": k, "bone": bone, "mask_px": int((mask == label).sum()), "points": 0, "path": "",
                    "reason": ""}
-            if dc is None:
+            if raw is None:
                 row["reason"] = "no depth frame matched"
             elif row["mask_px"] == 0:
                 row["reason"] = "bone not in the mask"
             else:
-                pts, normals = clean_cloud(clouds[bone], normal_radius_mm=normal_radius_mm)
+                pts, normals = clean_cloud(clouds[bone], normal_radius_mm=normal_radius_mm, voxel_mm=voxel_mm)
                 row["points"] = len(pts)
                 if len(pts) < min_points:
                     row["reason"] = f"{len(pts)} points, fewer than {min_points}"

@@ -101,3 +101,42 @@ def test_no_background_point_leaks_through_an_occluder(depth_size, color_size):
     inner = cv2.erode(sees_box.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     drawn = aligned[inner][aligned[inner] > 0]
     assert len(drawn) > 100 and (np.abs(drawn - 350) < 1).all()
+
+
+def test_the_depth_roi_of_a_mask_box_gives_the_same_bone_clouds_as_the_whole_frame():
+    """Only the depth pixels that can land in (or hide) the mask's box are projected: with the color
+    camera on either side, and a near occluder whose parallax is the largest, the clouds are the
+    same points as from the whole frame."""
+    from kneenav_pipeline.lib.pointcloud import bone_clouds, depth_points_in_color, depth_roi_for_color_box, mask_box
+
+    depth, color = Intrinsics.from_hfov(320, 180, 87), Intrinsics.from_hfov(480, 270, 69)
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:180, 0:320]
+    mask = np.zeros((270, 480), np.uint8)
+    mask[80:170, 170:270] = 1
+    mask[170:220, 200:250] = 2
+    assert mask_box(mask) == (170, 80, 269, 219) and mask_box(np.zeros((4, 4))) is None
+    for tx in (-15.0, 15.0):
+        T = np.eye(4)
+        T[0, 3] = tx
+        z = 400 + 60 * np.sin(xx / 25.0) + 40 * np.cos(yy / 20.0) + rng.normal(0, 1, (180, 320))
+        z[70:100, 150:180] = 150.0                         # a hand near the camera
+        raw = z.astype(np.uint16)
+        raw[rng.random(raw.shape) < 0.05] = 0
+        roi = depth_roi_for_color_box(mask_box(mask), depth, color, T)
+        assert (roi[2] - roi[0] + 1) * (roi[3] - roi[1] + 1) < 0.6 * raw.size
+        full = bone_clouds(depth_points_in_color(raw, 0.001, depth, color, T), mask)
+        part = bone_clouds(depth_points_in_color(raw, 0.001, depth, color, T, roi_depth=roi), mask)
+        for bone in ("femur", "tibia"):
+            assert len(full[bone]) > 100
+            assert np.array_equal(np.sort(full[bone], axis=0), np.sort(part[bone], axis=0))
+
+
+def test_clean_cloud_voxels_make_the_density_physical():
+    rng = np.random.default_rng(1)
+    uv = rng.uniform(-20, 20, (40000, 2))                 # a 40 mm patch sampled 0.2 mm apart
+    pts = np.c_[uv, 400 + 0.01 * uv[:, 0] ** 2 + rng.normal(0, 0.3, len(uv))]
+    dense, _ = clean_cloud(pts, voxel_mm=0)
+    voxel, normals = clean_cloud(pts, voxel_mm=1.0)
+    assert len(dense) > 35000 and 1200 < len(voxel) < 4000
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0) and (normals[:, 2] < 0).mean() > 0.95

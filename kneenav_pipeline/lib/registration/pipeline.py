@@ -23,7 +23,7 @@ from .search import global_hypotheses
 from .tracking import track_pose
 
 
-def _settle_rivals(best: Registration, pts, scene_pts, model: PreparedModel, prm: RegistrationParams,
+def settle_rivals(best: Registration, pts, scene_pts, model: PreparedModel, prm: RegistrationParams,
                    conf: ConfidenceParams, depth_mm, intr, prior=None, max_rounds: int = 3,
                    support_pts=None) -> Registration:
     """The accepted pose against its strongest distinct rival (:mod:`.rivals`): a rival the depth
@@ -161,7 +161,7 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         return failed("no pose hypothesis (no matching pair invariants)")
     best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
     if best.success and np.isfinite(conf.max_rival_ratio):
-        best = _settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics,
+        best = settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics,
                               prior=np.asarray(init, float) if best.mode == "tracked" else None, support_pts=sub)
         if len(sub) < len(pts):
             best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
