@@ -21,6 +21,7 @@ propagation:            # the thesis's semi-supervised labels, one model per bon
   decoder_filters: 16
   input_size: [256, 320]
 overlays: 6             # bone_masks: prediction-vs-label overlay PNGs per session
+inference_runtime: auto  # bone_masks, kneenav predict: ONNX Runtime on the CPU, eager PyTorch on a GPU (bench segmentation)
 # The knee region of interest (lib/segmentation/roi.py): this share of the training images are crops
 # around the bones; prediction segments the whole frame, then the crop around the bones it found
 # (grown roi_margin of their extent each side) at the input size. bench segmentation measures it

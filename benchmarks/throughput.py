@@ -36,6 +36,7 @@ from kneenav_pipeline.lib.results import write_results_section
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
 SIZES_S = (1.0, 2.0, 4.0)
+MULTIPROCESS_SPAWN = "multiprocess (spawn, Dagster's default)"
 FULL_FRAMES = 6000                      # 10 min at 10 fps
 FULL_PIXELS = 1920 * 1080
 # steps whose work is per full-resolution pixel (decode, PNG writes, inpainting, point clouds);
@@ -150,8 +151,18 @@ def _step_records(root: Path, run_id: str | None = None) -> dict[str, dict]:
                     md = ev.event_specific_data.materialization.metadata
                     if "process_peak_rss_mb" in md:
                         steps.setdefault(ev.step_key, {})["rss_mb"] = float(md["process_peak_rss_mb"].value)
-            runs[run.run_id] = {"tags": dict(run.tags), "steps": steps}
+            runs[run.run_id] = {"run_id": run.run_id, "tags": dict(run.tags), "steps": steps}
         return runs
+
+
+def _latest_run_id(root: Path) -> str:
+    """The id of the newest run in the root's Dagster instance (the one just timed)."""
+    from dagster import DagsterInstance
+
+    os.environ["DAGSTER_HOME"] = str(root / ".dagster")
+    with DagsterInstance.get() as instance:
+        latest = instance.get_runs(limit=1)
+        return latest[0].run_id if latest else ""
 
 
 def _fit(frames, values):
@@ -178,19 +189,22 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         os.environ["DAGSTER_HOME"] = env["DAGSTER_HOME"]
         with DagsterInstance.get() as instance:
             instance.add_dynamic_partitions("sessions", list(sessions))
-        commands = {
-            "multiprocess": lambda s: [sys.executable, "-m", "dagster", "asset", "materialize", "-m",
-                                       "kneenav_pipeline.definitions", "--select", ",".join(assets),
-                                       "--partition", s],
-            "in-process": lambda s: [sys.executable, "-m", "kneenav_pipeline", "materialize", "--data", str(root),
-                                     "--preset", "demo", "--select", ",".join(assets), "--session", s],
+        dagster = lambda s: [sys.executable, "-m", "dagster", "asset", "materialize", "-m",  # noqa: E731
+                             "kneenav_pipeline.definitions", "--select", ",".join(assets), "--partition", s]
+        commands = {   # executor: (command, its environment)
+            "multiprocess": (dagster, {**env, "KNEENAV_START_METHOD": "forkserver"}),
+            MULTIPROCESS_SPAWN: (dagster, {**env, "KNEENAV_START_METHOD": "spawn"}),
+            "in-process": (lambda s: [sys.executable, "-m", "kneenav_pipeline", "materialize", "--data", str(root),
+                                      "--preset", "demo", "--select", ",".join(assets), "--session", s], env),
         }
-        rows = []
+        rows, executor_of = [], {}
         for rep in range(repeats):
             for session, frames in sessions.items():
                 order = list(commands) if rep % 2 == 0 else list(commands)[::-1]
                 for executor in order:
-                    secs, peak = _timed_run(commands[executor](session), env)
+                    command, run_env = commands[executor]
+                    secs, peak = _timed_run(command(session), run_env)
+                    executor_of[_latest_run_id(root)] = executor
                     rows.append({"executor": executor, "session": session, "frames": frames, "repeat": rep,
                                  "seconds": secs, "tree_peak_rss_mb": peak})
                     progress(f"{executor} {session} ({frames} frames) repeat {rep + 1}/{repeats}: "
@@ -201,6 +215,8 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
             part = rec["tags"].get("dagster/partition")
             if part not in sessions or rec["tags"].get("kneenav/cli") == "materialize":
                 continue                       # in-process runs: per-step RSS is the run's, not the step's
+            if executor_of.get(rec["run_id"]) != "multiprocess":
+                continue                       # the per-step table: the default (forkserver) runs
             for step, v in rec["steps"].items():
                 step_rows.append({"session": part, "frames": sessions[part], "step": step, **v})
         steps = pd.DataFrame(step_rows)
@@ -238,10 +254,15 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
                       "peak RSS of all processes (MB), median (IQR)": _med_iqr(g["tree_peak_rss_mb"], "{:.0f}")})
     lines += [pd.DataFrame(table).to_markdown(index=False), ""]
     med = runs.groupby(["executor", "frames"])["seconds"].median().unstack(0)
-    if {"multiprocess", "in-process"} <= set(med.columns):
-        ratio = (med["in-process"] / med["multiprocess"]).round(2)
-        lines += ["Speed-up of the multiprocess executor over in-process, by frames: "
-                  + ", ".join(f"{f}: {r}x" for f, r in ratio.items()), ""]
+    for mp in ("multiprocess", MULTIPROCESS_SPAWN):
+        if {mp, "in-process"} <= set(med.columns):
+            ratio = (med["in-process"] / med[mp]).round(2)
+            lines += [f"Speed-up of the {mp} executor over in-process, by frames: "
+                      + ", ".join(f"{f}: {r}x" for f, r in ratio.items()), ""]
+    lines += ["The multiprocess executor runs each step in its own process: `multiprocess` forks them from "
+              "Dagster's `forkserver` with the pipeline's modules preloaded (`defs/deployment.py: local_executor`, "
+              "the default); `spawn` starts each from a fresh interpreter that imports Dagster, torch and Open3D "
+              "again.", ""]
     cohort_s = runs[runs.executor == "multiprocess"].groupby("frames")["seconds"].median()
     a, b = _fit(cohort_s.index, cohort_s.values)
     lines += [f"Growth (multiprocess): {a:.1f} s per session + {b:.2f} s per frame (least squares over the sizes); "
@@ -264,7 +285,11 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
             ma, mb = _fit(mem.index, mem.values)
             row["MB growth per frame"] = f"{mb:.2f}"
         per.append(row)
+    total_h = sum(float(r["full-size session, h (extrapolated)"]) for r in per)
     lines += [pd.DataFrame(per).to_markdown(index=False), "",
+              f"**A full-size session's per-session path, extrapolated: {total_h:.1f} h** on these {os.cpu_count()} "
+              "cores (the sum of the steps; the multiprocess executor overlaps independent steps, so the run "
+              "itself can be shorter).", "",
               f"Extrapolation: per step, time = a + b x frames fitted over the three sizes, at {FULL_FRAMES} frames; "
               f"steps that work on full-resolution pixels ({', '.join(PIXEL_BOUND)}) are scaled by the pixel ratio "
               f"{pixel_ratio:.1f} (1920x1080 / demo color). The networks run at their fixed input size, the "

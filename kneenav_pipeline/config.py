@@ -154,6 +154,9 @@ class SegmentationParams(_Params):
     vgg11_weights: str | None = Field(None, description="torchvision-format VGG11 state dict file")
     propagation: PropagationParams = PropagationParams()
     overlays: int = Field(6, ge=0, description="bone_masks: overlay PNGs per session")
+    inference_runtime: Literal["auto", "eager", "onnxruntime"] = Field(
+        "auto", description="bone_masks and kneenav predict: auto = ONNX Runtime on the CPU, eager PyTorch on a GPU "
+                            "(kneenav bench segmentation measures both at equal output)")
     roi_share: float = Field(0.75, ge=0, le=1, description="training images cropped to the knee region; > 0: "
                              "prediction segments the whole frame, then the crop around the bones it found")
     roi_margin: float = Field(0.35, ge=0, description="the crop grows this share of the bones' extent each side")

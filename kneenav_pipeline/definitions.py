@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import os
 
-from dagster import Definitions, in_process_executor, multiprocess_executor
+from dagster import Definitions, in_process_executor
 
 from .lib.layout import resolve_data_root
 from .defs import automation, ingest, landmarks, registration, report, segmentation
-from .defs.deployment import cluster_executor, deployment
+from .defs.deployment import cluster_executor, deployment, local_executor
 from .defs.io_manager import ParquetIOManager
 from .defs.resources import ComputeDeviceResource, DataLayoutResource, FFmpegResource, ParamsResource
 
@@ -44,7 +44,7 @@ def build_definitions(data_root: str | None = None, preset: str | None = None,
     if in_process:
         executor = in_process_executor
     else:
-        executor = cluster_executor() if deployment() == "k8s" else multiprocess_executor
+        executor = cluster_executor() if deployment() == "k8s" else local_executor()
     return Definitions(
         assets=ALL_ASSETS,
         asset_checks=ALL_ASSET_CHECKS,

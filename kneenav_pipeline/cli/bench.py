@@ -12,7 +12,7 @@ from ..lib.errors import KneeNavError
 REPO_DIR = Path(__file__).resolve().parents[2]
 BENCHES_DIR = REPO_DIR / "benchmarks"
 BENCHES = ("bop", "confidence", "confidence-scene", "floor", "ingest", "landmarks", "measures", "predict",
-           "registration", "segmentation", "throughput")
+           "registration", "segmentation", "segmentation-speed", "throughput")
 
 
 def load_bench(name: str):

@@ -68,3 +68,26 @@ def cluster_executor():
 
     # the image, namespace, data volume and env come from the run launcher's config (Helm values)
     return k8s_job_executor.configured({"max_concurrent": 8}, name="kneenav_k8s_executor")
+
+
+# what every step process imports: loaded once by the forkserver, then forked per step
+PRELOAD_MODULES = ("kneenav_pipeline.definitions", "torch", "open3d", "cv2", "pandas", "pyarrow.parquet",
+                   "scipy.spatial", "trimesh")
+
+
+def local_executor():
+    """The executor on one machine: Dagster's multiprocess executor with the ``forkserver`` start
+    method and :data:`PRELOAD_MODULES`. Under the default ``spawn`` each step process imports
+    Dagster, torch and Open3D afresh (about 2.7 s a step, ``kneenav bench throughput``), which made
+    it slower than the in-process executor on 2 cores; a forked step starts with them loaded.
+    ``$KNEENAV_START_METHOD=spawn`` gives Dagster's default back (the bench's baseline)."""
+    from dagster import multiprocess_executor
+
+    method = os.environ.get("KNEENAV_START_METHOD", "forkserver")
+    if method not in ("forkserver", "spawn"):
+        from ..lib.errors import KneeNavError
+
+        raise KneeNavError(f"KNEENAV_START_METHOD={method!r}: expected forkserver or spawn")
+    start = {"forkserver": {"preload_modules": list(PRELOAD_MODULES)}} if method == "forkserver" else {"spawn": {}}
+    return multiprocess_executor.configured({"start_method": start}, name="kneenav_local_executor")
+

@@ -136,7 +136,8 @@ def bone_masks(context: AssetExecutionContext, data_layout: DataLayoutResource, 
                          f"segmentation_model first")
     model, cfg, _ = load_checkpoint(layout.model_dir("segmentation", version), compute.torch_device())
     table = predict_bone_masks(layout, context.partition_key, frames, inpainted_frames, model, cfg,
-                               overlays=params.stage("segmentation").overlays, log=context.log.info)
+                               overlays=params.stage("segmentation").overlays, log=context.log.info,
+                               runtime=params.stage("segmentation").inference_runtime)
     table.insert(0, "session", context.partition_key)
     table["model_version"] = version
     meta = {"frames": len(table), "model_version": version,

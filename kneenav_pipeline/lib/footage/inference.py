@@ -104,7 +104,7 @@ def predict_frames(models: ModelSet, images: list[np.ndarray], batch_size: int =
 
     cfg = models.segmentation_cfg
     probs = predict_probabilities(models.segmentation, images, cfg.input_size, device=models.device,
-                                  batch_size=batch_size, roi=cfg.roi())
+                                  batch_size=batch_size, roi=cfg.roi(), runtime="auto")
     masks = [class_mask(p, cfg.head) for p in probs]
     guesses = models.landmarks.locate(images, masks, sides=[side] * len(images), batch_size=batch_size) \
         if models.landmarks else \

@@ -37,18 +37,22 @@ def probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[in
 
 def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int, int], *,
                           device: str | None = None, batch_size: int = 8, roi=None,
-                          boxes: list | None = None) -> list[np.ndarray]:
+                          boxes: list | None = None, runtime: str = "eager") -> list[np.ndarray]:
     """(C,H,W) float32 probabilities for RGB frames, resized back to each frame's size (bilinear).
 
     With ``roi`` (:class:`.roi.RoiParams`, a softmax model) each frame is segmented whole, then
     the box around the bones found is segmented at the input size and pasted back, ``roi.passes``
     times (each box around the previous pass's bones). ``boxes`` (one per image, a
     ``(x0, y0, x1, y1)`` or None) replace the first pass's boxes where given: the region of
-    interest known from elsewhere (a neighbouring frame's label)."""
+    interest known from elsewhere (a neighbouring frame's label). ``runtime``: :mod:`.runtime`'s
+    (``auto`` for a whole session's frames: ONNX Runtime on the CPU; eager for a few frames, where
+    the export's seconds would not pay)."""
     from .roi import paste_probabilities, probability_box
+    from .runtime import inference_model
 
     dev = device or next(model.parameters()).device
     model.eval()
+    model = inference_model(model, input_size, runtime)
     coarse = probabilities_at_input(model, images, input_size, dev, batch_size)
     if roi is None:
         return coarse
@@ -66,12 +70,12 @@ def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int
 
 
 def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, device: str | None = None,
-            batch_size: int = 8, roi=None, boxes: list | None = None) -> list[np.ndarray]:
+            batch_size: int = 8, roi=None, boxes: list | None = None, runtime: str = "eager") -> list[np.ndarray]:
     """(H,W) uint8 class masks for RGB frames (softmax head: argmax of the resized probabilities,
     smoother borders than resizing labels; sigmoid head: probability >= 0.5); ``roi`` as in
     :func:`predict_probabilities`."""
     probs = predict_probabilities(model, images, input_size, device=device, batch_size=batch_size, roi=roi,
-                                  boxes=boxes)
+                                  boxes=boxes, runtime=runtime)
     return [class_mask(p, getattr(model, "head", "softmax")) for p in probs]
 
 

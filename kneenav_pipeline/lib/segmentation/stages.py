@@ -138,9 +138,10 @@ def session_samples(layout: DataLayout, session: str, labels_table, inpainted) -
 
 
 def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, model, cfg: TrainConfig, *,
-                       overlays: int = 6, log=print):
+                       overlays: int = 6, log=print, runtime: str = "auto"):
     """Masks for every frame with ``model``; per-frame stats and metrics against the reference
-    (simulator truth, else manual labels), overlays for ``overlays`` frames, a box plot."""
+    (simulator truth, else manual labels), overlays for ``overlays`` frames, a box plot.
+    ``runtime``: the inference runtime (:mod:`.runtime`; ``auto``: ONNX Runtime on the CPU)."""
     import cv2
     import pandas as pd
 
@@ -163,7 +164,8 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
     for start in range(0, len(order), 16):
         chunk = order[start: start + 16]
         imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
-        for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size, roi=cfg.roi()))):
+        for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size, roi=cfg.roi(),
+                                                                               runtime=runtime))):
             name = f"{i:06d}.png"
             write_mask_png(gen.dir / name, pred)
             n = number_of.get(i, -1)
