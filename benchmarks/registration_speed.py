@@ -227,11 +227,15 @@ def icp_engine_rows(seqs, prm, every: int = 2, seed: int = 0) -> "pd.DataFrame":
                 T0 = _perturbed(v.T_cam_model, centre, deg, deg, rng)
                 for name, f in engines.items():
                     t = time.perf_counter()
-                    T = f(scene, T0)
+                    try:
+                        T, failed = f(scene, T0), False
+                    except RuntimeError:            # Open3D's tensor ICP raises on a singular 6x6 system
+                        T, failed = T0, True
                     secs = time.perf_counter() - t
                     rot, trans = pose_error(T, v.T_cam_model, knee)
                     rows.append({"engine": name, "start": f"{deg:g} deg / {deg:g} mm", "points": len(scene),
-                                 "seconds": secs, "rot": rot, "trans": trans, "correct": rot < 3 and trans < 3})
+                                 "seconds": secs, "rot": rot, "trans": trans, "correct": rot < 3 and trans < 3,
+                                 "failed": failed})
     return pd.DataFrame(rows)
 
 
@@ -291,7 +295,8 @@ def icp_summary(df) -> "pd.DataFrame":  # noqa: F821
     for (engine, start), g in df.groupby(["engine", "start"], sort=False):
         out.append({"engine": engine, "start": start, "clouds": len(g), "points median": int(g["points"].median()),
                     "ms median (IQR)": _ms(g["seconds"]), "rot median (deg)": g["rot"].median(),
-                    "trans median (mm)": g["trans"].median(), "< 3 deg and < 3 mm": f"{g['correct'].mean():.0%}"})
+                    "trans median (mm)": g["trans"].median(), "< 3 deg and < 3 mm": f"{g['correct'].mean():.0%}",
+                    "raised (start kept)": int(g["failed"].sum())})
     return pd.DataFrame(out)
 
 

@@ -102,3 +102,37 @@ def test_depth_at_is_the_median_of_the_valid_window_values():
         valid = win[win > 0]
         assert (np.isnan(got[k]) and not len(valid)) or got[k] == pytest.approx(np.median(valid))
     assert np.isnan(got[-1])
+
+
+def test_tracking_follows_a_small_motion_and_a_lost_track_falls_back_to_the_global_search():
+    from kneenav_pipeline.lib.camera import Intrinsics
+    from kneenav_pipeline.lib.registration import register
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, stereo_sigma_mm
+    from kneenav_pipeline.sim.views import render_depth_view
+
+    b = procedural_femur(np.random.default_rng(1))
+    mesh = trimesh.Trimesh(b.vertices, b.faces)
+    intr = Intrinsics.from_hfov(848, 480, 87)
+    knee = b.vertices[b.vertices[:, 2] < b.vertices[:, 2].min() + 80].mean(axis=0)
+    conf = ConfidenceParams(sensor_sigma_mm=stereo_sigma_mm(intr.fx))
+    view = render_depth_view(b.vertices, b.faces, np.random.default_rng(7), intr=intr, leak_fraction=0.1,
+                             target_mm=knee, distance_mm=350.0)
+    G = view.T_cam_model
+    centre = G[:3, :3] @ knee + G[:3, 3]
+    # the previous frame: the bone 2 deg and 2 mm away (a hand-held camera at 10 fps)
+    prev = np.eye(4)
+    prev[:3, :3] = Rotation.from_rotvec(np.radians(2.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    prev[:3, 3] = centre - prev[:3, :3] @ centre + [1.2, -1.2, 1.0]
+    tracked = register(view.points_mm, mesh, init=prev @ G, depth_mm=view.depth_mm, intrinsics=view.intr,
+                       confidence=conf)
+    assert tracked.mode == "tracked" and tracked.success, tracked.reason
+    assert rotation_error_deg(tracked.T_scene_model, G) < 3.0 and translation_error_mm(tracked.T_scene_model, G, knee) < 3.0
+    assert "not searched" in tracked.evidence.rival
+    # a previous pose 40 deg off: tracking fails its test, the global search finds the bone again
+    far = np.eye(4)
+    far[:3, :3] = Rotation.from_rotvec(np.radians(40.0) * np.array([1.0, 0.0, 0.0])).as_matrix()
+    far[:3, 3] = centre - far[:3, :3] @ centre
+    again = register(view.points_mm, mesh, init=far @ G, depth_mm=view.depth_mm, intrinsics=view.intr,
+                     confidence=conf)
+    assert again.mode == "global" and again.success, again.reason
+    assert rotation_error_deg(again.T_scene_model, G) < 3.0
