@@ -38,6 +38,28 @@ def test_unknown_deployment_is_a_clear_error(monkeypatch, tmp_path):
         build_definitions(str(tmp_path / "data"))
 
 
+def test_the_local_executor_forks_its_steps_from_a_preloaded_forkserver(monkeypatch, tmp_path):
+    """Steps start from a forkserver that has imported the pipeline's modules (defs/deployment.py);
+    spawn on request; a clear error otherwise. Importable: the forkserver imports each by name."""
+    import importlib
+
+    from kneenav_pipeline.defs.deployment import PRELOAD_MODULES, local_executor
+    from kneenav_pipeline.lib.errors import KneeNavError
+
+    monkeypatch.delenv("KNEENAV_START_METHOD", raising=False)
+    executor = local_executor()
+    assert executor.name == "kneenav_local_executor"
+    start = executor.config_schema.resolve_config({}).value["config"]["start_method"]
+    assert start == {"forkserver": {"preload_modules": list(PRELOAD_MODULES)}}
+    for name in PRELOAD_MODULES:
+        importlib.import_module(name)
+    monkeypatch.setenv("KNEENAV_START_METHOD", "spawn")
+    assert local_executor().config_schema.resolve_config({}).value["config"]["start_method"] == {"spawn": {}}
+    monkeypatch.setenv("KNEENAV_START_METHOD", "fork")
+    with pytest.raises(KneeNavError, match="expected forkserver or spawn"):
+        local_executor()
+
+
 def test_rendered_step_pods_request_gpus_for_training_and_inference():
     from dagster_k8s import DagsterK8sJobConfig, construct_dagster_k8s_job
     from dagster_k8s.job import get_user_defined_k8s_config

@@ -24,12 +24,14 @@ from .tracking import track_pose
 
 
 def settle_rivals(best: Registration, pts, scene_pts, model: PreparedModel, prm: RegistrationParams,
-                   conf: ConfidenceParams, depth_mm, intr, prior=None, max_rounds: int = 3,
-                   support_pts=None) -> Registration:
+                  conf: ConfidenceParams, depth_mm, intr, prior=None, max_rounds: int = 3,
+                  support_pts=None) -> Registration:
     """The accepted pose against its strongest distinct rival (:mod:`.rivals`): a rival the depth
     image confirms more replaces it (then faces its own rivals); one that comes within
     ``conf.max_rival_ratio`` of it makes the frame ambiguous, and the pose is refused. ``prior``:
-    the previous frame's pose, for a tracked pose."""
+    the previous frame's pose (``register`` runs this on global poses only; ``bench registration``
+    runs it on tracked ones to measure what the tracking rule leaves out); ``support_pts``: the
+    subset the support is counted on."""
     for _ in range(max_rounds):
         rival = strongest_rival(best.T_scene_model, best.evidence, pts, scene_pts, model, prm, conf,
                                 depth_mm=depth_mm, intr=intr, prior=prior, support_pts=support_pts)
