@@ -3,13 +3,16 @@
 Each iteration pairs every scene point p (posed by the current T_model_scene) with its nearest
 model sample q (normal n) within ``max_corr_mm``, and takes the Gauss-Newton step of the Tukey-
 weighted point-to-plane residuals r = (p - q) . n: w = (1 - (r/k)^2)^2 for |r| < k, else 0;
-the step x = (omega, v) solves (J^T W J) x = -J^T W r with the rows J = [p x n, n], and updates
-T <- exp(x) T (Rodrigues). This is the problem Open3D's ``registration_icp`` with
-``TransformationEstimationPointToPlane(TukeyLoss(k))`` solves; here the model's KD-tree is built
-once per model, as a grid of nearest samples (:class:`NearestSampleGrid`; Open3D builds the
-target's KD-tree on every call, most of its cost on our clouds),
-and the first iterations run on a subset of the scene (coarse to fine): the pose moves most in
-the first steps, where a few hundred points fix it as well as thousands.
+the step x = (omega, v) solves (J^T W J) x = -J^T W r with the rows J = [(p - c) x n, n] about
+the weighted centroid c, and updates T <- exp(x) T (Rodrigues, rotating about c). This is the
+problem Open3D's ``registration_icp`` with ``TransformationEstimationPointToPlane(TukeyLoss(k))``
+solves. Here the correspondences come from a grid of nearest samples built once per model
+(:class:`NearestSampleGrid`; Open3D builds the target's KD-tree on every call: on the larger
+partial views of ``bench registration`` that was most of its 37-44 ms a call, on the stage's
+1000-point clouds both take 3-4 ms). The first iterations run on a subset of the scene with a
+wide Tukey scale (coarse to fine): the pose moves most in the first steps, where a few hundred
+points fix it as well as thousands, and the wide scale widens the basin (from 10 deg / 10 mm
+starts on partial views, 60 % ended within 3 deg / 3 mm against Open3D's 40 %).
 
 Model frame and camera frame in mm; T_scene_model maps model points into the scene (camera).
 """
