@@ -160,14 +160,14 @@ def tracking_rows(seqs, prm, conf, progress=print) -> "pd.DataFrame":  # noqa: F
 
 
 def _perturbed(G: np.ndarray, centre: np.ndarray, deg: float, mm: float, rng) -> np.ndarray:
+    """G turned by ``deg`` about a random axis through camera-frame ``centre`` and moved ``mm``."""
     from scipy.spatial.transform import Rotation
 
-    axis = rng.normal(size=3)
-    D = np.eye(4)
-    D[:3, :3] = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
-    d = rng.normal(size=3)
-    D[:3, 3] = centre - D[:3, :3] @ centre + mm * d / np.linalg.norm(d)
-    return D @ G
+    from benchmarks.confidence_hypotheses import perturbed
+
+    axis, d = rng.normal(size=3), rng.normal(size=3)
+    R = Rotation.from_rotvec(np.radians(deg) * axis / np.linalg.norm(axis)).as_matrix()
+    return perturbed(G, R, centre, mm * d / np.linalg.norm(d))
 
 
 def icp_engine_rows(seqs, prm, every: int = 2, seed: int = 0) -> "pd.DataFrame":  # noqa: F821

@@ -65,12 +65,13 @@ def _color_footprints(uv: np.ndarray, z_color_mm: np.ndarray, z_depth_mm: np.nda
     return np.where(np.isfinite(out), out, -1).astype(np.int64)
 
 
-def mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+def nonzero_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     """(x0, y0, x1, y1) inclusive pixel box of a mask's nonzero pixels; None when it has none."""
-    ys, xs = np.nonzero(np.asarray(mask).any(axis=1)), np.nonzero(np.asarray(mask).any(axis=0))
-    if not len(ys[0]):
+    m = np.asarray(mask)
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    if not len(rows):
         return None
-    return int(xs[0][0]), int(ys[0][0]), int(xs[0][-1]), int(ys[0][-1])
+    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
 
 
 def depth_roi_for_color_box(box: tuple[int, int, int, int], depth: Intrinsics, color: Intrinsics,
@@ -278,7 +279,7 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
                              f"the color frames are {color.width}x{color.height}")
         dpath = depth_of.get(k, "")
         raw = cv2.imread(str(Path(frames_dir) / dpath), cv2.IMREAD_UNCHANGED) if dpath else None
-        roi = mask_box(mask)
+        roi = nonzero_box(mask)
         dc = None if raw is None or roi is None else depth_points_in_color(
             raw, depth_scale_m, depth, color, T_color_depth,
             roi_depth=depth_roi_for_color_box(roi, depth, color, T_color_depth))

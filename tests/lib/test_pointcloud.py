@@ -107,7 +107,7 @@ def test_the_depth_roi_of_a_mask_box_gives_the_same_bone_clouds_as_the_whole_fra
     """Only the depth pixels that can land in (or hide) the mask's box are projected: with the color
     camera on either side, and a near occluder whose parallax is the largest, the clouds are the
     same points as from the whole frame."""
-    from kneenav_pipeline.lib.pointcloud import bone_clouds, depth_points_in_color, depth_roi_for_color_box, mask_box
+    from kneenav_pipeline.lib.pointcloud import bone_clouds, depth_points_in_color, depth_roi_for_color_box, nonzero_box
 
     depth, color = Intrinsics.from_hfov(320, 180, 87), Intrinsics.from_hfov(480, 270, 69)
     rng = np.random.default_rng(0)
@@ -115,7 +115,7 @@ def test_the_depth_roi_of_a_mask_box_gives_the_same_bone_clouds_as_the_whole_fra
     mask = np.zeros((270, 480), np.uint8)
     mask[80:170, 170:270] = 1
     mask[170:220, 200:250] = 2
-    assert mask_box(mask) == (170, 80, 269, 219) and mask_box(np.zeros((4, 4))) is None
+    assert nonzero_box(mask) == (170, 80, 269, 219) and nonzero_box(np.zeros((4, 4))) is None
     for tx in (-15.0, 15.0):
         T = np.eye(4)
         T[0, 3] = tx
@@ -123,7 +123,7 @@ def test_the_depth_roi_of_a_mask_box_gives_the_same_bone_clouds_as_the_whole_fra
         z[70:100, 150:180] = 150.0                         # a hand near the camera
         raw = z.astype(np.uint16)
         raw[rng.random(raw.shape) < 0.05] = 0
-        roi = depth_roi_for_color_box(mask_box(mask), depth, color, T)
+        roi = depth_roi_for_color_box(nonzero_box(mask), depth, color, T)
         assert (roi[2] - roi[0] + 1) * (roi[3] - roi[1] + 1) < 0.6 * raw.size
         full = bone_clouds(depth_points_in_color(raw, 0.001, depth, color, T), mask)
         part = bone_clouds(depth_points_in_color(raw, 0.001, depth, color, T, roi_depth=roi), mask)

@@ -37,6 +37,7 @@ import numpy as np
 from ..camera import Intrinsics
 from ..pointcloud import depth_at
 from .model import PreparedModel, model_depth
+from .params import Registration, RegistrationParams
 from .uncertainty import pose_uncertainty
 
 
@@ -194,3 +195,19 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, model: P
     else:
         ev.accepted = True
     return ev
+
+
+def judge_pose(T_cam_model: np.ndarray, mode: str, scene_points_mm: np.ndarray, support_pts: np.ndarray,
+               model: PreparedModel, prm: RegistrationParams, params: ConfidenceParams, *,
+               depth_mm: np.ndarray | None = None, intr: Intrinsics | None = None) -> Registration:
+    """A candidate pose as a :class:`.params.Registration` judged by the test: its inlier ratio
+    and RMSE at ``prm.inlier_threshold_mm`` and the test's support, both counted on
+    ``support_pts`` (the cloud's fixed subset, ``pipeline.support_subset``), and the evidence of
+    :func:`pose_evidence` on the whole cloud ``scene_points_mm`` and the depth image."""
+    ratio, rmse = model.inlier_stats(T_cam_model, support_pts, prm.inlier_threshold_mm)
+    support = ratio if params.inlier_threshold_mm == prm.inlier_threshold_mm else \
+        model.inlier_stats(T_cam_model, support_pts, params.inlier_threshold_mm)[0]
+    ev = pose_evidence(T_cam_model, scene_points_mm, model, depth_mm=depth_mm, intr=intr, params=params,
+                       support=support)
+    return Registration(T_cam_model, ratio, rmse, ev.accepted, 0.0, True, mode, len(scene_points_mm),
+                        thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)

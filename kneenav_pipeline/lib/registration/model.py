@@ -42,9 +42,9 @@ class PreparedModel:
         on first use. ICP pairs the scene with these samples, as Open3D's ICP on them did: on 1 mm
         samples, fewer correct poses passed the test on a 10 fps femur sequence (26 of 40 against 27)."""
         if self._grid is None:
-            from .icp import NearestSampleGrid
-
             from scipy.spatial import cKDTree
+
+            from .icp import NearestSampleGrid
 
             self._grid = NearestSampleGrid(self.points, self.normals, cKDTree(self.points))
         return self._grid

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from ..errors import InputError
-from .confidence import ConfidenceParams, pose_evidence
+from .confidence import ConfidenceParams, judge_pose, pose_evidence
 from .model import PreparedModel, as_mesh, prepare_model
 from .params import Registration, RegistrationParams
 from .refine import icp, refine_with_depth
@@ -133,7 +133,6 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
                                          with_normals=init is None or scene_normals is not None)
     rng = np.random.default_rng(prm.seed)
     sub = support_subset(pts, prm)
-    same = conf.inlier_threshold_mm == prm.inlier_threshold_mm      # the support is the inlier ratio
     best = None
     if init is not None:
         best = track_pose(pts, scene_pts, model, np.asarray(init, float), prm, conf, support_pts=sub,
@@ -143,28 +142,22 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
             best.seconds = time.perf_counter() - t0
             if best.success:
                 return _noted(best, finite)
-    if best is None or not best.success:
-        if scene_nrm is None:
-            scene_pts, scene_nrm = prepare_scene(pts, None, prm.voxel_mm)
-        candidates = [("global", T) for T in global_hypotheses(scene_pts, scene_nrm, model, prm, rng)]
-        for mode, T0 in candidates:
-            for T in refined_candidates(T0, pts, scene_pts, model, prm, depth_mm, intrinsics):
-                ratio, rmse = model.inlier_stats(T, sub, prm.inlier_threshold_mm)
-                ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intrinsics, params=conf,
-                                   support=ratio if same else model.inlier_stats(T, sub, conf.inlier_threshold_mm)[0])
-                r = Registration(T, ratio, rmse, ev.accepted, 0.0, True, mode, len(pts),
-                                 thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)
-                # an accepted pose beats any refused one; among equals, the one the depth image
-                # confirms most, then the better supported
-                rank = (r.success, round(ev.consistent_ratio, 2), r.inlier_ratio)
-                if best is None or rank > (best.success, round(best.evidence.consistent_ratio, 2), best.inlier_ratio):
-                    best = r
+    # here the track is lost or there was none: the global search
+    if scene_nrm is None:
+        scene_pts, scene_nrm = prepare_scene(pts, None, prm.voxel_mm)
+    for T0 in global_hypotheses(scene_pts, scene_nrm, model, prm, rng):
+        for T in refined_candidates(T0, pts, scene_pts, model, prm, depth_mm, intrinsics):
+            r = judge_pose(T, "global", pts, sub, model, prm, conf, depth_mm=depth_mm, intr=intrinsics)
+            # an accepted pose beats any refused one; among equals, the one the depth image
+            # confirms most, then the better supported
+            rank = (r.success, round(r.evidence.consistent_ratio, 2), r.inlier_ratio)
+            if best is None or rank > (best.success, round(best.evidence.consistent_ratio, 2), best.inlier_ratio):
+                best = r
     if best is None:
         return failed("no pose hypothesis (no matching pair invariants)")
     best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
     if best.success and np.isfinite(conf.max_rival_ratio):
-        best = settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics,
-                              prior=np.asarray(init, float) if best.mode == "tracked" else None, support_pts=sub)
+        best = settle_rivals(best, pts, scene_pts, model, prm, conf, depth_mm, intrinsics, support_pts=sub)
         if len(sub) < len(pts):
             best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
     best.seconds = time.perf_counter() - t0

@@ -30,9 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import invert_T, rotation_error_deg, transform_points, translation_error_mm, turn_about
+from ..camera import turn_about
 from .confidence import pose_evidence
 from .refine import icp, refine_with_depth
+from .tracking import frame_motion
 
 
 @dataclass
@@ -54,14 +55,10 @@ def confirmed_pixels(ev) -> float:
     return float(ev.consistent_ratio * ev.tested_pixels)
 
 
-def _apart_mm(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray) -> float:
-    """How far T moves the model point that T_ref puts at camera-frame ``centre`` (mm)."""
-    return translation_error_mm(T, T_ref, transform_points(invert_T(T_ref), centre[None])[0])
-
-
 def _farther(T: np.ndarray, T_ref: np.ndarray, centre: np.ndarray, deg: float, mm: float) -> bool:
-    """Whether T differs from T_ref by more than ``deg`` of rotation or ``mm`` at ``centre``."""
-    return rotation_error_deg(T[:3, :3], T_ref[:3, :3]) > deg or _apart_mm(T, T_ref, centre) > mm
+    """Whether T differs from T_ref by more than ``deg`` of rotation or ``mm`` at camera-frame ``centre``."""
+    rot, trans = frame_motion(T, T_ref, centre)
+    return rot > deg or trans > mm
 
 
 def rival_starts(T_scene_model: np.ndarray, model_points: np.ndarray, centre: np.ndarray,
@@ -124,6 +121,5 @@ def strongest_rival(T_scene_model: np.ndarray, evidence, scene_points_mm: np.nda
             continue
         ratio = confirmed_pixels(ev) / own
         if best is None or ratio > best.ratio:
-            best = Rival(T, ev, start, rotation_error_deg(T[:3, :3], T_scene_model[:3, :3]),
-                         _apart_mm(T, T_scene_model, centre), ratio)
+            best = Rival(T, ev, start, *frame_motion(T, T_scene_model, centre), ratio)
     return best

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..camera import invert_T, rotation_error_deg, transform_points, translation_error_mm
-from .confidence import ConfidenceParams, pose_evidence
+from .confidence import ConfidenceParams, judge_pose
 from .model import PreparedModel
 from .params import Registration, RegistrationParams
 from .refine import icp, refine_with_depth
@@ -47,15 +47,12 @@ def track_pose(pts: np.ndarray, scene_pts: np.ndarray, model: PreparedModel, T_p
     T = icp(scene_pts, model, T_prev, prm, coarse=False)
     if depth_mm is not None and intr is not None:
         T = refine_with_depth(T, pts, model, depth_mm, intr, prm, iterations=1)
-    ratio, rmse = model.inlier_stats(T, support_pts, prm.inlier_threshold_mm)
-    same = conf.inlier_threshold_mm == prm.inlier_threshold_mm
-    ev = pose_evidence(T, pts, model, depth_mm=depth_mm, intr=intr, params=conf,
-                       support=ratio if same else model.inlier_stats(T, support_pts, conf.inlier_threshold_mm)[0])
+    r = judge_pose(T, "tracked", pts, support_pts, model, prm, conf, depth_mm=depth_mm, intr=intr)
+    ev = r.evidence
     rot, trans = frame_motion(T, T_prev, pts.mean(axis=0))
     if ev.accepted and (rot > conf.max_motion_deg or trans > conf.max_motion_mm):
-        ev.accepted = False
+        r.success = ev.accepted = False
         ev.reason = (f"moved {rot:.1f} deg / {trans:.1f} mm from the previous frame's pose, more than a frame's "
                      f"motion ({conf.max_motion_deg:g} deg / {conf.max_motion_mm:g} mm)")
     ev.rival_ratio, ev.rival = float("nan"), "not searched: a tracked pose (the acquisition's search holds)"
-    return Registration(T, ratio, rmse, ev.accepted, 0.0, True, "tracked", len(pts),
-                        thesis_success=ratio >= prm.min_inlier_ratio, evidence=ev)
+    return r
