@@ -33,6 +33,7 @@ search_space:
   decoder_filters: [16, 32]
   input_size: [[256, 320]]
 batch_size: 8
+train_precision: auto  # bf16 mixed precision on a CPU with native bfloat16 (AMX, AVX512-BF16), else fp32
 augment: true
 min_visible_frames: 5
 threshold: 0.5

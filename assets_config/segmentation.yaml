@@ -1,5 +1,6 @@
 # Bone segmentation: TernausNet UNet11, leave-one-subject-out CV search, final training
 batch_size: 10
+train_precision: auto  # bf16 mixed precision on a CPU with native bfloat16 (AMX, AVX512-BF16), else fp32
 seed: 0
 device: auto            # auto | cpu | cuda
 trials: 8
@@ -21,7 +22,7 @@ propagation:            # the thesis's semi-supervised labels, one model per bon
   decoder_filters: 16
   input_size: [256, 320]
 overlays: 6             # bone_masks: prediction-vs-label overlay PNGs per session
-inference_runtime: auto  # bone_masks, kneenav predict: ONNX Runtime on the CPU, eager PyTorch on a GPU (bench segmentation)
+inference_runtime: auto  # bone_masks, kneenav predict: bf16 on a CPU with native bfloat16, else ONNX Runtime; eager on a GPU (bench segmentation-speed)
 # The knee region of interest (lib/segmentation/roi.py): this share of the training images are crops
 # around the bones; prediction segments the whole frame, then the crop around the bones it found
 # (grown roi_margin of their extent each side) at the input size. bench segmentation measures it

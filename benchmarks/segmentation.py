@@ -2,8 +2,8 @@
 
 1. Speed: frames per second of UNet11 inference at the default input size (assets_config
    segmentation.yaml: the first search-space input size, 16 and 32 decoder filters) for eager
-   PyTorch (NCHW), channels-last, torch.compile (inductor) on channels-last and ONNX Runtime
-   (``lib/segmentation/runtime.py``, the pipeline's default on the CPU), in one run,
+   PyTorch (NCHW), channels-last, torch.compile (inductor) on channels-last, ONNX Runtime and
+   bfloat16 on channels-last (``lib/segmentation/runtime.py``), in one run,
    ``repeats`` timed batches each after warm-up; the output difference against eager (max
    absolute probability difference, share of pixels whose class differs).
 2. Per bone, by training variant: UNet11 trained on simulated knee frames (``sim.knee_views``;
@@ -69,12 +69,13 @@ def speed_rows(input_size: tuple[int, int], batch: int, repeats: int, progress=p
             variants.append(("torch.compile + channels-last", compiled, x_cl))
         except Exception as e:  # noqa: BLE001  (recorded in the table, not hidden)
             rows.append({"filters": filters, "runtime": "torch.compile", "note": f"unavailable: {e}"})
-        try:
-            from kneenav_pipeline.lib.segmentation.runtime import OnnxModel
+        from kneenav_pipeline.lib.segmentation.runtime import Bf16Model, OnnxModel
 
-            variants.append(("ONNX Runtime (the default on the CPU)", OnnxModel(model, input_size), x))
+        try:
+            variants.append(("ONNX Runtime", OnnxModel(model, input_size), x))
         except Exception as e:  # noqa: BLE001  (recorded in the table, not hidden)
             rows.append({"filters": filters, "runtime": "ONNX Runtime", "note": f"unavailable: {e}"})
+        variants.append(("bfloat16 + channels-last", Bf16Model(model), x))
         for name, m, inp in variants:
             progress(f"{filters} filters, {name}")
             try:

@@ -146,6 +146,9 @@ class PropagationParams(_Params):
 
 class SegmentationParams(_Params):
     batch_size: int = Field(10, ge=1)
+    train_precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="training arithmetic: auto = bf16 mixed precision on a CPU with native bfloat16, else "
+                            "fp32 (kneenav bench segmentation-speed measures both)")
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
     trials: int = Field(8, ge=1)
@@ -154,9 +157,10 @@ class SegmentationParams(_Params):
     vgg11_weights: str | None = Field(None, description="torchvision-format VGG11 state dict file")
     propagation: PropagationParams = PropagationParams()
     overlays: int = Field(6, ge=0, description="bone_masks: overlay PNGs per session")
-    inference_runtime: Literal["auto", "eager", "onnxruntime"] = Field(
-        "auto", description="bone_masks and kneenav predict: auto = ONNX Runtime on the CPU, eager PyTorch on a GPU "
-                            "(kneenav bench segmentation measures both at equal output)")
+    inference_runtime: Literal["auto", "eager", "onnxruntime", "bf16"] = Field(
+        "auto", description="bone_masks and kneenav predict: auto = bfloat16 on a CPU with native bfloat16, else "
+                            "ONNX Runtime on the CPU; eager PyTorch on a GPU (kneenav bench segmentation-speed "
+                            "measures them at equal output)")
     roi_share: float = Field(0.75, ge=0, le=1, description="training images cropped to the knee region; > 0: "
                              "prediction segments the whole frame, then the crop around the bones it found")
     roi_margin: float = Field(0.35, ge=0, description="the crop grows this share of the bones' extent each side")
@@ -258,6 +262,9 @@ class LandmarkParams(_Params):
     search_landmark: str = Field("femur/whitesides_line", description="the landmark the CV search runs on")
     search_space: LandmarkSearchSpace = LandmarkSearchSpace()
     batch_size: int = Field(8, ge=1)
+    train_precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto", description="training arithmetic: auto = bf16 mixed precision on a CPU with native bfloat16, else "
+                            "fp32 (kneenav bench segmentation-speed measures both)")
     augment: bool = True
     min_visible_frames: int = Field(5, ge=1, description="a landmark seen in fewer training frames gets no model")
     threshold: float = Field(0.5, gt=0, lt=1, description="probability threshold of the post-processing")

@@ -70,9 +70,10 @@ def cluster_executor():
     return k8s_job_executor.configured({"max_concurrent": 8}, name="kneenav_k8s_executor")
 
 
-# what every step process imports: loaded once by the forkserver, then forked per step
-PRELOAD_MODULES = ("kneenav_pipeline.definitions", "torch", "open3d", "cv2", "pandas", "pyarrow.parquet",
-                   "scipy.spatial", "trimesh")
+# what every step process imports: loaded once by the forkserver, then forked per step; the thread
+# budget first, before the libraries that size their pools when they load
+PRELOAD_MODULES = ("kneenav_pipeline.defs.step_threads", "kneenav_pipeline.definitions", "torch", "open3d", "cv2",
+                   "pandas", "pyarrow.parquet", "scipy.spatial", "trimesh")
 
 
 def local_executor():

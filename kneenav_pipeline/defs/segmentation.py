@@ -13,7 +13,7 @@ GROUP = "segmentation"
 
 def _base(p) -> dict:
     return {"batch_size": p.batch_size, "seed": p.seed, "augment": p.augment, "roi_share": p.roi_share,
-            "roi_margin": p.roi_margin, "class_weights": p.class_weights}
+            "roi_margin": p.roi_margin, "class_weights": p.class_weights, "precision": p.train_precision}
 
 
 def _training_sessions(layout):

@@ -105,3 +105,64 @@ def test_helm_values_select_the_k8s_route_and_share_one_data_volume():
     claims = {v["persistentVolumeClaim"]["claimName"] for v in
               user["volumes"] + launcher["config"]["k8sRunLauncher"]["volumes"]}
     assert claims == {claim["metadata"]["name"]} and "ReadWriteMany" in claim["spec"]["accessModes"]
+
+
+
+FORKED_STEP = """
+import multiprocessing, os, sys
+
+def threads(queue):
+    import cv2, torch
+    queue.put((torch.get_num_threads(), cv2.getNumThreads(), os.environ.get("OMP_NUM_THREADS")))
+
+if __name__ == "__main__":
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["kneenav_pipeline.defs.step_threads", "torch", "cv2"])
+    queue = ctx.Queue()
+    child = ctx.Process(target=threads, args=(queue,))
+    child.start()
+    print(*queue.get(timeout=120))
+    child.join()
+    import torch
+    print(torch.get_num_threads())
+"""
+
+
+def test_steps_forked_from_the_forkserver_get_the_thread_budget(monkeypatch, tmp_path):
+    """Each step process of the local executor runs cores // concurrent steps threads (>= 1), set in
+    the forkserver before the libraries load; the process that starts the forkserver, and any
+    other that imports the module, keeps its own."""
+    import os
+
+    from kneenav_pipeline.defs import step_threads
+    from kneenav_pipeline.lib.errors import KneeNavError
+
+    monkeypatch.delenv("KNEENAV_STEP_THREADS", raising=False)
+    monkeypatch.delenv("DAGSTER_MULTIPROCESS_EXECUTOR_MAX_CONCURRENT", raising=False)
+    assert step_threads.step_threads(cpu_count=2) == 1 and step_threads.step_threads(cpu_count=16) == 1
+    assert step_threads.step_threads(cpu_count=16, max_concurrent=4) == 4
+    assert step_threads.step_threads(cpu_count=2, max_concurrent=8) == 1
+    monkeypatch.setenv("KNEENAV_STEP_THREADS", "3")
+    assert step_threads.step_threads(cpu_count=2) == 3
+    monkeypatch.setenv("KNEENAV_STEP_THREADS", "two")
+    with pytest.raises(KneeNavError, match="KNEENAV_STEP_THREADS"):
+        step_threads.step_threads()
+    assert not step_threads.in_forkserver()
+    # a real forkserver, in a process of its own (this one's forkserver, if any, is left alone)
+    script = tmp_path / "forked_step.py"
+    script.write_text(FORKED_STEP)
+    cores = os.cpu_count() or 1
+    parents = set()
+    for env, budget in (({}, 1), ({"DAGSTER_MULTIPROCESS_EXECUTOR_MAX_CONCURRENT": "1"}, cores),
+                        ({"KNEENAV_STEP_THREADS": "0"}, None)):
+        run_env = {k: v for k, v in os.environ.items()
+                   if k not in ("KNEENAV_STEP_THREADS", "OMP_NUM_THREADS", "DAGSTER_MULTIPROCESS_EXECUTOR_MAX_CONCURRENT")}
+        out = subprocess.run([sys.executable, str(script)], env={**run_env, **env}, capture_output=True, text=True,
+                             timeout=300, check=True).stdout.split()
+        torch_threads, cv2_threads, omp, parent_threads = out
+        if budget is None:                     # 0: the libraries' own defaults
+            assert omp == "None" and int(torch_threads) == int(parent_threads)
+        else:
+            assert (int(torch_threads), int(cv2_threads), omp) == (budget, budget, str(budget))
+        parents.add(parent_threads)
+    assert len(parents) == 1 and int(parents.pop()) >= 1           # the parent keeps its default, every time

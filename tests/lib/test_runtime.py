@@ -1,5 +1,5 @@
-"""The ONNX Runtime inference path: the same output as eager PyTorch, built once per model and
-weights, and the errors of a runtime that cannot run."""
+"""The inference runtimes (ONNX Runtime, bfloat16): the output of eager PyTorch, built once per
+model and weights, the choice ``auto`` makes, and the errors of a runtime that cannot run."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,8 @@ import torch
 
 from kneenav_pipeline.lib.segmentation.model import UNet11
 from kneenav_pipeline.lib.segmentation.predict import predict_probabilities
-from kneenav_pipeline.lib.segmentation.runtime import OnnxModel, inference_model
+from kneenav_pipeline.lib.segmentation.runtime import (Bf16Model, OnnxModel, cpu_has_native_bf16, inference_model,
+                                                       resolve_runtime)
 
 
 def test_onnx_runtime_gives_eager_pytorchs_probabilities():
@@ -26,13 +27,41 @@ def test_onnx_runtime_gives_eager_pytorchs_probabilities():
     assert all(np.abs(a - b).max() < 1e-4 for a, b in zip(eager, onnx))
 
 
-def test_the_export_is_kept_per_model_and_weights():
+def test_bf16_stays_within_bfloat16s_rounding_of_eager():
+    torch.manual_seed(0)
     model = UNet11(num_filters=16).eval()
-    first = inference_model(model, (64, 64), "auto")
-    assert isinstance(first, OnnxModel) and inference_model(model, (64, 64), "auto") is first
+    x = torch.randn(2, 3, 64, 96)
+    with torch.inference_mode():
+        ref = model.probabilities(model(x))
+    bf = Bf16Model(model)
+    prob = bf.probabilities(bf(x))
+    assert prob.dtype == torch.float32 and prob.shape == ref.shape
+    # 8 mantissa bits through 11 conv layers: probabilities within a few 1e-2, classes nearly all equal
+    assert float((prob - ref).abs().max()) < 0.05
+    assert float((prob.argmax(1) == ref.argmax(1)).float().mean()) >= 0.99
+    assert next(model.parameters()).dtype == torch.float32      # the model itself is left in float32
+
+
+def test_auto_picks_bf16_only_on_native_bfloat16_then_onnx_runtime():
+    assert cpu_has_native_bf16("flags\t\t: fpu avx2 avx512f avx512_bf16 amx_tile\n")
+    assert cpu_has_native_bf16("flags\t\t: fpu avx2 amx_bf16\n")
+    assert not cpu_has_native_bf16("flags\t\t: fpu sse avx2 avx512f avx512_vnni\n")
+    assert resolve_runtime("auto", on_cpu=True, native_bf16=True) == "bf16"
+    assert resolve_runtime("auto", on_cpu=True, native_bf16=False) == "onnxruntime"
+    assert resolve_runtime("auto", on_cpu=False, native_bf16=True) == "eager"
+    assert resolve_runtime("onnxruntime", on_cpu=True, native_bf16=True) == "onnxruntime"
+
+
+def test_the_wrappers_are_kept_per_model_and_weights():
+    model = UNet11(num_filters=16).eval()
+    first = inference_model(model, (64, 64), "onnxruntime")
+    assert isinstance(first, OnnxModel) and inference_model(model, (64, 64), "onnxruntime") is first
     assert inference_model(model, (64, 64), "eager") is model
+    assert isinstance(inference_model(model, (64, 64), "auto"), Bf16Model if cpu_has_native_bf16() else OnnxModel)
+    bf = inference_model(model, (64, 64), "bf16")
+    assert isinstance(bf, Bf16Model) and inference_model(model, (64, 64), "bf16") is bf
     with torch.no_grad():
-        next(model.parameters()).add_(1.0)          # weights changed in place: exported again
-    assert inference_model(model, (64, 64), "auto") is not first
+        next(model.parameters()).add_(1.0)          # weights changed in place: wrapped again
+    assert inference_model(model, (64, 64), "bf16") is not bf
     with pytest.raises(ValueError, match="expected one of"):
         inference_model(model, (64, 64), "tensorrt")

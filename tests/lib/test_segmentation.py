@@ -14,7 +14,7 @@ from kneenav_pipeline.lib.segmentation.model import UNet11, load_vgg11_weights, 
 from kneenav_pipeline.lib.segmentation.search import loso_folds, sample_configs, split_for_propagation
 from kneenav_pipeline.lib.segmentation.config import Sample, TrainConfig
 from kneenav_pipeline.lib.segmentation.predict import predict
-from kneenav_pipeline.lib.segmentation.train import load_checkpoint, save_checkpoint, train_model
+from kneenav_pipeline.lib.segmentation.train import load_checkpoint, save_checkpoint, train_model, training_precision
 
 
 @pytest.mark.parametrize("filters", [16, 32])
@@ -104,6 +104,29 @@ def test_training_lowers_the_loss_and_is_deterministic(tmp_path):
     img = cv2.imread(str(samples[0].image))[..., ::-1].copy()
     assert cfg2 == cfg and meta["data_fingerprint"] == "abc" and len(meta["code_version"]) == 12
     assert np.array_equal(predict(model, [img], cfg.input_size)[0], predict(a.model, [img], cfg.input_size)[0])
+
+
+def test_bf16_mixed_precision_training_learns_like_fp32(tmp_path):
+    samples = _toy_samples(tmp_path)
+    logs = {}
+    runs = {}
+    for precision in ("fp32", "bf16"):
+        cfg = TrainConfig(epochs=12, learning_rate=1e-3, input_size=(64, 96), batch_size=4, seed=3, augment=False,
+                          precision=precision)
+        logs[precision] = []
+        runs[precision] = train_model(samples, cfg, log=logs[precision].append)
+    assert "training in bf16" in logs["bf16"] and "training in fp32" in logs["fp32"]
+    fp32, bf16 = ([h["loss"] for h in runs[k].history] for k in ("fp32", "bf16"))
+    assert bf16[-1] < 0.7 * bf16[0]
+    assert bf16[-1] == pytest.approx(fp32[-1], rel=0.15)       # bfloat16 rounding, not another training
+    p = next(runs["bf16"].model.parameters())
+    assert p.dtype == torch.float32 and p.is_contiguous()         # float32 weights, the usual layout
+    assert training_precision("auto", "cpu", native_bf16=True) == "bf16"
+    assert training_precision("auto", "cpu", native_bf16=False) == "fp32"
+    assert training_precision("auto", "cuda", native_bf16=True) == "fp32"
+    assert training_precision("bf16", "cpu", native_bf16=False) == "bf16"
+    with pytest.raises(InputError, match="precision"):
+        TrainConfig(precision="fp16")
 
 
 def test_augmentation_moves_image_and_label_together(tmp_path):

@@ -60,7 +60,7 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
     t0 = time.perf_counter()
     tables = _tables(layout, subject_of)
     kinds = {lm.key: lm.kind for lm in landmark_list(next(iter(tables.values()))[0])}
-    base = {"batch_size": p.batch_size, "seed": p.seed, "augment": p.augment}
+    base = {"batch_size": p.batch_size, "seed": p.seed, "augment": p.augment, "precision": p.train_precision}
     extra = {"sessions": sorted(subject_of)}
     search = per_fold = None
     models_dir = Path(models_dir or layout.model_dir("landmarks"))

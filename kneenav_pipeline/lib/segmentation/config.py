@@ -28,12 +28,16 @@ class TrainConfig:
     roi_margin: float = 0.35                     # ROI box growth each side, share of the bones' extent
     class_weights: str = "none"                  # "none" | "inverse_sqrt": CE weighted by 1/sqrt(class share)
     heatmap_sigma_px: float = 2.0                # heatmap head: target Gaussian, px of the network input
+    precision: str = "auto"                      # training arithmetic: "fp32" | "bf16" (mixed: float32 weights
+                                                 # and loss, bfloat16 convolutions) | "auto" (train.training_precision)
 
     def __post_init__(self):
         if self.head not in ("softmax", "sigmoid", "heatmap"):
             raise InputError(f"head must be softmax, sigmoid or heatmap, got {self.head!r}")
         if self.class_weights not in ("none", "inverse_sqrt"):
             raise InputError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
+        if self.precision not in ("auto", "fp32", "bf16"):
+            raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if not 0.0 <= self.roi_share <= 1.0:
             raise InputError(f"roi_share must be in [0, 1], got {self.roi_share}")
         h, w = self.input_size

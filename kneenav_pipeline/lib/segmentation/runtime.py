@@ -1,11 +1,20 @@
-"""Inference runtimes for a trained network on the CPU: eager PyTorch, or ONNX Runtime.
+"""Inference runtimes for a trained network on the CPU: eager PyTorch, ONNX Runtime, or bfloat16.
 
-``kneenav bench segmentation`` measures them side by side at equal output (the share of pixels
-whose class differs from eager's). ONNX Runtime runs the network exported once per process and
-input size (TorchScript-based ``torch.onnx.export``, opset 17, a dynamic batch axis) with its
-graph optimizations; it is the default on the CPU (``auto``) where it is installed, eager PyTorch
-on a GPU. The wrapper keeps the model's ``head`` and ``probabilities`` (applied in torch to the
-logits ONNX Runtime returns), so that callers see a model.
+``kneenav bench segmentation-speed`` measures them side by side at equal output (the share of
+pixels whose class differs from eager float32's, on a trained model and real frames where a data
+root has them).
+
+- ``onnxruntime``: the network exported once per process and input size (TorchScript-based
+  ``torch.onnx.export``, opset 17, a dynamic batch axis), run with ONNX Runtime's graph
+  optimizations.
+- ``bf16``: a channels-last bfloat16 copy of the network in PyTorch, which oneDNN runs on the
+  CPU's own bfloat16 units (AVX512-BF16, AMX). Without them bfloat16 is emulated and slower than
+  float32, so ``auto`` takes it only where :func:`cpu_has_native_bf16`.
+- ``auto``: ``bf16`` on a CPU with native bfloat16, else ONNX Runtime where it is installed, else
+  eager; eager PyTorch on a GPU.
+
+The wrappers keep the model's ``head`` and ``probabilities`` (applied in float32 to the logits),
+so that callers see a model.
 """
 
 from __future__ import annotations
@@ -14,7 +23,54 @@ import io
 
 import numpy as np
 
-RUNTIMES = ("auto", "eager", "onnxruntime")
+RUNTIMES = ("auto", "eager", "onnxruntime", "bf16")
+
+
+def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
+    """True when the CPU computes in bfloat16 itself (the ``avx512_bf16`` or ``amx_bf16`` flag of
+    ``/proc/cpuinfo``; False where that file is absent)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return False
+    flags = set()
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[-1].split())
+    return bool(flags & {"avx512_bf16", "amx_bf16"})
+
+
+class Bf16Model:
+    """``model`` as a channels-last bfloat16 copy: called on an (N,3,H,W) float tensor it returns the
+    (N,C,H,W) logits in float32. The copy is the model's weights rounded to bfloat16 (8 bits of
+    mantissa): probabilities move by about 1e-2, and the class of a pixel changes only where two
+    classes were within that of each other (measured in ``bench segmentation-speed``)."""
+
+    def __init__(self, model):
+        import copy
+
+        import torch
+
+        self.model = model
+        self.head = getattr(model, "head", "softmax")
+        self.bf16 = copy.deepcopy(model).eval().to(memory_format=torch.channels_last).to(torch.bfloat16)
+
+    def __call__(self, x):
+        import torch
+
+        with torch.inference_mode():
+            return self.bf16(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
+
+    def probabilities(self, logits):
+        return self.model.probabilities(logits)
+
+    def parameters(self):
+        return self.model.parameters()
+
+    def eval(self):
+        return self
 
 
 class OnnxModel:
@@ -57,29 +113,39 @@ class OnnxModel:
         return self
 
 
-def inference_model(model, input_size: tuple[int, int], runtime: str = "auto"):
-    """The model to run inference with: ``model`` itself (``eager``, or ``auto`` on a GPU or
-    without onnxruntime) or its :class:`OnnxModel` (``onnxruntime``, or ``auto`` on the CPU),
-    built once per model and input size and kept on the model."""
+def resolve_runtime(runtime: str, on_cpu: bool, native_bf16: bool | None = None) -> str:
+    """The runtime ``auto`` stands for (module docstring); other names are checked and returned."""
     if runtime not in RUNTIMES:
         raise ValueError(f"inference runtime {runtime!r}: expected one of {', '.join(RUNTIMES)}")
-    if runtime == "eager" or isinstance(model, OnnxModel):
+    if runtime != "auto":
+        return runtime
+    if not on_cpu:
+        return "eager"
+    if cpu_has_native_bf16() if native_bf16 is None else native_bf16:
+        return "bf16"
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return "eager"
+    return "onnxruntime"
+
+
+def inference_model(model, input_size: tuple[int, int], runtime: str = "auto"):
+    """The model to run inference with: ``model`` itself (``eager``), its :class:`OnnxModel`
+    (``onnxruntime``) or its :class:`Bf16Model` (``bf16``); ``auto`` as :func:`resolve_runtime`
+    picks. Wrappers are built once per model, weights and input size and kept on the model."""
+    if isinstance(model, (OnnxModel, Bf16Model)):
         return model
     on_cpu = next(model.parameters()).device.type == "cpu"
-    if runtime == "auto":
-        try:
-            import onnxruntime  # noqa: F401
-        except ImportError:
-            return model
-        if not on_cpu:
-            return model
-    elif not on_cpu:
-        raise ValueError("the onnxruntime runtime runs on the CPU; the model is on "
-                         f"{next(model.parameters()).device}")
-    # keyed by the weights' in-place update counters too: a model trained further is exported again
-    key = (tuple(input_size), tuple(p._version for p in model.parameters()))
-    cache = model.__dict__.setdefault("_kneenav_onnx", {})
+    runtime = resolve_runtime(runtime, on_cpu)
+    if runtime == "eager":
+        return model
+    if not on_cpu:
+        raise ValueError(f"the {runtime} runtime runs on the CPU; the model is on {next(model.parameters()).device}")
+    # keyed by the weights' in-place update counters too: a model trained further is wrapped again
+    key = (runtime, tuple(input_size), tuple(p._version for p in model.parameters()))
+    cache = model.__dict__.setdefault("_kneenav_runtime", {})
     if key not in cache:
         cache.clear()
-        cache[key] = OnnxModel(model, input_size)
+        cache[key] = OnnxModel(model, input_size) if runtime == "onnxruntime" else Bf16Model(model)
     return cache[key]

@@ -240,13 +240,31 @@ def build_model(cfg: TrainConfig, vgg11_weights: str | None = None, init_weights
     return model
 
 
+def training_precision(precision: str, device_type: str, native_bf16: bool | None = None) -> str:
+    """The arithmetic a training runs in: ``precision`` unless ``auto``; ``auto`` is ``bf16`` on a
+    CPU with native bfloat16 (``runtime.cpu_has_native_bf16``: AVX512-BF16 or AMX, where mixed
+    precision trained UNet11 2.7x faster at 96x128 and 4.8x at 256x320 than float32, batch 8), else
+    ``fp32`` (on a GPU too: bfloat16 there is not measured yet)."""
+    if precision != "auto":
+        return precision
+    if device_type != "cpu":
+        return "fp32"
+    from .runtime import cpu_has_native_bf16
+
+    return "bf16" if (cpu_has_native_bf16() if native_bf16 is None else native_bf16) else "fp32"
+
+
 def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | None = None,
                 vgg11_weights: str | None = None, init_weights: str | None = None, device: str = "auto",
                 log=print) -> TrainResult:
     """Train a UNet11 on ``train``; evaluate on ``val`` after each epoch when given.
 
-    ``log(str)`` receives per-step progress and per-epoch metrics.
+    ``log(str)`` receives per-step progress and per-epoch metrics. In ``bf16`` precision
+    (:func:`training_precision`) the forward pass runs under bfloat16 autocast on channels-last
+    tensors; the weights, the optimizer and the loss stay float32.
     """
+    import contextlib
+
     import torch
 
     if not train:
@@ -257,6 +275,10 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
     if cfg.freeze_encoder and not vgg11_weights:
         log("warning: freeze_encoder with no vgg11_weights keeps a randomly initialised encoder frozen")
     model = build_model(cfg, vgg11_weights, init_weights).to(dev)
+    precision = training_precision(cfg.precision, torch.device(dev).type)
+    if precision == "bf16":
+        model = model.to(memory_format=torch.channels_last)
+    log(f"training in {precision}")
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate)
     ds = TrainingDataset(train, cfg, augment=cfg.augment)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -270,7 +292,12 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
         for step, (x, y) in enumerate(loader):
             x, y = x.to(dev), y.to(dev)
             opt.zero_grad(set_to_none=True)
-            loss = _loss(model(x), y, cfg)
+            if precision == "bf16":
+                x = x.contiguous(memory_format=torch.channels_last)
+            with (torch.autocast(torch.device(dev).type, dtype=torch.bfloat16) if precision == "bf16"
+                  else contextlib.nullcontext()):
+                logits = model(x)
+            loss = _loss(logits.float(), y, cfg)
             loss.backward()
             opt.step()
             losses.append(float(loss.detach()))
@@ -281,6 +308,8 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
         log("epoch " + " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in entry.items()))
         result.history.append(entry)
     result.seconds = time.perf_counter() - t_start
+    if precision == "bf16":
+        result.model = model.to(memory_format=torch.contiguous_format)
     return result
 
 
