@@ -4,7 +4,10 @@ For each mask source (oracle: the ground truth's visible masks; model: the UNet1
 synthetic composites of the dataset's models over real photographs) and each method (the
 project's ``register``; Open3D FPFH + RANSAC + ICP on the same masks): poses on every image that
 has depth, written as BOP CSV under benchmarks/bop/ and scored by ``kneenav bop-eval``'s code.
-AR is deterministic (seeded); time per image is the median over ``repeats`` runs with its range.
+AR is deterministic (seeded); time per image is the median over ``repeats`` runs with its range,
+and the CSV is that median run's, so its ``time`` column is the table's time. The CSVs are named
+as BOP's toolkit reads them (``METHOD_DATASET-SPLIT.csv``: ``kneenav-oracle_lmo-test.csv``), and
+every run estimates the dataset's BOP19 targets (``test_targets_bop19.json``).
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     from kneenav_pipeline.lib.bop.estimate import load_models
     from kneenav_pipeline.lib.bop.evaluate import evaluate
     from kneenav_pipeline.lib.bop.pipeline import run_bop
-    from kneenav_pipeline.lib.bop.results import write_results_csv
+    from kneenav_pipeline.lib.bop.results import result_file_name, write_results_csv
     from kneenav_pipeline.lib.errors import InputError
 
     dataset = Path(data) if data else LMO
@@ -40,6 +43,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
         raise InputError(f"BOP dataset {dataset} is absent (../shared/data/bop/lmo_sample/lmo or --data)")
     ds = BopDataset(dataset)
     models = load_models(ds, sorted(ds.objects))     # meshes and raycasters once, for every run and score
+    targets = ds.targets()
     out_dir = REPO / "benchmarks" / "bop"
     out_dir.mkdir(exist_ok=True)
     model_dir = out_dir / "masknet"          # trained once, then loaded (delete it to retrain)
@@ -48,25 +52,33 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     mask_iou = None
     for masks in ("oracle", "model"):
         for method in ("kneenav", "fpfh-ransac"):
-            times = []
+            times, runs = [], []
             for rep in range(max(1, repeats)):
-                ests, quality = run_bop(dataset, masks, method, model_dir=model_dir, models=models, log=progress)
-                times.append(float(np.mean([e.time_s for e in ests])) if ests else float("nan"))
+                ests, quality = run_bop(dataset, masks, method, model_dir=model_dir, models=models, targets=targets,
+                                        log=progress)
+                per_image = {(e.scene_id, e.im_id): e.time_s for e in ests}
+                times.append(float(np.mean(list(per_image.values()))) if per_image else float("nan"))
+                runs.append(ests)
                 progress(f"{masks} masks, {method}, repeat {rep + 1}: {times[-1]:.1f} s/image")
             if masks == "model":
                 mask_iou = quality
-            csv = write_results_csv(out_dir / f"lmo_{masks}_{method}.csv", ests)
+            # the CSV of the median run (the lower middle of an even count): its time column is the table's
+            ests = runs[int(np.argsort(times)[(len(times) - 1) // 2])]
+            for old in out_dir.glob(f"lmo_{masks}_{method}.csv"):
+                old.unlink()                   # the name BOP's toolkit misread (method "lmo")
+            csv = write_results_csv(out_dir / result_file_name(f"{method}-{masks}", dataset.resolve().name), ests)
             s = evaluate(ds, ests, models=models)
             t = pd.Series(times)
             rows.append({"masks": masks, "method": method, "AR": s.ar, "AR_VSD": s.ar_vsd, "AR_MSSD": s.ar_mssd,
                          "AR_MSPD": s.ar_mspd, "targets": s.targets,
-                         "s/image, median (range)": f"{t.median():.1f} ({t.min():.1f}-{t.max():.1f})",
+                         "s/image, median run (range)": f"{t.iloc[int(np.argsort(times)[(len(times) - 1) // 2])]:.1f} "
+                                                    f"({t.min():.1f}-{t.max():.1f})",
                          "results": f"`benchmarks/bop/{csv.name}`"})
             for o in s.per_object:
                 per_object.append({"masks": masks, "method": method, **o})
     seconds_all = time.perf_counter() - t_train
     table = pd.DataFrame(rows)
-    anchors = pd.DataFrame([{"masks": "-", "method": name, "AR": ar, "s/image, median (range)": t}
+    anchors = pd.DataFrame([{"masks": "-", "method": name, "AR": ar, "s/image, median run (range)": t}
                             for name, ar, t in ANCHORS])
     po = pd.DataFrame(per_object).pivot_table(index="obj_id", columns=["masks", "method"], values="AR_MSSD")
     po.columns = [f"AR_MSSD {m}/{k}" for m, k in po.columns]

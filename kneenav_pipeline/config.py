@@ -273,6 +273,9 @@ class LandmarkParams(_Params):
 
 class ReportParams(_Params):
     contact_sheet_frames: int = Field(12, ge=1)
+    view_3d_frame: int | None = Field(None, ge=0, description="the frame of each bone's first interactive 3D view "
+                                      "(default: its accepted registration with the highest inlier ratio); the "
+                                      "second is the median-RMSE frame")
 
 
 STAGES: dict[str, type[_Params]] = {

@@ -13,12 +13,12 @@ import os
 from dagster import Definitions, in_process_executor
 
 from .lib.layout import resolve_data_root
-from .defs import automation, ingest, landmarks, registration, report, segmentation
+from .defs import automation, export, ingest, landmarks, registration, report, segmentation
 from .defs.deployment import cluster_executor, deployment, local_executor
 from .defs.io_manager import ParquetIOManager
 from .defs.resources import ComputeDeviceResource, DataLayoutResource, FFmpegResource, ParamsResource
 
-STAGE_MODULES = [ingest, segmentation, registration, landmarks, report]
+STAGE_MODULES = [ingest, segmentation, registration, landmarks, report, export]
 
 
 def build_resources(data_root: str | None = None, preset: str | None = None) -> dict:

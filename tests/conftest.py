@@ -62,7 +62,7 @@ def dagster_instance(layout, monkeypatch):
 
 EVERY_ASSET = "recording,frames,marker_poses,inpainted_frames,propagated_labels,segmentation_search," \
     "segmentation_model,bone_masks,bone_point_clouds,bone_registrations,registration_evaluation," \
-    "landmark_labels,landmark_model,landmark_predictions,session_report"
+    "landmark_labels,landmark_model,landmark_predictions,session_report,slicer_export"
 
 
 def kneenav_env(**extra) -> dict:

@@ -1,5 +1,5 @@
 """The ``kneenav`` command's parser and dispatch (the verbs live in :mod:`.verbs`, :mod:`.bench`,
-:mod:`.bop`, :mod:`.sensor`, :mod:`.demo`, :mod:`.predict`). Thin by design.
+:mod:`.bop`, :mod:`.sensor`, :mod:`.demo`, :mod:`.predict`, :mod:`.export`). Thin by design.
 
 Bad input prints one line (``kneenav: error: ...``) and exits 2; ``--debug`` shows tracebacks.
 """
@@ -16,6 +16,8 @@ from . import verbs
 from .bench import BENCHES, cmd_bench
 from .bop import add_parsers as add_bop_parsers
 from .bop import cmd_bop, cmd_bop_eval
+from .export import add_parsers as add_export_parsers
+from .export import cmd_export
 from .predict import add_parsers as add_predict_parsers
 from .predict import cmd_predict
 from .sensor import add_parsers as add_sensor_parsers
@@ -113,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_predict_parsers(sub, common)
     add_bop_parsers(sub, common)
+    add_export_parsers(sub, common)
 
     p = sub.add_parser("config", parents=[common], help="validate assets_config/*.yaml")
     p.add_argument("config_verb", choices=["validate"])
@@ -129,7 +132,7 @@ def cmd_demo(args) -> int:
 VERBS = {"sensor-quality": cmd_sensor_quality, "bop": cmd_bop, "bop-eval": cmd_bop_eval, "demo": cmd_demo,
          "simulate": verbs.cmd_simulate, "sessions": verbs.cmd_sessions, "materialize": verbs.cmd_materialize,
          "ui": verbs.cmd_ui, "daemon": verbs.cmd_daemon, "bench": cmd_bench, "results": verbs.cmd_results,
-         "config": verbs.cmd_config, "predict": cmd_predict}
+         "config": verbs.cmd_config, "predict": cmd_predict, "export": cmd_export}
 
 
 def _one_line_warnings(show):

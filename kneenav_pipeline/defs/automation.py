@@ -17,11 +17,11 @@ from .resources import DataLayoutResource
 PER_SESSION_ASSETS = [
     "recording", "frames", "marker_poses", "inpainted_frames", "propagated_labels", "bone_masks",
     "bone_point_clouds", "bone_registrations", "registration_evaluation", "landmark_labels",
-    "landmark_predictions", "session_report",
+    "landmark_predictions", "session_report", "slicer_export",
 ]
 INGEST_ASSETS = ["recording", "frames", "marker_poses", "inpainted_frames"]
 INFERENCE_ASSETS = ["bone_masks", "bone_point_clouds", "bone_registrations", "registration_evaluation",
-                    "landmark_predictions", "session_report"]
+                    "landmark_predictions", "session_report", "slicer_export"]
 TRAINING_ASSETS = ["segmentation_search", "segmentation_model", "landmark_model"]
 
 session_job = define_asset_job(

@@ -25,6 +25,7 @@ class SessionReport:
     path: Path                                        # the HTML file
     figures: dict[str, Path] = field(default_factory=dict)
     markdown: str = ""                                # the key figures, for the Dagster UI
+    views_3d: int = 0                                 # interactive 3D views on the page
 
 
 def contact_sheet_png(images: list[tuple[str, np.ndarray]], path: Path, columns: int = 4, width: int = 320) -> Path:
@@ -63,8 +64,11 @@ def _recording_facts(rec) -> "pd.DataFrame":  # noqa: F821
     return rec[cols]
 
 
-def build_session_report(layout: DataLayout, session: str, *, contact_sheet_frames: int = 12) -> SessionReport:
-    """Write ``out/session_report/<session>/report.html`` (+ PNGs) and refresh the cohort index."""
+def build_session_report(layout: DataLayout, session: str, *, contact_sheet_frames: int = 12,
+                         view_3d_frame: int | None = None) -> SessionReport:
+    """Write ``out/session_report/<session>/report.html`` (+ PNGs) and refresh the cohort index.
+    The page's 3D views (:mod:`.report_3d`) load ``../plotly.min.js``, written once beside the
+    session folders."""
     import pandas as pd
 
     from .manifest import load_manifest
@@ -146,6 +150,13 @@ def build_session_report(layout: DataLayout, session: str, *, contact_sheet_fram
             body.append(_img(plot, "registration errors (marker protocol)"))
         for p in sorted((layout.asset_dir("bone_registrations", session) / "overlays").glob("*.png"))[:2]:
             body.append(_img(p, f"registered model, {p.stem}"))
+        from .report_3d import plotly_js, views_html
+
+        views, rep.views_3d = views_html(layout, session, view_3d_frame)
+        if rep.views_3d:
+            plotly_js(out.parent)
+        body += ["<h3>In 3D</h3><p>Drag to turn, scroll to zoom; the cloud's colour is its distance to the "
+                 "registered model; click a legend entry to hide it.</p>", views]
 
     preds = read_asset_table(layout, "landmark_predictions", session)
     body.append("<h2>Landmarks</h2>")
@@ -176,9 +187,12 @@ def build_session_report(layout: DataLayout, session: str, *, contact_sheet_fram
     md.append("Model versions: " + (", ".join(f"{k} `{v}`" for k, v in versions.items()) or "none"))
     title = f"KneeNav session {session}"
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>{title}</title><style>"
-            "body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
-            "td,th{padding:2px 8px;border-bottom:1px solid #ddd;text-align:right}img{max-width:100%}"
-            "figure{margin:1em 0}</style></head><body>"
+            "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 8px}"
+            # wide tables scroll inside themselves instead of widening the page; long cells wrap
+            "table{border-collapse:collapse;display:block;max-width:100%;overflow-x:auto}"
+            "td,th{padding:2px 8px;border-bottom:1px solid #ddd;text-align:right;overflow-wrap:anywhere;"
+            "max-width:22em}img{max-width:100%}figure{margin:1em 0}</style>"
+            + ("<script src='../plotly.min.js' charset='utf-8'></script>" if rep.views_3d else "") + "</head><body>"
             f"<h1>{title}</h1><p>subject {html.escape(m.subject)}, {m.knee_side} knee, sex {m.sex}, sensor "
             f"{html.escape(m.sensor)}, role {m.role}; generated {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}"
             f"</p>{''.join(body)}<p><a href='../index.html'>all sessions</a></p></body></html>")

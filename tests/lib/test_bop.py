@@ -12,7 +12,8 @@ import pytest
 
 from kneenav_pipeline.lib.bop import metrics as M
 from kneenav_pipeline.lib.bop.dataset import BopDataset, pose_matrix, symmetry_transforms
-from kneenav_pipeline.lib.bop.results import Estimate, read_results_csv, write_results_csv
+from kneenav_pipeline.lib.bop.results import (Estimate, parse_result_name, read_results_csv, result_file_name,
+                                              write_results_csv)
 from kneenav_pipeline.lib.camera import Intrinsics
 from kneenav_pipeline.lib.camera import make_T as _T
 from kneenav_pipeline.lib.camera import rotation_about as _rot
@@ -183,9 +184,10 @@ def test_kneenav_bop_oracle_then_bop_eval(box_dataset, tmp_path, capsys):
     from kneenav_pipeline.cli import main
 
     root, poses = box_dataset
-    out = tmp_path / "res.csv"
-    assert main(["bop", "--dataset", str(root), "--masks", "oracle", "--out", str(out)]) == 0
+    assert main(["bop", "--dataset", str(root), "--masks", "oracle", "--out", str(tmp_path)]) == 0
     printed = capsys.readouterr().out
+    out = tmp_path / "kneenav-oracle_boxes-test.csv"           # named as BOP's toolkit reads it
+    assert parse_result_name(out.name) == ("kneenav-oracle", "boxes", "test") and f"wrote {out}" in printed
     ests = {e.obj_id: e for e in read_results_csv(out)}
     assert sorted(ests) == [1, 2]
     ds = BopDataset(root)
@@ -235,16 +237,46 @@ def test_kneenav_bop_model_masks_trains_once_then_loads(box_dataset, tmp_path, c
     rng = np.random.default_rng(0)
     for k in range(3):
         cv2.imwrite(str(bgs / f"{k}.png"), cv2.GaussianBlur(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), (0, 0), 3))
-    args = ["bop", "--dataset", str(root), "--masks", "model", "--out", str(tmp_path / "m.csv"), "--train-images", "6",
+    args = ["bop", "--dataset", str(root), "--masks", "model", "--out", str(tmp_path / "m_boxes-test.csv"),
+            "--train-images", "6",
             "--epochs", "1", "--input-size", "64", "96", "--backgrounds", str(bgs)]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "training the mask network" in out and "mask IoU against the oracle masks" in out
-    net, cfg, meta = load_checkpoint(tmp_path / "m.masknet")
+    net, cfg, meta = load_checkpoint(tmp_path / "m_boxes-test.masknet")
     assert meta["obj_ids"] == [1, 2] and cfg.num_classes == 3 and meta["synthetic_images"] == 6
     assert main(args) == 0                                  # the second run loads it
     assert "training the mask network" not in capsys.readouterr().out
-    assert read_results_csv(tmp_path / "m.csv") is not None
+    assert read_results_csv(tmp_path / "m_boxes-test.csv") is not None
+
+
+def test_result_names_follow_the_bop_toolkit_and_targets_choose_the_work(box_dataset, tmp_path, capsys):
+    from kneenav_pipeline.cli import main
+
+    assert result_file_name("kneenav-oracle", "lmo") == "kneenav-oracle_lmo-test.csv"
+    assert parse_result_name("kneenav-oracle_lmo-test.csv") == ("kneenav-oracle", "lmo", "test")
+    # the old name: BOP's toolkit read it as method "lmo", dataset "oracle" and no split
+    with pytest.raises(InputError, match="method 'lmo'"):
+        parse_result_name("lmo_oracle_kneenav.csv")
+    with pytest.raises(ValueError, match="underscore"):
+        result_file_name("kneenav_oracle", "lmo")
+    with pytest.raises(InputError, match="METHOD_DATASET-SPLIT"):
+        parse_result_name("results.csv")
+    root, _ = box_dataset
+    assert main(["bop", "--dataset", str(root), "--masks", "oracle", "--out", str(tmp_path / "res.csv")]) == 2
+    assert "METHOD_DATASET-SPLIT" in capsys.readouterr().err
+    # a targets file with object 2 only: object 1 is not estimated
+    only = tmp_path / "targets_obj2.json"
+    only.write_text(json.dumps([{"scene_id": 1, "im_id": 7, "obj_id": 2, "inst_count": 1}]))
+    assert main(["bop", "--dataset", str(root), "--masks", "oracle", "--out", str(tmp_path),
+                 "--targets-file", str(only)]) == 0
+    assert [e.obj_id for e in read_results_csv(tmp_path / "kneenav-oracle_boxes-test.csv")] == [2]
+    capsys.readouterr()
+    none = tmp_path / "targets_elsewhere.json"
+    none.write_text(json.dumps([{"scene_id": 9, "im_id": 1, "obj_id": 2, "inst_count": 1}]))
+    assert main(["bop", "--dataset", str(root), "--masks", "oracle", "--out", str(tmp_path),
+                 "--targets-file", str(none)]) == 2
+    assert "none of the 1 targeted images" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not LMO.is_dir(), reason="../shared/data/bop/lmo_sample is absent")

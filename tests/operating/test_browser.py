@@ -118,3 +118,42 @@ def test_ui_shows_assets_and_sessions_and_runs_ingest_from_the_browser(ci_cohort
         page.get_by_role("link", name=SESSION).first.click()
         page.get_by_role("heading", name="Landmarks").wait_for()
         browser.close()
+
+
+def test_the_reports_3d_view_renders_offline_without_console_errors(ci_cohort_materialized, artifacts_dir):
+    """The session report's plotly views in headless Chromium from file://: a WebGL canvas that drew
+    something, nothing fetched but the page's own files, no console error, and no table wider than
+    a 1280 px window."""
+    playwright = pytest.importorskip("playwright.sync_api")
+    import numpy as np
+    from PIL import Image
+
+    report = ci_cohort_materialized / "out" / "session_report" / SESSION / "report.html"
+    assert (report.parent.parent / "plotly.min.js").is_file()          # shipped once, beside the reports
+    assert "cdn" not in report.read_text().lower()
+    shots = artifacts_dir / "browser"
+    shots.mkdir(parents=True, exist_ok=True)
+    with playwright.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        errors, fetched = [], []
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.on("request", lambda r: fetched.append(r.url))
+        page.goto(report.as_uri())
+        page.locator(".js-plotly-plot canvas").first.wait_for(timeout=60_000)
+        page.wait_for_timeout(1500)                                     # let WebGL draw
+        views = page.locator(".js-plotly-plot")
+        assert views.count() >= 1
+        sizes = page.locator(".js-plotly-plot canvas").evaluate_all("cs => cs.map(c => c.width * c.height)")
+        assert max(sizes) > 0
+        first = views.first
+        first.scroll_into_view_if_needed()
+        first.screenshot(path=str(shots / "8_report_3d_view.png"))
+        pixels = np.asarray(Image.open(shots / "8_report_3d_view.png").convert("L"), float)
+        assert pixels.std() > 10                                        # a drawn scene, not a blank box
+        width = page.evaluate("() => document.documentElement.scrollWidth")
+        browser.close()
+    assert not errors, errors
+    assert all(u.startswith(("file://", "data:")) for u in fetched), [u for u in fetched if not u.startswith("file")]
+    assert width <= 1280, f"the report is {width} px wide in a 1280 px window"

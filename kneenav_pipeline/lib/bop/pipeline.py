@@ -97,9 +97,11 @@ def model_masks(img: BopImage, model, cfg, obj_ids: list[int]) -> tuple[dict[int
 def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_dir: Path | None = None,
             train_images: int = 400, epochs: int = 8, input_size=(192, 256),
             backgrounds: Path = DEFAULT_BACKGROUNDS, models: dict[int, ObjectModel] | None = None,
-            log=print) -> tuple[list[Estimate], dict]:
+            targets: list[dict] | None = None, log=print) -> tuple[list[Estimate], dict]:
     """Estimate poses on every depth image of ``dataset``; returns (estimates, mask quality).
-    ``models``: the dataset's objects already loaded (:func:`.estimate.load_models`), else loaded here."""
+    ``models``: the dataset's objects already loaded (:func:`.estimate.load_models`), else loaded here.
+    ``targets``: BOP targets (``BopDataset.targets``: {scene_id, im_id, obj_id, inst_count}) to
+    estimate, and only those; None: every annotated object of every image with depth."""
     from ..segmentation.train import load_checkpoint
 
     if masks not in ("oracle", "model"):
@@ -108,6 +110,14 @@ def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_d
     images = depth_images(ds)
     if not images:
         raise InputError(f"BOP dataset {ds.root}: no annotated image has a depth image")
+    wanted = None
+    if targets is not None:
+        wanted = {}
+        for t in targets:
+            wanted.setdefault((int(t["scene_id"]), int(t["im_id"])), set()).add(int(t["obj_id"]))
+        images = [im for im in images if (im.scene_id, im.im_id) in wanted]
+        if not images:
+            raise InputError(f"BOP dataset {ds.root}: none of the {len(wanted)} targeted images has a depth image")
     models = models or load_models(ds, sorted(ds.objects))
     net = cfg = None
     if masks == "model":
@@ -132,6 +142,10 @@ def run_bop(dataset: str | Path, masks: str, method: str = "kneenav", *, model_d
             use = oracle
         else:
             use, extra = model_masks(img, net, cfg, sorted(models))
+        if wanted is not None:          # the targets' objects only
+            keep = wanted[(img.scene_id, img.im_id)]
+            oracle = {o: m for o, m in oracle.items() if o in keep}
+            use = {o: m for o, m in use.items() if o in keep}
         for oid, m in oracle.items():
             pm = use.get(oid)
             inter = float((m & pm).sum()) if pm is not None else 0.0

@@ -2,7 +2,12 @@
 
 Header ``scene_id,im_id,obj_id,score,R,t,time``; ``R`` is the model-to-camera rotation as 9
 space-separated numbers (row-major), ``t`` the translation as 3 (mm), ``time`` the seconds the
-method spent on the whole image (the same on every row of an image; -1 when unknown).
+method spent on the whole image in the run that produced the row (the same on every row of an
+image; -1 when unknown).
+
+File name: BOP's toolkit reads ``METHOD_DATASET-SPLIT.csv`` (``kneenav-oracle_lmo-test.csv``):
+the method is everything before the first underscore, so a method name has none
+(:func:`result_file_name`, :func:`parse_result_name`).
 """
 
 from __future__ import annotations
@@ -26,6 +31,29 @@ class Estimate:
     score: float
     T_cam_model: np.ndarray      # 4x4, mm
     time_s: float = -1.0
+
+
+def result_file_name(method: str, dataset: str, split: str = "test") -> str:
+    """``METHOD_DATASET-SPLIT.csv`` as BOP's toolkit parses it; ValueError on a name it would misread."""
+    for what, value in (("method", method), ("dataset", dataset), ("split", split)):
+        if not value or "_" in value:
+            raise ValueError(f"BOP {what} name {value!r}: must be non-empty and hold no underscore")
+    if "-" in dataset:
+        raise ValueError(f"BOP dataset name {dataset!r}: a hyphen would be read as the split")
+    return f"{method}_{dataset}-{split}.csv"
+
+
+def parse_result_name(name: str) -> tuple[str, str, str]:
+    """(method, dataset, split) of a results file name, read the way BOP's toolkit reads it
+    (``scripts/eval_bop19_pose.py``: the name's ``_``-separated fields, the method first, then
+    ``DATASET-SPLIT``); InputError where the toolkit would find no split."""
+    stem = Path(name).name
+    fields = stem[:-4].split("_") if stem.endswith(".csv") else []
+    info = fields[1].split("-") if len(fields) > 1 else []
+    if len(info) < 2 or not all([fields[0], info[0], info[1]]):
+        raise InputError(f"{name}: BOP results are named METHOD_DATASET-SPLIT.csv "
+                         f"(BOP's toolkit would read method {fields[0] if fields else stem!r} and no split)")
+    return fields[0], info[0], info[1]
 
 
 def write_results_csv(path: str | Path, estimates: list[Estimate]) -> Path:

@@ -51,13 +51,7 @@ class PreparedModel:
 
     def surface_distance_mm(self, T_scene_model: np.ndarray, scene_points_mm: np.ndarray) -> np.ndarray:
         """(N,) exact distance (mm) of each scene point (camera frame) to the posed mesh surface."""
-        import open3d as o3d
-
-        inv = np.linalg.inv(T_scene_model)
-        local = np.asarray(scene_points_mm, float) @ inv[:3, :3].T + inv[:3, 3]
-        if not len(local):
-            return np.zeros(0)
-        return self.raycaster.compute_distance(o3d.core.Tensor(local.astype(np.float32))).numpy().astype(float)
+        return surface_distance_mm(self.raycaster, T_scene_model, scene_points_mm)
 
     def inlier_stats(self, T_scene_model: np.ndarray, scene_points_mm: np.ndarray,
                      threshold_mm: float) -> tuple[float, float]:
@@ -93,6 +87,18 @@ def sample_surface(mesh, spacing_mm: float, seed: int) -> tuple[np.ndarray, np.n
     _, first = np.unique(cell, axis=0, return_index=True)
     first = np.sort(first)
     return np.asarray(pts, float)[first], np.asarray(mesh.face_normals[faces[first]], float)
+
+
+def surface_distance_mm(raycaster, T_scene_model: np.ndarray, scene_points_mm: np.ndarray) -> np.ndarray:
+    """(N,) exact distance (mm) of each scene point (camera frame) to the surface of the mesh of
+    ``raycaster`` (:func:`mesh_raycaster`) posed by ``T_scene_model``."""
+    import open3d as o3d
+
+    inv = np.linalg.inv(T_scene_model)
+    local = np.asarray(scene_points_mm, float).reshape(-1, 3) @ inv[:3, :3].T + inv[:3, 3]
+    if not len(local):
+        return np.zeros(0)
+    return raycaster.compute_distance(o3d.core.Tensor(local.astype(np.float32))).numpy().astype(float)
 
 
 def mesh_raycaster(vertices: np.ndarray, faces: np.ndarray):

@@ -1,0 +1,118 @@
+"""The Slicer export of a materialized simulated session: the asset's folder, and the geometry as
+Slicer would use it (the cloud in the camera frame, moved by the exported ITK transform, lands on
+the exported model), read back only with VTK's and SimpleITK's readers."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kneenav_pipeline.lib.errors import InputError
+from kneenav_pipeline.lib.layout import DataLayout
+from kneenav_pipeline.lib.slicer_session import choose_frames, export_session
+from tests.conftest import copy_root
+
+SESSION = "s03"
+SCHEMA = Path(__file__).resolve().parents[1] / "data" / "slicer" / "markups-schema-v1.0.0-constraints.json"
+
+
+def _polydata(path: Path):
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    r = vtk.vtkPolyDataReader()
+    r.SetFileName(str(path))
+    r.Update()
+    pd_ = r.GetOutput()
+    pts = vtk_to_numpy(pd_.GetPoints().GetData()).astype(float)
+    polys = vtk_to_numpy(pd_.GetPolys().GetData()).reshape(-1, 4)[:, 1:] if pd_.GetNumberOfPolys() else None
+    return pts, polys
+
+
+def _cloud_to_model_mm(folder: Path, frame: int, bone: str) -> np.ndarray:
+    """Distances (mm, LPS as the files hold it) of the exported cloud, moved by the exported
+    transform as ITK applies it (camera -> model), to the exported model's surface."""
+    import open3d as o3d
+    import SimpleITK as sitk
+
+    verts, faces = _polydata(folder / "models" / f"{bone}.vtk")
+    cloud, _ = _polydata(folder / "frames" / f"{frame:06d}" / f"{bone}_cloud.vtk")
+    tx = sitk.ReadTransform(str(folder / "frames" / f"{frame:06d}" / f"{bone}_T_cam_model.tfm"))
+    moved = np.array([tx.TransformPoint(p.tolist()) for p in cloud])
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    return scene.compute_distance(o3d.core.Tensor(moved.astype(np.float32))).numpy()
+
+
+def test_the_exported_cloud_moved_by_the_exported_transform_lands_on_the_model(ci_cohort_materialized, tmp_path):
+    import jsonschema
+
+    from kneenav_pipeline.lib.landmarks.stages import simulator_truth
+
+    root = copy_root(ci_cohort_materialized, tmp_path / "data")
+    layout = DataLayout(root)
+    # the asset made its folder in the cohort run (frames that passed the success test), with a README
+    asset_dir = layout.asset_dir("slicer_export", SESSION)
+    assert (asset_dir / "README.txt").is_file() and "resampling direction" in (asset_dir / "README.txt").read_text()
+    assert {p.name for p in (asset_dir / "models").iterdir()} == {"femur.vtk", "tibia.vtk"}
+    # the geometry alone, free of the registration's own error: every pose set to the simulator's truth
+    regs_path = layout.table_path("bone_registrations", SESSION)
+    regs = pd.read_parquet(regs_path)
+    frames = pd.read_parquet(layout.table_path("frames", SESSION))
+    number = dict(zip(frames["frame_index"].astype(int), frames["color_frame_number"].astype(int)))
+    truth = simulator_truth(layout, SESSION)
+    regs["T_cam_model"] = [truth[number[int(r.frame_index)]][0][r.bone].reshape(-1).tolist()
+                           for r in regs.itertuples()]
+    regs["success"] = True
+    regs.to_parquet(regs_path)
+    out = tmp_path / "slicer"
+    res = export_session(layout, SESSION, out, frames="all", log=lambda m: None)
+    assert res.frames == sorted(set(regs["frame_index"].astype(int)))
+    medians = {}
+    for fi in res.frames:
+        for bone in ("femur", "tibia"):
+            if (out / "frames" / f"{fi:06d}" / f"{bone}_cloud.vtk").is_file():
+                medians.setdefault(bone, []).append(float(np.median(_cloud_to_model_mm(out, fi, bone))))
+    assert medians.get("femur"), "no femur cloud exported"
+    for bone, m in medians.items():
+        assert np.median(m) < 1.0, (bone, m)            # the issue's test: under 1 mm on a simulated session
+    # the landmark files: every route that exists, valid, the reference in LPS
+    schema = json.loads(SCHEMA.read_text())
+    files = sorted(out.rglob("*.mrk.json"))
+    assert files
+    for f in files:
+        jsonschema.validate(json.loads(f.read_text()), schema)
+    camera = json.loads((out / "frames" / f"{res.frames[0]:06d}" / "femur_landmarks_camera.mrk.json").read_text())
+    names = {m["name"].split(" ")[1] for m in camera["markups"]}
+    assert {"reference", "geometric"} <= names
+    # with the true pose, the geometric route is the reference: the same points
+    ref = {m["name"]: m for m in camera["markups"] if " reference" in m["name"]}
+    for m in camera["markups"]:
+        if " geometric" in m["name"]:
+            twin = ref[m["name"].replace("geometric", "reference")]
+            assert np.allclose([c["position"] for c in m["controlPoints"]],
+                               [c["position"] for c in twin["controlPoints"]], atol=1e-6)
+
+
+def test_frame_choice_and_its_errors():
+    regs = pd.DataFrame({"frame_index": [0, 0, 1, 2], "bone": ["femur", "tibia", "femur", "femur"],
+                         "success": [False, True, False, True]})
+    assert choose_frames(regs, "all") == [0, 1, 2]
+    assert choose_frames(regs, "successful") == [0, 2]
+    assert choose_frames(regs, "2,0") == [0, 2]
+    with pytest.raises(InputError, match="frame\\(s\\) 7 not registered"):
+        choose_frames(regs, "0,7")
+    with pytest.raises(InputError, match="expected all, successful"):
+        choose_frames(regs, "first")
+
+
+def test_a_session_without_registrations_is_a_clear_error_and_keeps_the_old_export(tmp_path, layout, write_session):
+    write_session("s01")
+    old = tmp_path / "old_export"
+    old.mkdir()
+    (old / "README.txt").write_text("previous export")
+    with pytest.raises(InputError, match="no bone_registrations table"):
+        export_session(layout, "s01", old)
+    assert (old / "README.txt").read_text() == "previous export"
