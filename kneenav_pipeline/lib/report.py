@@ -55,13 +55,17 @@ def _img(path: Path, alt: str) -> str:
 
 
 def _df_html(df) -> str:
+    # spaces for underscores: a header can then wrap instead of widening its column
+    df = df.rename(columns=lambda c: str(c).replace("_", " "))
     return df.to_html(index=False, float_format=lambda v: f"{v:.3g}", border=0, na_rep="-")
 
 
 def _recording_facts(rec) -> "pd.DataFrame":  # noqa: F821
-    cols = [c for c in ("stream", "kind", "width", "height", "fps", "frames", "dropped_frames", "encoding",
+    """One row per fact, one column per stream: two streams' fourteen facts fit a page's width."""
+    cols = [c for c in ("kind", "width", "height", "fps", "frames", "dropped_frames", "encoding",
                         "distortion_model", "duration_s", "format", "truncated", "device", "serial") if c in rec]
-    return rec[cols]
+    facts = rec.set_index("stream")[cols].T if "stream" in rec else rec[cols].T
+    return facts.reset_index().rename(columns={"index": "fact"})
 
 
 def build_session_report(layout: DataLayout, session: str, *, contact_sheet_frames: int = 12,
@@ -190,7 +194,7 @@ def build_session_report(layout: DataLayout, session: str, *, contact_sheet_fram
             "body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 8px}"
             # wide tables scroll inside themselves instead of widening the page; long cells wrap
             "table{border-collapse:collapse;display:block;max-width:100%;overflow-x:auto}"
-            "td,th{padding:2px 8px;border-bottom:1px solid #ddd;text-align:right;overflow-wrap:anywhere;"
+            "td,th{padding:2px 8px;border-bottom:1px solid #ddd;text-align:right;overflow-wrap:break-word;"
             "max-width:22em}img{max-width:100%}figure{margin:1em 0}</style>"
             + ("<script src='../plotly.min.js' charset='utf-8'></script>" if rep.views_3d else "") + "</head><body>"
             f"<h1>{title}</h1><p>subject {html.escape(m.subject)}, {m.knee_side} knee, sex {m.sex}, sensor "

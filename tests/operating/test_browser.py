@@ -153,7 +153,9 @@ def test_the_reports_3d_view_renders_offline_without_console_errors(ci_cohort_ma
         pixels = np.asarray(Image.open(shots / "8_report_3d_view.png").convert("L"), float)
         assert pixels.std() > 10                                        # a drawn scene, not a blank box
         width = page.evaluate("() => document.documentElement.scrollWidth")
+        tables = page.evaluate("() => [...document.querySelectorAll('table')].map(t => t.scrollWidth - t.clientWidth)")
         browser.close()
     assert not errors, errors
     assert all(u.startswith(("file://", "data:")) for u in fetched), [u for u in fetched if not u.startswith("file")]
     assert width <= 1280, f"the report is {width} px wide in a 1280 px window"
+    assert tables and max(tables) <= 0, f"tables wider than the page by {tables} px"      # none even scrolls
