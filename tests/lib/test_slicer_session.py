@@ -57,19 +57,42 @@ def test_the_exported_cloud_moved_by_the_exported_transform_lands_on_the_model(c
     asset_dir = layout.asset_dir("slicer_export", SESSION)
     assert (asset_dir / "README.txt").is_file() and "resampling direction" in (asset_dir / "README.txt").read_text()
     assert {p.name for p in (asset_dir / "models").iterdir()} == {"femur.vtk", "tibia.vtk"}
-    # the geometry alone, free of the registration's own error: every pose set to the simulator's truth
-    regs_path = layout.table_path("bone_registrations", SESSION)
-    regs = pd.read_parquet(regs_path)
+    # the geometry alone, free of the segmentation's and the global search's errors: clouds from the
+    # simulator's true masks over the recorded depth, each pose the robust ICP from the true one (the
+    # true pose itself sits 1-9 mm off these clouds: the ci sensor's noise and the moving camera's
+    # depth-to-color delay shift them, which a converged registration absorbs)
+    from kneenav_pipeline.lib.mesh import load_preop_meshes
+    from kneenav_pipeline.lib.manifest import load_manifest
+    from kneenav_pipeline.lib.pointcloud import extract_bone_clouds
+    from kneenav_pipeline.lib.recording import recording_geometry
+    from kneenav_pipeline.lib.registration import refine
+    from kneenav_pipeline.lib.registration.model import prepare_model
+    from kneenav_pipeline.lib.registration.params import RegistrationParams
+    from kneenav_pipeline.lib.registration.session import read_ply_points
+
     frames = pd.read_parquet(layout.table_path("frames", SESSION))
     number = dict(zip(frames["frame_index"].astype(int), frames["color_frame_number"].astype(int)))
     truth = simulator_truth(layout, SESSION)
-    regs["T_cam_model"] = [truth[number[int(r.frame_index)]][0][r.bone].reshape(-1).tolist()
+    true_masks = pd.DataFrame({"frame_index": frames["frame_index"].astype(int),
+                               "mask_path": [str(truth[number[int(i)]][1]) for i in frames["frame_index"]]})
+    clouds_dir = layout.asset_dir("bone_point_clouds", SESSION)
+    depth, color, T_color_depth, scale = recording_geometry(pd.read_parquet(layout.table_path("recording", SESSION)))
+    clouds = extract_bone_clouds(layout.asset_dir("frames", SESSION), frames, "/", true_masks, depth, color,
+                                 T_color_depth, scale, clouds_dir / "truth", min_points=50)
+    clouds["path"] = ["truth/" + p if p else "" for p in clouds["path"]]
+    clouds.insert(0, "session", SESSION)
+    clouds.to_parquet(layout.table_path("bone_point_clouds", SESSION))
+    meshes = load_preop_meshes(load_manifest(layout.manifest_path(SESSION)), root)
+    prepared, prm = {b: prepare_model(m) for b, m in meshes.items()}, RegistrationParams()
+    regs = clouds.loc[clouds["path"] != "", ["frame_index", "bone", "path"]].copy()
+    regs["T_cam_model"] = [refine.icp(read_ply_points(clouds_dir / r.path)[0], prepared[r.bone],
+                                      truth[number[int(r.frame_index)]][0][r.bone], prm).reshape(-1).tolist()
                            for r in regs.itertuples()]
-    regs["success"] = True
-    regs.to_parquet(regs_path)
+    regs["success"], regs["reason"], regs["inlier_ratio"], regs["rmse_mm"] = True, "", 1.0, 0.0
+    regs.to_parquet(layout.table_path("bone_registrations", SESSION))
     out = tmp_path / "slicer"
     res = export_session(layout, SESSION, out, frames="all", log=lambda m: None)
-    assert res.frames == sorted(set(regs["frame_index"].astype(int)))
+    assert res.frames == sorted(set(regs["frame_index"].astype(int))) and res.frames
     medians = {}
     for fi in res.frames:
         for bone in ("femur", "tibia"):
@@ -87,13 +110,15 @@ def test_the_exported_cloud_moved_by_the_exported_transform_lands_on_the_model(c
     camera = json.loads((out / "frames" / f"{res.frames[0]:06d}" / "femur_landmarks_camera.mrk.json").read_text())
     names = {m["name"].split(" ")[1] for m in camera["markups"]}
     assert {"reference", "geometric"} <= names
-    # with the true pose, the geometric route is the reference: the same points
+    # the geometric route (posed by the exported registration) is within a few mm of the reference
+    # (posed by the truth), landmark by landmark
     ref = {m["name"]: m for m in camera["markups"] if " reference" in m["name"]}
     for m in camera["markups"]:
         if " geometric" in m["name"]:
             twin = ref[m["name"].replace("geometric", "reference")]
-            assert np.allclose([c["position"] for c in m["controlPoints"]],
-                               [c["position"] for c in twin["controlPoints"]], atol=1e-6)
+            gap = np.linalg.norm(np.subtract([c["position"] for c in m["controlPoints"]],
+                                             [c["position"] for c in twin["controlPoints"]]), axis=1)
+            assert gap.max() < 15.0, (m["name"], gap)
 
 
 def test_frame_choice_and_its_errors():

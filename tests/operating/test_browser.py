@@ -130,7 +130,9 @@ def test_the_reports_3d_view_renders_offline_without_console_errors(ci_cohort_ma
 
     report = ci_cohort_materialized / "out" / "session_report" / SESSION / "report.html"
     assert (report.parent.parent / "plotly.min.js").is_file()          # shipped once, beside the reports
-    assert "cdn" not in report.read_text().lower()
+    import re
+
+    assert not re.search(r"<script[^>]*src=['\"]?(https?:)?//", report.read_text())     # no script from the web
     shots = artifacts_dir / "browser"
     shots.mkdir(parents=True, exist_ok=True)
     with playwright.sync_playwright() as pw:
