@@ -53,7 +53,7 @@ def _is_package(path: Path) -> bool:
 
 def imports_of(path: Path) -> list[tuple[str, list[str], int]]:
     """(absolute module imported, names taken from it, line) for every import in the file."""
-    tree = ast.parse(path.read_text(), str(path))
+    tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
     me = module_name(path)
     pkg = me if _is_package(path) else me.rpartition(".")[0]
     out = []
@@ -156,7 +156,7 @@ def test_no_foreign_underscore_names():
     # and through a module object: ``from pkg import mod`` then ``mod._name``
     known = {module_name(p) for p in files}
     for p in files:
-        tree = ast.parse(p.read_text(), str(p))
+        tree = ast.parse(p.read_text(encoding="utf-8"), str(p))
         modules = {}
         for mod, names, _ in imports_of(p):
             for n in names:
@@ -177,5 +177,5 @@ def test_no_foreign_underscore_names():
 @pytest.mark.parametrize("top", [PKG, "benchmarks"])
 def test_no_module_over_400_lines(top):
     long = {str(p.relative_to(ROOT)): n for p in _sources(top)
-            if (n := len(p.read_text().splitlines())) > MAX_LINES}
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES}
     assert not long, long

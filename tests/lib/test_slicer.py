@@ -56,8 +56,9 @@ def test_transform_files_read_back_with_simpleitk_as_ours(tmp_path, suffix):
 
 def test_vtk_models_and_clouds_load_in_vtks_reader(tmp_path):
     import trimesh
-    import vtk
     from vtk.util.numpy_support import vtk_to_numpy
+
+    from tests.vtk_reader import read_polydata
 
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=25.0)
     write_vtk_polydata(tmp_path / "femur.vtk", mesh.vertices, triangles=mesh.faces, kind="femur model")
@@ -66,11 +67,8 @@ def test_vtk_models_and_clouds_load_in_vtks_reader(tmp_path):
                        kind="femur cloud")
 
     def read(path):
-        r = vtk.vtkPolyDataReader()
-        r.SetFileName(str(path))
-        r.Update()
-        assert r.IsFilePolyData()
-        return r.GetHeader(), r.GetOutput()
+        header, data, _, _ = read_polydata(path)
+        return header, data
 
     header, model = read(tmp_path / "femur.vtk")
     assert "SPACE=LPS" in header                              # how Slicer 4.11+ knows the file's space

@@ -19,16 +19,9 @@ SCHEMA = Path(__file__).resolve().parents[1] / "data" / "slicer" / "markups-sche
 
 
 def _polydata(path: Path):
-    import vtk
-    from vtk.util.numpy_support import vtk_to_numpy
+    from tests.vtk_reader import read_polydata
 
-    r = vtk.vtkPolyDataReader()
-    r.SetFileName(str(path))
-    r.Update()
-    pd_ = r.GetOutput()
-    pts = vtk_to_numpy(pd_.GetPoints().GetData()).astype(float)
-    polys = vtk_to_numpy(pd_.GetPolys().GetData()).reshape(-1, 4)[:, 1:] if pd_.GetNumberOfPolys() else None
-    return pts, polys
+    return read_polydata(path)[2:]
 
 
 def _cloud_to_model_mm(folder: Path, frame: int, bone: str) -> np.ndarray:
