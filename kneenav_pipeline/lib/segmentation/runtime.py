@@ -42,26 +42,13 @@ def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool:
     return bool(flags & {"avx512_bf16", "amx_bf16"})
 
 
-class Bf16Model:
-    """``model`` as a channels-last bfloat16 copy: called on an (N,3,H,W) float tensor it returns the
-    (N,C,H,W) logits in float32. The copy is the model's weights rounded to bfloat16 (8 bits of
-    mantissa): probabilities move by about 1e-2, and the class of a pixel changes only where two
-    classes were within that of each other (measured in ``bench segmentation-speed``)."""
+class WrappedModel:
+    """What callers use of a network besides calling it: its ``head``, ``probabilities`` (applied
+    in float32 to the logits) and ``parameters``; ``eval`` leaves it as it is."""
 
     def __init__(self, model):
-        import copy
-
-        import torch
-
         self.model = model
         self.head = getattr(model, "head", "softmax")
-        self.bf16 = copy.deepcopy(model).eval().to(memory_format=torch.channels_last).to(torch.bfloat16)
-
-    def __call__(self, x):
-        import torch
-
-        with torch.inference_mode():
-            return self.bf16(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
 
     def probabilities(self, logits):
         return self.model.probabilities(logits)
@@ -73,7 +60,29 @@ class Bf16Model:
         return self
 
 
-class OnnxModel:
+class Bf16Model(WrappedModel):
+    """``model`` as a channels-last bfloat16 copy: called on an (N,3,H,W) float tensor it returns the
+    (N,C,H,W) logits in float32. The copy is the model's weights rounded to bfloat16 (8 bits of
+    mantissa): probabilities move by about 1e-2, and the class of a pixel changes only where two
+    classes were within that of each other (measured in ``bench segmentation-speed``)."""
+
+    def __init__(self, model):
+        import copy
+
+        import torch
+
+        super().__init__(model)
+        self.bf16 = copy.deepcopy(model).eval().to(memory_format=torch.channels_last).to(torch.bfloat16)
+
+    def __call__(self, x):
+        import torch
+
+        with torch.inference_mode():
+            return self.bf16(x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)).float()
+
+
+
+class OnnxModel(WrappedModel):
     """``model`` (a UNet11 in eval mode) as ONNX Runtime runs it at ``input_size`` (H, W): called on
     an (N,3,H,W) float tensor it returns the (N,C,H,W) logits as a torch tensor. ``threads``: ONNX
     Runtime's intra-op threads (default: torch's)."""
@@ -82,8 +91,8 @@ class OnnxModel:
         import onnxruntime as ort
         import torch
 
-        self.model, self.input_size = model, tuple(input_size)
-        self.head = getattr(model, "head", "softmax")
+        super().__init__(model)
+        self.input_size = tuple(input_size)
         was_training = model.training
         model.eval()
         buf = io.BytesIO()
@@ -102,15 +111,6 @@ class OnnxModel:
 
         arr = np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)
         return torch.from_numpy(self.session.run(None, {"image": arr})[0])
-
-    def probabilities(self, logits):
-        return self.model.probabilities(logits)
-
-    def parameters(self):
-        return self.model.parameters()
-
-    def eval(self):
-        return self
 
 
 def resolve_runtime(runtime: str, on_cpu: bool, native_bf16: bool | None = None) -> str:
@@ -134,7 +134,7 @@ def inference_model(model, input_size: tuple[int, int], runtime: str = "auto"):
     """The model to run inference with: ``model`` itself (``eager``), its :class:`OnnxModel`
     (``onnxruntime``) or its :class:`Bf16Model` (``bf16``); ``auto`` as :func:`resolve_runtime`
     picks. Wrappers are built once per model, weights and input size and kept on the model."""
-    if isinstance(model, (OnnxModel, Bf16Model)):
+    if isinstance(model, WrappedModel):
         return model
     on_cpu = next(model.parameters()).device.type == "cpu"
     runtime = resolve_runtime(runtime, on_cpu)
