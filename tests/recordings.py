@@ -83,12 +83,24 @@ def rewrite_bag(src, dst, drop=(), edit=None, add_imu=False, retime=None, lz4_ch
     return dst
 
 
-def playback(path: Path) -> dict:
+def playback(path: Path, attempts: int = 4) -> dict:
     """Every frame librealsense plays from the file, read through its sensor API.
 
     Sensors stream into one frame queue that keeps every frame, with playback in non-real-time
-    mode, so a busy CI machine cannot drop frames the way the real-time pipeline does.
+    mode, so a busy CI machine cannot drop frames the way the real-time pipeline does. Playback
+    can still begin when the first sensor starts, before ``pause`` takes hold, so a stream whose
+    sensor starts later may lose its first frames (CI once got the real bag's depth frames and
+    not its one color frame); a play that left a stream with no frame at all is played again,
+    up to ``attempts`` times.
     """
+    for _ in range(attempts):
+        out = _play_once(path)
+        if all(out[f"{key}_stamps"] for key in ("depth", "color") if f"{key}_intr" in out):
+            break
+    return out
+
+
+def _play_once(path: Path) -> dict:
     import pyrealsense2 as rs
 
     dev = rs.context().load_device(str(path))
