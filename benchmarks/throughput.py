@@ -46,7 +46,7 @@ FULL_PIXELS = 1920 * 1080
 PIXEL_BOUND = ("frames", "marker_poses", "inpainted_frames", "bone_point_clouds", "session_report")
 
 
-def _partitioned_assets() -> list[str]:
+def partitioned_assets() -> list[str]:
     from kneenav_pipeline.cli.runner import toposorted_asset_keys
     from kneenav_pipeline.definitions import ALL_ASSETS
 
@@ -59,7 +59,7 @@ def _trained(root: Path) -> bool:
     return all((tables / a / "all.parquet").is_file() for a in ("segmentation_model", "landmark_model"))
 
 
-def _setup_root(data: str | None, scratch: Path, progress) -> Path:
+def setup_root(data: str | None, scratch: Path, progress) -> Path:
     """A trained demo root in ``scratch`` (copied from ``data`` when that one is trained)."""
     root = scratch / "root"
     if data and _trained(Path(data)):
@@ -72,8 +72,10 @@ def _setup_root(data: str | None, scratch: Path, progress) -> Path:
     return root
 
 
-def _add_test_sessions(root: Path, progress) -> dict[str, int]:
-    """Simulate the demo's test subject at each of SIZES_S into ``root``; returns {session: frames}."""
+def add_test_sessions(root: Path, progress, sizes_s=SIZES_S, sensor: dict | None = None,
+                      prefix: str = "t") -> dict[str, int]:
+    """Simulate the demo's test subject at each of ``sizes_s`` (s) into ``root``, with the demo
+    preset's sensor or ``sensor`` (overrides of its settings); returns {session: 10 fps frames}."""
     from kneenav_pipeline.config import load_stage_params
     from kneenav_pipeline.lib.layout import DataLayout
     from kneenav_pipeline.sim.cohort import subject_specs
@@ -81,10 +83,10 @@ def _add_test_sessions(root: Path, progress) -> dict[str, int]:
 
     layout = DataLayout(root)
     out = {}
-    for seconds in SIZES_S:
-        params = load_stage_params("simulate", "demo", overrides={"seconds": seconds})
+    for seconds in sizes_s:
+        params = load_stage_params("simulate", "demo", overrides={"seconds": seconds, "sensor": sensor or {}})
         spec = subject_specs(params, seed=0)[-1]          # the test subject of the demo cohort
-        key = f"t{int(round(seconds * 10)):03d}"
+        key = f"{prefix}{int(round(seconds * 10)):03d}"
         preop = write_preop(layout, spec)
         res = simulate_session(layout, key, spec, params)
         build_manifest(layout, key, spec, res.recording, preop, params)
@@ -109,7 +111,7 @@ def _tree_rss_mb(proc) -> float:
     return total / 2**20
 
 
-def _timed_run(cmd: list[str], env: dict) -> tuple[float, float]:
+def timed_run(cmd: list[str], env: dict) -> tuple[float, float]:
     """Run ``cmd``; returns (seconds, peak summed RSS of its process tree in MB)."""
     import psutil
 
@@ -130,7 +132,7 @@ def _timed_run(cmd: list[str], env: dict) -> tuple[float, float]:
     return seconds, peak
 
 
-def _step_records(root: Path, run_id: str | None = None) -> dict[str, dict]:
+def step_records(root: Path, run_id: str | None = None) -> dict[str, dict]:
     """{run_id: {step: {"seconds", "rss_mb"}}} from the root's Dagster instance."""
     from dagster import DagsterEventType, DagsterInstance
 
@@ -157,7 +159,7 @@ def _step_records(root: Path, run_id: str | None = None) -> dict[str, dict]:
         return runs
 
 
-def _latest_run_id(root: Path) -> str:
+def latest_run_id(root: Path) -> str:
     """The id of the newest run in the root's Dagster instance (the one just timed)."""
     from dagster import DagsterInstance
 
@@ -167,7 +169,7 @@ def _latest_run_id(root: Path) -> str:
         return latest[0].run_id if latest else ""
 
 
-def _fit(frames, values):
+def fit_line(frames, values):
     import numpy as np
 
     b, a = np.polyfit(np.asarray(frames, float), np.asarray(values, float), 1)
@@ -181,9 +183,9 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
 
     scratch = Path(tempfile.mkdtemp(prefix="kneenav-throughput-"))
     try:
-        root = _setup_root(data or os.environ.get("KNEENAV_DATA"), scratch, progress)
-        sessions = _add_test_sessions(root, progress)
-        assets = _partitioned_assets()
+        root = setup_root(data or os.environ.get("KNEENAV_DATA"), scratch, progress)
+        sessions = add_test_sessions(root, progress)
+        assets = partitioned_assets()
         env = {**os.environ, "KNEENAV_DATA": str(root), "DAGSTER_HOME": str(root / ".dagster"),
                "KNEENAV_PRESET": "demo", "KNEENAV_DEPLOYMENT": "local"}
         from dagster import DagsterInstance
@@ -206,15 +208,15 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
                 order = list(commands) if rep % 2 == 0 else list(commands)[::-1]
                 for executor in order:
                     command, run_env = commands[executor]
-                    secs, peak = _timed_run(command(session), run_env)
-                    executor_of[_latest_run_id(root)] = executor
+                    secs, peak = timed_run(command(session), run_env)
+                    executor_of[latest_run_id(root)] = executor
                     rows.append({"executor": executor, "session": session, "frames": frames, "repeat": rep,
                                  "seconds": secs, "tree_peak_rss_mb": peak})
                     progress(f"{executor} {session} ({frames} frames) repeat {rep + 1}/{repeats}: "
                              f"{secs:.1f} s, peak {peak:.0f} MB")
         runs = pd.DataFrame(rows)
         step_rows = []
-        for rec in _step_records(root).values():
+        for rec in step_records(root).values():
             part = rec["tags"].get("dagster/partition")
             if part not in sessions or rec["tags"].get("kneenav/cli") == "materialize":
                 continue                       # in-process runs: per-step RSS is the run's, not the step's
@@ -231,7 +233,7 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     return _write(runs, steps, repeats, results)
 
 
-def _med_iqr(s, fmt="{:.1f}") -> str:
+def med_iqr(s, fmt="{:.1f}") -> str:
     return f"{fmt.format(s.median())} ({fmt.format(s.quantile(.25))}-{fmt.format(s.quantile(.75))})"
 
 
@@ -252,9 +254,9 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
              "### Per-session path by executor", ""]
     table = []
     for (executor, frames), g in runs.groupby(["executor", "frames"]):
-        table.append({"executor": executor, "frames": frames, "seconds, median (IQR)": _med_iqr(g["seconds"]),
+        table.append({"executor": executor, "frames": frames, "seconds, median (IQR)": med_iqr(g["seconds"]),
                       "frames/s": f"{frames / g['seconds'].median():.2f}",
-                      "peak RSS of all processes (MB), median (IQR)": _med_iqr(g["tree_peak_rss_mb"], "{:.0f}")})
+                      "peak RSS of all processes (MB), median (IQR)": med_iqr(g["tree_peak_rss_mb"], "{:.0f}")})
     lines += [pd.DataFrame(table).to_markdown(index=False), ""]
     med = runs.groupby(["executor", "frames"])["seconds"].median().unstack(0)
     for mp in ("multiprocess", MULTIPROCESS_NO_BUDGET, MULTIPROCESS_SPAWN):
@@ -269,7 +271,7 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
               "machine); `spawn` starts each step from a fresh interpreter that imports Dagster, torch and Open3D "
               "again.", ""]
     cohort_s = runs[runs.executor == "multiprocess"].groupby("frames")["seconds"].median()
-    a, b = _fit(cohort_s.index, cohort_s.values)
+    a, b = fit_line(cohort_s.index, cohort_s.values)
     lines += [f"Growth (multiprocess): {a:.1f} s per session + {b:.2f} s per frame (least squares over the sizes); "
               f"a cohort of N sessions of F frames takes about N x ({a:.0f} + {b:.2f} F) s here.", "",
               "### Per step (multiprocess runs): time and the step process's own peak RSS", ""]
@@ -277,17 +279,17 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
     for step, g in steps.groupby("step"):
         row = {"step": step}
         for frames, gg in g.groupby("frames"):
-            row[f"s @ {frames} fr"] = _med_iqr(gg["seconds"])
+            row[f"s @ {frames} fr"] = med_iqr(gg["seconds"])
         for frames, gg in g.groupby("frames"):
             row[f"MB @ {frames} fr"] = f"{gg['rss_mb'].median():.0f}" if gg["rss_mb"].notna().any() else "-"
         sec = g.groupby("frames")["seconds"].median()
-        sa, sb = _fit(sec.index, sec.values)
+        sa, sb = fit_line(sec.index, sec.values)
         sb = max(sb, 0.0)                   # a negative slope is noise: no growth with frames
         scale = pixel_ratio if step in PIXEL_BOUND else 1.0
         row["full-size session, h (extrapolated)"] = f"{(sa + sb * FULL_FRAMES * scale) / 3600:.2f}"
         mem = g.groupby("frames")["rss_mb"].median()
         if mem.notna().all() and len(mem) > 1:
-            ma, mb = _fit(mem.index, mem.values)
+            ma, mb = fit_line(mem.index, mem.values)
             row["MB growth per frame"] = f"{mb:.2f}"
         per.append(row)
     total_h = sum(float(r["full-size session, h (extrapolated)"]) for r in per)

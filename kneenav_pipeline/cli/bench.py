@@ -11,7 +11,7 @@ from ..lib.errors import KneeNavError
 
 REPO_DIR = Path(__file__).resolve().parents[2]
 BENCHES_DIR = REPO_DIR / "benchmarks"
-BENCHES = ("bop", "confidence", "confidence-scene", "floor", "ingest", "landmarks", "measures", "predict",
+BENCHES = ("bop", "confidence", "confidence-scene", "floor", "full-size", "ingest", "landmarks", "measures", "predict",
            "registration", "segmentation", "segmentation-speed", "throughput")
 
 

@@ -67,7 +67,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     from ..lib.manifest import load_manifest
     from ..lib.mesh import load_preop_meshes
     from ..lib.recording import stream_intrinsics
-    from ..lib.pointcloud import aligned_depth
+    from ..lib.pointcloud import aligned_depth, evidence_grid
     from ..lib.registration.session import overlay_model, params_from_stage, register_session, session_reference_points
     from ..lib.images import read_rgb
     from ..sim.evaluation import true_poses
@@ -80,11 +80,12 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     prm, conf = params_from_stage(p, recording)
     depth_path = dict(zip(frames["frame_index"].astype(int), frames["depth_path"]))
     frames_dir = layout.asset_dir("frames", s)
+    grid = evidence_grid(stream_intrinsics(recording, "color"), stream_intrinsics(recording, "depth"))
     table = register_session(layout.asset_dir("bone_point_clouds", s), bone_point_clouds, meshes, prm,
                              tracking=p.tracking, truth=true_poses(layout.sim_ground_truth_dir(s), frames),
                              reference_points=session_reference_points(manifest, layout.root, meshes),
-                             depth_of=lambda k: aligned_depth(frames_dir, depth_path.get(k, ""), recording),
-                             intrinsics=stream_intrinsics(recording, "color"), confidence=conf,
+                             depth_of=lambda k: aligned_depth(frames_dir, depth_path.get(k, ""), recording, grid),
+                             intrinsics=grid, confidence=conf,
                              progress=progress_logger(context, "bone_registrations", len(bone_point_clouds), every=20))
     table.insert(0, "session", s)
     # overlays for a few spread, successful frames per bone

@@ -39,6 +39,16 @@ class Intrinsics:
         fx = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
         return cls(width, height, fx, fx, (width - 1) / 2.0, (height - 1) / 2.0)
 
+    def scaled(self, factor: float) -> "Intrinsics":
+        """The same camera on a grid ``factor`` times as fine (0.5: half the pixels across): size
+        rounded, focal lengths scaled, the principal point scaled about pixel corners (a pixel
+        centre at u maps to (u + 0.5) factor - 0.5); the distortion is the same."""
+        if factor <= 0:
+            raise ValueError(f"scale factor {factor} must be positive")
+        return Intrinsics(max(1, int(round(self.width * factor))), max(1, int(round(self.height * factor))),
+                          self.fx * factor, self.fy * factor, (self.ppx + 0.5) * factor - 0.5,
+                          (self.ppy + 0.5) * factor - 0.5, self.model, self.coeffs)
+
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.ppx], [0, self.fy, self.ppy], [0, 0, 1]], dtype=np.float64)

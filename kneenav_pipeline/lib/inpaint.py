@@ -61,7 +61,22 @@ def inpaint(rgb: np.ndarray, mask: np.ndarray, *, method: str = "telea", radius_
     if not mask.any():
         return rgb.copy()
     flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
-    return cv2.inpaint(np.ascontiguousarray(rgb), mask.astype(np.uint8), radius_px, flag)
+    # each group of marker pixels in its own box with a border wider than the radius: a filled
+    # pixel reads known pixels within the radius only, groups further apart than twice the border
+    # do not see each other, and cv2.inpaint's cost grows with the image it is given (a few
+    # markers cover under 5 % of a 1920x1080 frame)
+    b = radius_px + 2
+    m8 = mask.astype(np.uint8)
+    grown = cv2.dilate(m8, np.ones((2 * b + 1, 2 * b + 1), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
+    out = np.array(rgb, copy=True, order="C")
+    for k in range(1, n):
+        x0, y0, w, h = stats[k, :4]
+        box = (slice(y0, y0 + h), slice(x0, x0 + w))
+        own = (m8[box] > 0) & (labels[box] == k)
+        filled = cv2.inpaint(np.ascontiguousarray(rgb[box]), own.astype(np.uint8), radius_px, flag)
+        out[box][own] = filled[own]
+    return out
 
 
 def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out_dir, *, method: str = "telea",

@@ -307,9 +307,19 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
     return pd.DataFrame(rows, columns=["frame_index", "bone", "mask_px", "points", "path", "reason"])
 
 
-def aligned_depth(frames_dir, depth_path: str, recording) -> np.ndarray | None:
+def evidence_grid(color: Intrinsics, depth: Intrinsics) -> Intrinsics:
+    """The color camera on a grid no finer across than the depth sensor's: where a frame's depth
+    is compared with a posed model (the success test, the depth refinement). Each depth pixel is
+    one measurement; a finer grid only repeats them (a 1920x1080 color frame has 5x the pixels of
+    its 848x480 depth) and multiplies the rays cast and the windows read. A color grid already as
+    coarse (the demo's 640x360) is kept as it is."""
+    return color if color.width <= depth.width else color.scaled(depth.width / color.width)
+
+
+def aligned_depth(frames_dir, depth_path: str, recording, grid: Intrinsics | None = None) -> np.ndarray | None:
     """(H,W) float32 depth in mm on the color grid of one frame of the frames asset (``depth_path``
-    relative to ``frames_dir``; ``recording``: the recording asset table), or None without one."""
+    relative to ``frames_dir``; ``recording``: the recording asset table), or None without one;
+    ``grid``: another grid of the color camera (:func:`evidence_grid`) instead of its own."""
     from pathlib import Path
 
     import cv2
@@ -322,25 +332,68 @@ def aligned_depth(frames_dir, depth_path: str, recording) -> np.ndarray | None:
     if raw is None:
         return None
     depth, color, T_color_depth, scale = recording_geometry(recording)
-    return align_depth_to_color(raw, scale, depth, color, T_color_depth)
+    return align_depth_to_color(raw, scale, depth, grid or color, T_color_depth)
 
 
-def depth_at(depth_mm: np.ndarray, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
+class WindowMedianDepth:
+    """One frame's depth image (mm) with :func:`depth_at`'s window medians kept as they are
+    computed: the candidate poses of one registration read mostly the same pixels (the bone's),
+    so each pixel's median is taken once a frame, not once a pose. Pass it where a function
+    takes ``depth_mm`` and reads it through :func:`depth_at`; the image must not change."""
+
+    def __init__(self, depth_mm: np.ndarray, window: int = 5):
+        self.depth_mm = np.asarray(depth_mm)
+        self.shape = self.depth_mm.shape
+        self.window = window
+        self._median = np.full(self.shape, np.nan)
+        self._done = np.zeros(self.shape, bool)
+
+    def at(self, uv_px: np.ndarray) -> np.ndarray:
+        """:func:`depth_at` of the image at (n,2) pixels (u, v)."""
+        H, W = self.shape
+        u = np.round(uv_px[:, 0]).astype(int)
+        v = np.round(uv_px[:, 1]).astype(int)
+        out = np.full(len(u), np.nan)
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        u, v = u[inside], v[inside]
+        todo = ~self._done[v, u]
+        if todo.any():
+            flat = np.unique(v[todo] * W + u[todo])
+            tv, tu = np.divmod(flat, W)
+            self._median[tv, tu] = _window_median(self.depth_mm, tu, tv, self.window)
+            self._done[tv, tu] = True
+        out[inside] = self._median[v, u]
+        return out
+
+
+def depth_at(depth_mm, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
     """(n,) median of the valid (> 0) depths in a ``window`` x ``window`` neighbourhood of each
-    pixel (mm); NaN where none is valid or the pixel is outside the image."""
+    pixel (mm); NaN where none is valid or the pixel is outside the image. ``depth_mm``: (H,W),
+    or a :class:`WindowMedianDepth` of the same window (its kept medians)."""
+    if isinstance(depth_mm, WindowMedianDepth) and depth_mm.window == window:
+        return depth_mm.at(uv_px)
+    depth_mm = depth_mm.depth_mm if isinstance(depth_mm, WindowMedianDepth) else depth_mm
     H, W = depth_mm.shape
-    r = window // 2
     u = np.round(uv_px[:, 0]).astype(int)
     v = np.round(uv_px[:, 1]).astype(int)
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    out = np.full(len(u), np.nan)
+    out[inside] = _window_median(depth_mm, u[inside], v[inside], window)
+    return out
+
+
+def _window_median(depth_mm: np.ndarray, u: np.ndarray, v: np.ndarray, window: int) -> np.ndarray:
+    """(n,) :func:`depth_at` at pixels (u, v) inside the image."""
+    H, W = depth_mm.shape
+    r = window // 2
     du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
     uu = np.clip(u[:, None] + du.ravel()[None], 0, W - 1)
     vv = np.clip(v[:, None] + dv.ravel()[None], 0, H - 1)
     vals = depth_mm[vv, uu].astype(float)
     vals[vals <= 0] = np.nan
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
     out = np.full(len(u), np.nan)
     k = np.isfinite(vals).sum(axis=1)
-    ok = inside & (k > 0)
+    ok = k > 0
     # the median of each row's valid values: sorted, NaNs last, the middle one or two of the k valid
     # (the same as np.nanmedian, about 10x faster on (n, 25) rows)
     srt, k = np.sort(vals[ok], axis=1), k[ok]

@@ -11,8 +11,8 @@ import pytest
 
 from kneenav_pipeline.lib.camera import Intrinsics, make_T
 from kneenav_pipeline.lib.manifest import load_manifest
-from kneenav_pipeline.lib.pointcloud import (align_depth_to_color, bone_clouds, clean_cloud,
-                                             depth_points_in_color, write_ply)
+from kneenav_pipeline.lib.pointcloud import (WindowMedianDepth, align_depth_to_color, bone_clouds, clean_cloud,
+                                             depth_at, depth_points_in_color, evidence_grid, write_ply)
 from kneenav_pipeline.lib.recording import open_recording
 from kneenav_pipeline.sim.occluder import leaked_points, occluder_scene
 from tests.sim.conftest import sim_bag  # noqa: F401
@@ -140,3 +140,36 @@ def test_clean_cloud_voxels_make_the_density_physical():
     voxel, normals = clean_cloud(pts, voxel_mm=1.0)
     assert len(dense) > 35000 and 1200 < len(voxel) < 4000
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0) and (normals[:, 2] < 0).mean() > 0.95
+
+
+def test_the_evidence_grid_is_the_color_camera_at_the_depth_sensors_width():
+    depth = Intrinsics.from_hfov(848, 480, 87)
+    full = Intrinsics(1920, 1080, 1380.0, 1381.0, 959.5, 539.5)
+    grid = evidence_grid(full, depth)
+    assert (grid.width, grid.height) == (848, 477)
+    f = 848 / 1920
+    assert (grid.fx, grid.fy) == pytest.approx((1380.0 * f, 1381.0 * f))
+    # pixel centres map about pixel corners: the centre of the image stays the centre
+    assert (grid.ppx, grid.ppy) == pytest.approx((423.5, (540 * f) - 0.5))
+    # a point projects to the same place in the image, in the grid's pixels
+    p = np.array([[30.0, -20.0, 400.0]])
+    assert (grid.project(p)[0] + 0.5) == pytest.approx((full.project(p)[0] + 0.5) * f)
+    demo = Intrinsics.from_hfov(640, 360, 69)
+    assert evidence_grid(demo, depth) is demo       # already coarser: kept
+    with pytest.raises(ValueError):
+        full.scaled(0)
+
+
+def test_window_medians_kept_per_frame_equal_depth_at():
+    rng = np.random.default_rng(3)
+    depth_mm = rng.uniform(300, 500, (60, 80)).astype(np.float32)
+    depth_mm[rng.random(depth_mm.shape) < 0.4] = 0          # holes
+    depth_mm[10:20, 10:20] = 0                                # a hole no window fills
+    kept = WindowMedianDepth(depth_mm)
+    for _ in range(3):                                        # overlapping reads, as poses make them
+        uv = np.column_stack([rng.uniform(-5, 85, 500), rng.uniform(-5, 65, 500)])
+        np.testing.assert_array_equal(depth_at(kept, uv), depth_at(depth_mm, uv))
+    assert np.isnan(depth_at(kept, np.array([[15.0, 15.0], [-3.0, 5.0]]))).all()
+    # by hand: the median of the valid values of a 5x5 window
+    win = depth_mm[28:33, 38:43]
+    assert depth_at(kept, np.array([[40.0, 30.0]]))[0] == pytest.approx(np.median(win[win > 0]))

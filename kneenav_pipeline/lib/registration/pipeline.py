@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from ..errors import InputError
+from ..pointcloud import WindowMedianDepth
 from .confidence import ConfidenceParams, judge_pose, pose_evidence
 from .model import PreparedModel, as_mesh, prepare_model
 from .params import Registration, RegistrationParams
@@ -128,6 +129,8 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
         raise InputError(f"model mesh is {np.linalg.norm(mesh.extents):.3g} units across: metres? "
                          f"register takes millimetres (lib.mesh.load_mesh_mm converts)")
     model = prepare_model(mesh, prm)
+    if depth_mm is not None and not isinstance(depth_mm, WindowMedianDepth):
+        depth_mm = WindowMedianDepth(depth_mm)      # every candidate reads the frame's medians once
     # a tracked frame needs no scene normals (ICP uses the model's): estimated only for the search
     scene_pts, scene_nrm = prepare_scene(pts, scene_normals, prm.voxel_mm,
                                          with_normals=init is None or scene_normals is not None)
