@@ -75,7 +75,8 @@ def run(repeats: int = 2, results: Path = RESULTS, data: str | None = None, prog
                 for run_id in run_ids(root) - known:        # materialize may split the path into runs
                     for step, v in step_records(root, run_id)[run_id]["steps"].items():
                         steps.append({"session": session, "frames": sessions[session], "repeat": rep, "step": step,
-                                      "seconds": v.get("seconds", float("nan"))})
+                                      "seconds": v.get("seconds", float("nan")),
+                                      "train_s": v.get("train_s", float("nan"))})
                 progress(f"{session} ({sessions[session]} frames at {sensor['color_width']}x{sensor['color_height']}) "
                          f"repeat {rep + 1}/{repeats}: {secs:.1f} s, peak {peak:.0f} MB")
     finally:
@@ -106,9 +107,16 @@ def _write(runs, steps, repeats: int, sensor: dict, results: Path) -> str:
         row = {"step": step}
         for frames, gg in g.groupby("frames"):
             row[f"s @ {frames} fr, median (IQR)"] = med_iqr(gg["seconds"])
-        sec = g.groupby("frames")["seconds"].median()
+        trains = g["train_s"].notna().all()
+        # a step that trains a model (propagated_labels: on at most K manual frames, at least
+        # min_steps steps) trains as long whatever the session's length: its training time is a
+        # constant, and only the rest (predicting and writing every frame) is fitted to frames
+        sec = g.assign(rest=g["seconds"] - g["train_s"].fillna(0)).groupby("frames")["rest"].median()
         a, b = fit_line(sec.index, sec.values)
         b = max(b, 0.0)                      # a negative slope is noise: no growth with frames
+        if trains:
+            a += float(g["train_s"].median())
+            row["step"] = f"{step} (training {g['train_s'].median():.0f} s of it)"
         row["ms a frame"] = f"{1000 * b:.0f}"
         row["6000 frames, h"] = f"{(a + b * FULL_FRAMES) / 3600:.2f}"
         per.append(row)

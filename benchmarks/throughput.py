@@ -133,7 +133,8 @@ def timed_run(cmd: list[str], env: dict) -> tuple[float, float]:
 
 
 def step_records(root: Path, run_id: str | None = None) -> dict[str, dict]:
-    """{run_id: {step: {"seconds", "rss_mb"}}} from the root's Dagster instance."""
+    """{run_id: {step: {"seconds", "rss_mb", "train_s" (steps that train a model)}}} from the
+    root's Dagster instance."""
     from dagster import DagsterEventType, DagsterInstance
 
     os.environ["DAGSTER_HOME"] = str(root / ".dagster")
@@ -155,6 +156,8 @@ def step_records(root: Path, run_id: str | None = None) -> dict[str, dict]:
                     md = ev.event_specific_data.materialization.metadata
                     if "process_peak_rss_mb" in md:
                         steps.setdefault(ev.step_key, {})["rss_mb"] = float(md["process_peak_rss_mb"].value)
+                    if "train_seconds" in md:          # a step that trains a model says how long that took
+                        steps.setdefault(ev.step_key, {})["train_s"] = float(md["train_seconds"].value)
             runs[run.run_id] = {"run_id": run.run_id, "tags": dict(run.tags), "steps": steps}
         return runs
 

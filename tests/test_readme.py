@@ -36,14 +36,14 @@ def test_readme_result_numbers_come_from_results_md():
     assert not missing, f"README numbers not in benchmarks/RESULTS.md: {missing}"
 
 
-def test_readme_full_session_hours_are_the_sum_of_the_throughput_table():
-    """The README's full-size-session estimate is the sum of the "full-size session, h" column of
-    RESULTS.md's throughput table (bench throughput writes the column, not the sum)."""
+def test_readme_full_session_hours_are_the_sum_of_the_full_size_table():
+    """The README's full-size-session figure is the sum of the "6000 frames, h" column of
+    RESULTS.md's full-size table (bench full-size writes the column and the sum)."""
     results = (README.parent / "benchmarks" / "RESULTS.md").read_text(encoding="utf-8")
-    section = results.split("<!-- bench:throughput -->", 1)[1].split("<!-- /bench:throughput -->", 1)[0]
+    section = results.split("<!-- bench:full-size -->", 1)[1].split("<!-- /bench:full-size -->", 1)[0]
     lines = [line for line in section.splitlines() if line.startswith("|")]
-    header = [c.strip() for c in lines[[i for i, line in enumerate(lines) if "full-size session, h" in line][0]].strip("|").split("|")]
-    col = header.index("full-size session, h (extrapolated)")
+    header = [c.strip() for c in lines[[i for i, line in enumerate(lines) if "6000 frames, h" in line][0]].strip("|").split("|")]
+    col = header.index("6000 frames, h")
     total = 0.0
     for line in lines:
         cells = [c.strip() for c in line.strip("|").split("|")]

@@ -114,7 +114,10 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
         (work / "color").mkdir()
         (work / "depth").mkdir()
         ext = "jpg" if image_format == "jpg" else "png"
-        out_args = {"start_number": 0}
+        # PNG at zlib level 1: lossless either way; re-encoding 10 simulated 1920x1080 frames took
+        # FFmpeg 2.4 s at its default level and 1.0 s at level 1 (decoding included), for files
+        # 4 % larger
+        out_args = {"start_number": 0} if ext == "jpg" else {"start_number": 0, "compression_level": 1}
         if ext == "jpg":
             out_args["q:v"] = max(1, int(round((100 - jpeg_quality) / 3)) + 1)
         proc = (ffmpeg.input("pipe:", format="rawvideo", pix_fmt="rgb24", s=f"{color.width}x{color.height}",

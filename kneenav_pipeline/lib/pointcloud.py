@@ -41,11 +41,15 @@ def _footprint_zbuffer(footprint: np.ndarray, z: np.ndarray, width: int, height:
         return zbuf
     span_x = footprint[:, 2] - footprint[:, 0]
     span_y = footprint[:, 3] - footprint[:, 1]
-    for dy in range(int(span_y.max()) + 1):          # a few px each way: one pass per offset
-        for dx in range(int(span_x.max()) + 1):
-            sel = (dx <= span_x) & (dy <= span_y)
-            flat = (footprint[sel, 1] + dy) * width + footprint[sel, 0] + dx
-            np.minimum.at(zbuf, flat, z[sel])
+    corner = footprint[:, 1] * width + footprint[:, 0]
+    # one pass per footprint size (a few: 1-4 px each way), every pixel of the box at once
+    size = span_y * (int(span_x.max()) + 1) + span_x
+    order = np.argsort(size, kind="stable")
+    bounds = np.flatnonzero(np.diff(size[order])) + 1
+    for group in np.split(order, bounds):
+        sx, sy = int(span_x[group[0]]), int(span_y[group[0]])
+        offsets = (np.arange(sy + 1)[:, None] * width + np.arange(sx + 1)[None, :]).ravel()
+        np.minimum.at(zbuf, (corner[group, None] + offsets[None, :]).ravel(), np.repeat(z[group], len(offsets)))
     return zbuf
 
 
