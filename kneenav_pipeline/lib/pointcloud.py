@@ -311,6 +311,48 @@ def extract_bone_clouds(frames_dir, frames_index, masks_dir, masks_index, depth:
     return pd.DataFrame(rows, columns=["frame_index", "bone", "mask_px", "points", "path", "reason"])
 
 
+class AlignedDepthOnDemand:
+    """One frame's depth on the color grid (:func:`align_depth_to_color`), aligned only where it
+    is read: :func:`depth_at` on it projects the depth pixels that can reach the box of the pixels
+    read and their windows (:func:`depth_roi_for_color_box`), and grows the box when a later read
+    falls outside it. Inside the box the values are those of the whole frame's alignment; a
+    landmark stage reads a few dozen pixels of a 1920x1080 frame."""
+
+    def __init__(self, depth_raw: np.ndarray, depth_scale_m: float, depth: Intrinsics, color: Intrinsics,
+                 T_color_depth: np.ndarray):
+        self._args = (np.asarray(depth_raw), depth_scale_m, depth, color, np.asarray(T_color_depth, float))
+        self.shape = (color.height, color.width)
+        self._box: tuple[int, int, int, int] | None = None
+        self._image = np.zeros(self.shape, np.float32)
+
+    def depth_at(self, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
+        H, W = self.shape
+        u, v = np.round(uv_px[:, 0]), np.round(uv_px[:, 1])
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        if inside.any():
+            r = window // 2
+            need = (max(int(u[inside].min()) - r, 0), max(int(v[inside].min()) - r, 0),
+                    min(int(u[inside].max()) + r, W - 1), min(int(v[inside].max()) + r, H - 1))
+            box = self._box
+            if box is None or need[0] < box[0] or need[1] < box[1] or need[2] > box[2] or need[3] > box[3]:
+                if box is not None:
+                    need = (min(need[0], box[0]), min(need[1], box[1]), max(need[2], box[2]), max(need[3], box[3]))
+                # grown by a tenth of the image each way: the next reads (the other landmarks of
+                # the same knee) mostly fall inside, and each growth projects the box again
+                mu, mv = W // 10, H // 10
+                self._align((max(need[0] - mu, 0), max(need[1] - mv, 0), min(need[2] + mu, W - 1),
+                             min(need[3] + mv, H - 1)))
+        return depth_at(self._image, uv_px, window)
+
+    def _align(self, box: tuple[int, int, int, int]) -> None:
+        raw, scale, depth, color, T = self._args
+        dc = depth_points_in_color(raw, scale, depth, color, T, roi_depth=depth_roi_for_color_box(box, depth, color, T))
+        x0, y0, x1, y1 = box
+        image = np.zeros(self.shape, np.float32)
+        image[y0:y1 + 1, x0:x1 + 1] = zbuffer_depth(dc, color)[y0:y1 + 1, x0:x1 + 1]
+        self._image, self._box = image, box
+
+
 def evidence_grid(color: Intrinsics, depth: Intrinsics) -> Intrinsics:
     """The color camera on a grid no finer across than the depth sensor's: where a frame's depth
     is compared with a posed model (the success test, the depth refinement). Each depth pixel is
@@ -320,10 +362,12 @@ def evidence_grid(color: Intrinsics, depth: Intrinsics) -> Intrinsics:
     return color if color.width <= depth.width else color.scaled(depth.width / color.width)
 
 
-def aligned_depth(frames_dir, depth_path: str, recording, grid: Intrinsics | None = None) -> np.ndarray | None:
+def aligned_depth(frames_dir, depth_path: str, recording, grid: Intrinsics | None = None, *,
+                  on_demand: bool = False):
     """(H,W) float32 depth in mm on the color grid of one frame of the frames asset (``depth_path``
     relative to ``frames_dir``; ``recording``: the recording asset table), or None without one;
-    ``grid``: another grid of the color camera (:func:`evidence_grid`) instead of its own."""
+    ``grid``: another grid of the color camera (:func:`evidence_grid`) instead of its own;
+    ``on_demand``: an :class:`AlignedDepthOnDemand` instead (for readers of a few pixels)."""
     from pathlib import Path
 
     import cv2
@@ -336,6 +380,8 @@ def aligned_depth(frames_dir, depth_path: str, recording, grid: Intrinsics | Non
     if raw is None:
         return None
     depth, color, T_color_depth, scale = recording_geometry(recording)
+    if on_demand:
+        return AlignedDepthOnDemand(raw, scale, depth, grid or color, T_color_depth)
     return align_depth_to_color(raw, scale, depth, grid or color, T_color_depth)
 
 
@@ -352,8 +398,10 @@ class WindowMedianDepth:
         self._median = np.full(self.shape, np.nan)
         self._done = np.zeros(self.shape, bool)
 
-    def at(self, uv_px: np.ndarray) -> np.ndarray:
+    def depth_at(self, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
         """:func:`depth_at` of the image at (n,2) pixels (u, v)."""
+        if window != self.window:
+            return depth_at(self.depth_mm, uv_px, window)
         H, W = self.shape
         u = np.round(uv_px[:, 0]).astype(int)
         v = np.round(uv_px[:, 1]).astype(int)
@@ -373,10 +421,10 @@ class WindowMedianDepth:
 def depth_at(depth_mm, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
     """(n,) median of the valid (> 0) depths in a ``window`` x ``window`` neighbourhood of each
     pixel (mm); NaN where none is valid or the pixel is outside the image. ``depth_mm``: (H,W),
-    or a :class:`WindowMedianDepth` of the same window (its kept medians)."""
-    if isinstance(depth_mm, WindowMedianDepth) and depth_mm.window == window:
-        return depth_mm.at(uv_px)
-    depth_mm = depth_mm.depth_mm if isinstance(depth_mm, WindowMedianDepth) else depth_mm
+    or an object that reads itself (:class:`WindowMedianDepth`: medians kept;
+    :class:`AlignedDepthOnDemand`: aligned only where read)."""
+    if not isinstance(depth_mm, np.ndarray):
+        return depth_mm.depth_at(uv_px, window)     # WindowMedianDepth, AlignedDepthOnDemand
     H, W = depth_mm.shape
     u = np.round(uv_px[:, 0]).astype(int)
     v = np.round(uv_px[:, 1]).astype(int)

@@ -68,7 +68,7 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
     rows = []
     for r in frames.itertuples(index=False):
         i, n = int(r.frame_index), int(r.color_frame_number)
-        depth_mm = aligned_depth(frames_dir, r.depth_path, recording)
+        depth_mm = aligned_depth(frames_dir, r.depth_path, recording, on_demand=True)   # read at a few pixels
         labels = read_mask_png(lab_dir / label_of[i]) if i in label_of else None
         poses, source = {}, {}
         for b in ("femur", "tibia"):
@@ -214,7 +214,7 @@ def predict_landmarks(layout: DataLayout, session: str, models, *, recording, fr
     frames_dir = layout.asset_dir("frames", session)
     table, drawn = predict_session(
         labels_table=landmark_labels, landmarks=landmarks, images=images, models=models,
-        depth_of=lambda i: aligned_depth(frames_dir, depth_path.get(i, ""), recording),
+        depth_of=lambda i: aligned_depth(frames_dir, depth_path.get(i, ""), recording, on_demand=True),
         bone_mask_of=lambda i: read_mask_png(mask_path[i]) if i in mask_path else None,
         registrations=bone_registrations, intr=stream_intrinsics(recording, "color"), side=manifest.knee_side,
         log=log)
