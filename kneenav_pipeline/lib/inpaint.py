@@ -29,23 +29,32 @@ def marker_mask(rgb: np.ndarray, detections: list[MarkerDetection], intr: Intrin
     mask = np.zeros((h, w), np.uint8)
     if not detections:
         return mask.astype(bool)
-    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
-    metal = ((hsv[..., 1] < pin_max_saturation) & (hsv[..., 2] > 30)).astype(np.uint8)
     for det in detections:
-        plate = plate_polygon_px(det, intr, size_mm * plate_scale)
-        plate_mask = np.zeros_like(mask)
-        cv2.fillConvexPoly(plate_mask, np.round(plate).astype(np.int32), 1)
+        plate_px = plate_polygon_px(det, intr, size_mm * plate_scale)
+        centre = plate_px.mean(axis=0)
+        zone_poly = np.round(centre + (plate_px - centre) * pin_search_scale).astype(np.int32)
+        plate, corners = np.round(plate_px).astype(np.int32), np.round(det.corners_px).astype(np.int32)
+        # everything below happens in the box of the zone, the plate and the corners (+ the 5x5
+        # dilation): a pin is searched inside the zone only, and whole-frame passes cost 2 MP each
+        allp = np.concatenate([plate, corners, zone_poly])
+        x0, y0 = np.maximum(allp.min(axis=0) - 3, 0)
+        x1, y1 = np.minimum(allp.max(axis=0) + 3, [w - 1, h - 1])
+        if x1 < x0 or y1 < y0:
+            continue                                  # wholly outside the image
+        box, off = (slice(y0, y1 + 1), slice(x0, x1 + 1)), np.array([x0, y0], np.int32)
+        hsv = cv2.cvtColor(np.ascontiguousarray(rgb[box]), cv2.COLOR_RGB2HSV)
+        metal = ((hsv[..., 1] < pin_max_saturation) & (hsv[..., 2] > 30)).astype(np.uint8)
+        plate_mask = np.zeros(metal.shape, np.uint8)
+        cv2.fillConvexPoly(plate_mask, plate - off, 1)
         # also the detected corners themselves: they are measured, the projection is estimated
-        cv2.fillConvexPoly(plate_mask, np.round(det.corners_px).astype(np.int32), 1)
-        centre = plate.mean(axis=0)
-        zone_poly = centre + (plate - centre) * pin_search_scale
-        zone = np.zeros_like(mask)
-        cv2.fillConvexPoly(zone, np.round(zone_poly).astype(np.int32), 1)
+        cv2.fillConvexPoly(plate_mask, corners - off, 1)
+        zone = np.zeros_like(plate_mask)
+        cv2.fillConvexPoly(zone, zone_poly - off, 1)
         candidates = metal & zone & (1 - plate_mask)
         n, labels = cv2.connectedComponents(candidates, connectivity=8)
         touching = cv2.dilate(plate_mask, np.ones((5, 5), np.uint8)) > 0
         pin_ids = np.unique(labels[touching & (labels > 0)])
-        mask |= plate_mask | np.isin(labels, pin_ids[pin_ids > 0]).astype(np.uint8)
+        mask[box] |= plate_mask | np.isin(labels, pin_ids[pin_ids > 0]).astype(np.uint8)
     if margin_px > 0:
         k = 2 * margin_px + 1
         mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
@@ -61,22 +70,7 @@ def inpaint(rgb: np.ndarray, mask: np.ndarray, *, method: str = "telea", radius_
     if not mask.any():
         return rgb.copy()
     flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
-    # each group of marker pixels in its own box with a border wider than the radius: a filled
-    # pixel reads known pixels within the radius only, groups further apart than twice the border
-    # do not see each other, and cv2.inpaint's cost grows with the image it is given (a few
-    # markers cover under 5 % of a 1920x1080 frame)
-    b = radius_px + 2
-    m8 = mask.astype(np.uint8)
-    grown = cv2.dilate(m8, np.ones((2 * b + 1, 2 * b + 1), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(grown, connectivity=8)
-    out = np.array(rgb, copy=True, order="C")
-    for k in range(1, n):
-        x0, y0, w, h = stats[k, :4]
-        box = (slice(y0, y0 + h), slice(x0, x0 + w))
-        own = (m8[box] > 0) & (labels[box] == k)
-        filled = cv2.inpaint(np.ascontiguousarray(rgb[box]), own.astype(np.uint8), radius_px, flag)
-        out[box][own] = filled[own]
-    return out
+    return cv2.inpaint(np.ascontiguousarray(rgb), mask.astype(np.uint8), radius_px, flag)
 
 
 def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out_dir, *, method: str = "telea",

@@ -135,14 +135,3 @@ def test_plate_polygon_is_the_scaled_marker_square():
     side = np.linalg.norm(plate[1] - plate[0])
     assert side == pytest.approx(45.0 * intr.fx / 300, rel=0.02)
 
-
-@pytest.mark.parametrize("method", ["telea", "ns"])
-def test_inpainting_each_group_in_its_box_gives_cv2s_whole_frame_result(method):
-    rng = np.random.default_rng(5)
-    rgb = cv2.GaussianBlur((rng.random((240, 320, 3)) * 255).astype(np.uint8), (0, 0), 3)
-    mask = np.zeros((240, 320), np.uint8)
-    for (x, y), r in (((40, 50), 12), ((60, 62), 8), ((250, 190), 20), ((318, 2), 6)):   # near, far, at a corner
-        cv2.circle(mask, (x, y), r, 1, -1)
-    flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
-    whole = cv2.inpaint(rgb, mask, 5, flag)
-    np.testing.assert_array_equal(inpaint(rgb, mask > 0, method=method, radius_px=5), whole)

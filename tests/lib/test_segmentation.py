@@ -217,3 +217,14 @@ def test_a_session_without_manual_labels_is_skipped_not_failed(tmp_path):
     layout.table_path("propagated_labels", "s09").parent.mkdir(parents=True, exist_ok=True)
     table.to_parquet(layout.table_path("propagated_labels", "s09"))
     assert training_sessions(layout, "propagated_labels") == {}
+
+
+def test_class_mask_is_argmax_ties_to_the_first_class():
+    from kneenav_pipeline.lib.segmentation.predict import class_mask
+
+    p = np.array([[[0.5, 0.2, 0.3, 0.4]], [[0.5, 0.5, 0.3, 0.2]], [[0.0, 0.3, 0.4, 0.4]]], np.float32)
+    # ties: 0 = 1 -> 0; 0 < 1 > 2 -> 1; 2 wins; 2 = 0 -> 0
+    assert class_mask(p).tolist() == [[0, 1, 2, 0]]
+    rng = np.random.default_rng(1)
+    q = np.round(rng.random((3, 40, 50)), 1).astype(np.float32)     # many ties
+    np.testing.assert_array_equal(class_mask(q), q.argmax(0))

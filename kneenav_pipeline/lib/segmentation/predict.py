@@ -31,7 +31,12 @@ def probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[in
             prob = model.probabilities(model(x)).float().cpu().numpy()
             for im, p in zip(chunk, prob):
                 h, w = im.shape[:2]
-                out.append(np.stack([cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR) for c in p]))
+                # each channel resized into its plane of one array (a stack would copy 25 MB
+                # again for a 1920x1080 frame)
+                full = np.empty((len(p), h, w), np.float32)
+                for c, plane in zip(p, full):
+                    cv2.resize(c, (w, h), dst=plane, interpolation=cv2.INTER_LINEAR)
+                out.append(full)
     return out
 
 
@@ -84,6 +89,12 @@ def class_mask(prob: np.ndarray, head: str = "softmax") -> np.ndarray:
     >= 0.5 of the one channel (sigmoid head)."""
     if head == "sigmoid":
         return (prob[0] >= 0.5).astype(np.uint8)
+    if len(prob) == 3:
+        # argmax by two comparisons (the first of equal maxima, as argmax does; 23 ms against
+        # 64 ms at 1920x1080 here)
+        out = (prob[1] > prob[0]).astype(np.uint8)
+        out[prob[2] > np.maximum(prob[0], prob[1])] = 2
+        return out
     return prob.argmax(0).astype(np.uint8)
 
 

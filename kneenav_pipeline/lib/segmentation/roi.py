@@ -117,6 +117,6 @@ def paste_probabilities(full: np.ndarray, crop: np.ndarray, box: tuple[int, int,
     x0, y0, x1, y1 = box
     out = np.zeros_like(full)
     out[0] = 1.0
-    out[:, y0:y1, x0:x1] = np.stack([cv2.resize(c, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
-                                     for c in crop])
+    for c, plane in zip(crop, out):
+        plane[y0:y1, x0:x1] = cv2.resize(c, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
     return out
