@@ -6,7 +6,7 @@ and the throughput bench had to guess how each step grows with pixels. This benc
 
 Setup (not timed): a trained demo root (``--data``, copied and never changed, or made by
 ``kneenav demo``); the demo's test subject simulated with the full preset's color camera at 1 and
-2 s (10 and 20 frames at 10 fps).
+3 s (10 and 30 frames at 10 fps).
 
 Timed: every per-session asset of each session, in-process (``kneenav materialize`` in a fresh
 process; the executor does not change a step's own work), ``repeats`` alternating runs a size.
@@ -28,7 +28,7 @@ from kneenav_pipeline.lib.results import write_results_section
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
-SIZES_S = (1.0, 2.0)
+SIZES_S = (1.0, 3.0)              # 10 and 30 frames: the slope over 20 frames of difference
 FULL_FRAMES = 6000                      # 10 min at 10 fps
 
 
@@ -102,7 +102,7 @@ def _write(runs, steps, repeats: int, sensor: dict, results: Path) -> str:
     table = [{"frames": f, "seconds, median (IQR)": med_iqr(g["seconds"]),
               "peak RSS (MB), median": f"{g['tree_peak_rss_mb'].median():.0f}"} for f, g in runs.groupby("frames")]
     lines += [pd.DataFrame(table).to_markdown(index=False), "", "### Per step", ""]
-    per = []
+    per, totals = [], {}
     for step, g in steps.groupby("step"):
         row = {"step": step}
         for frames, gg in g.groupby("frames"):
@@ -111,22 +111,35 @@ def _write(runs, steps, repeats: int, sensor: dict, results: Path) -> str:
         # a step that trains a model (propagated_labels: on at most K manual frames, at least
         # min_steps steps) trains as long whatever the session's length: its training time is a
         # constant, and only the rest (predicting and writing every frame) is fitted to frames
-        sec = g.assign(rest=g["seconds"] - g["train_s"].fillna(0)).groupby("frames")["rest"].median()
-        a, b = fit_line(sec.index, sec.values)
-        b = max(b, 0.0)                      # a negative slope is noise: no growth with frames
+        g = g.assign(rest=g["seconds"] - g["train_s"].fillna(0))
+
+        def hours_and_slope(sel):
+            a, b = fit_line(*zip(*sel.groupby("frames")["rest"].median().items()))
+            b = max(b, 0.0)                  # a negative slope is noise: no growth with frames
+            if trains:
+                a += float(sel["train_s"].median())
+            return (a + b * FULL_FRAMES) / 3600, b
+
+        h, b = hours_and_slope(g)
+        # the same fit on each repeat alone: how far the run-to-run spread moves it
+        by_rep = [hours_and_slope(gg) for _, gg in g.groupby("repeat")]
+        for rep, (hr, _) in zip(sorted(g["repeat"].unique()), by_rep):
+            totals[rep] = totals.get(rep, 0.0) + hr
         if trains:
-            a += float(g["train_s"].median())
             row["step"] = f"{step} (training {g['train_s'].median():.0f} s of it)"
-        row["ms a frame"] = f"{1000 * b:.0f}"
-        row["6000 frames, h"] = f"{(a + b * FULL_FRAMES) / 3600:.2f}"
+        row["ms a frame (repeats)"] = (f"{1000 * b:.0f} ({1000 * min(x for _, x in by_rep):.0f}-"
+                                       f"{1000 * max(x for _, x in by_rep):.0f})")
+        row["6000 frames, h"] = f"{h:.2f}"
         per.append(row)
     per.sort(key=lambda r: -float(r["6000 frames, h"]))
     total_h = sum(float(r["6000 frames, h"]) for r in per)
+    spread = f" ({min(totals.values()):.1f}-{max(totals.values()):.1f} h fitted on each repeat alone)" \
+        if len(totals) > 1 else ""
     lines += [pd.DataFrame(per).to_markdown(index=False), "",
               f"**A full-size session's per-session path (6000 frames at {size}), from these measurements: "
-              f"{total_h:.1f} h** on these {os.cpu_count()} cores (the sum of the steps' a + b x 6000, each fitted "
-              "over the two sizes; steps that do not depend on each other could overlap under the multiprocess "
-              "executor).", ""]
+              f"{total_h:.1f} h**{spread} on these {os.cpu_count()} cores (the sum of the steps' a + b x 6000, each "
+              "fitted over the sizes on the medians of the repeats; steps that do not depend on each other could "
+              "overlap under the multiprocess executor).", ""]
     md = "\n".join(lines)
     write_results_section(results, "full-size", md)
     return md
