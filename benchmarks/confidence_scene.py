@@ -37,7 +37,7 @@ def scene_hypotheses(root: Path, every: int = 2, progress=print) -> list[dict]:
     from kneenav_pipeline.lib.layout import DataLayout
     from kneenav_pipeline.lib.manifest import load_manifest
     from kneenav_pipeline.lib.mesh import load_preop_meshes
-    from kneenav_pipeline.lib.pointcloud import aligned_depth
+    from kneenav_pipeline.lib.depth_reads import aligned_depth
     from kneenav_pipeline.lib.recording import stream_intrinsics
     from kneenav_pipeline.config import stage_params
     from kneenav_pipeline.lib.registration import prepare_model, register

@@ -83,10 +83,12 @@ def run(repeats: int = 2, results: Path = RESULTS, data: str | None = None, prog
         shutil.rmtree(scratch, ignore_errors=True)
     runs, steps = pd.DataFrame(rows), pd.DataFrame(steps)
     steps.to_csv(Path(results).parent / "full_size_steps.csv", index=False)
-    return _write(runs, steps, repeats, sensor, results)
+    return results_markdown(runs, steps, repeats, sensor, results)
 
 
-def _write(runs, steps, repeats: int, sensor: dict, results: Path) -> str:
+def results_markdown(runs, steps, repeats: int, sensor: dict, results: Path) -> str:
+    """The section's markdown from the runs (frames, seconds, tree_peak_rss_mb) and the step
+    times (frames, repeat, step, seconds, train_s), written into ``results``."""
     import pandas as pd
 
     from benchmarks.throughput import fit_line, med_iqr

@@ -67,7 +67,7 @@ def bone_registrations(context: AssetExecutionContext, data_layout: DataLayoutRe
     from ..lib.manifest import load_manifest
     from ..lib.mesh import load_preop_meshes
     from ..lib.recording import stream_intrinsics
-    from ..lib.pointcloud import aligned_depth, evidence_grid
+    from ..lib.depth_reads import aligned_depth, evidence_grid
     from ..lib.registration.session import overlay_model, params_from_stage, register_session, session_reference_points
     from ..lib.images import read_rgb
     from ..sim.evaluation import true_poses

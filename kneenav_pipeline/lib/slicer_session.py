@@ -156,7 +156,7 @@ class SessionGeometry:
     def routes(self, frame_index: int, bone: str) -> dict[str, list]:
         """{route: [(landmark, kind, points (k,3) camera mm, description)]} at a frame (module
         docstring: reference, geometric, dl, fused; each where it exists)."""
-        from .pointcloud import aligned_depth
+        from .depth_reads import aligned_depth
         from .recording import stream_intrinsics
 
         T, r = self.pose(frame_index, bone)

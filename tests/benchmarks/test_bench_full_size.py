@@ -7,7 +7,7 @@ import re
 import pandas as pd
 import pytest
 
-from benchmarks.full_size import _write
+from benchmarks.full_size import results_markdown
 
 
 def test_full_size_hours_fit_each_step_and_keep_training_constant(tmp_path):
@@ -23,7 +23,7 @@ def test_full_size_hours_fit_each_step_and_keep_training_constant(tmp_path):
     steps = pd.DataFrame(rows)
     runs = pd.DataFrame({"frames": [10, 20], "seconds": [80.0, 100.0], "tree_peak_rss_mb": [900.0, 950.0]})
     results = tmp_path / "RESULTS.md"
-    md = _write(runs, steps, 2, {"color_width": 1920, "color_height": 1080}, results)
+    md = results_markdown(runs, steps, 2, {"color_width": 1920, "color_height": 1080}, results)
     frames_h = (2 + 0.5 * 6000) / 3600
     train_h = (60.0 + 0.1 * 6000) / 3600
     assert f"{frames_h:.2f}" in next(s for s in md.splitlines() if s.startswith("| frames "))

@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from kneenav_pipeline.lib.camera import rotation_error_deg, translation_error_mm
-from kneenav_pipeline.lib.pointcloud import depth_at
+from kneenav_pipeline.lib.depth_reads import depth_at
 from kneenav_pipeline.lib.registration import RegistrationParams, prepare_model
 from kneenav_pipeline.lib.registration.icp import IcpSettings, NearestSampleGrid, exp_twist, point_to_plane_icp
 from kneenav_pipeline.lib.registration.tracking import frame_motion

@@ -11,8 +11,8 @@ import pytest
 
 from kneenav_pipeline.lib.camera import Intrinsics, make_T
 from kneenav_pipeline.lib.manifest import load_manifest
-from kneenav_pipeline.lib.pointcloud import (WindowMedianDepth, align_depth_to_color, bone_clouds, clean_cloud,
-                                             depth_at, depth_points_in_color, evidence_grid, write_ply)
+from kneenav_pipeline.lib.depth_reads import WindowMedianDepth, depth_at, evidence_grid
+from kneenav_pipeline.lib.pointcloud import align_depth_to_color, bone_clouds, clean_cloud, depth_points_in_color, write_ply
 from kneenav_pipeline.lib.recording import open_recording
 from kneenav_pipeline.sim.occluder import leaked_points, occluder_scene
 from tests.sim.conftest import sim_bag  # noqa: F401

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
-from ..pointcloud import depth_at
+from ..depth_reads import depth_at
 
 
 @dataclass

@@ -11,7 +11,7 @@ import numpy as np
 from ..atomic import Generation
 from ..errors import InputError
 from ..layout import DataLayout
-from ..pointcloud import aligned_depth
+from ..depth_reads import aligned_depth
 from .definitions import Landmark, load_landmarks
 from .labels import LabelParams, geometry_columns, geometry_error_px, label_frame, landmark_paths, posed_point
 

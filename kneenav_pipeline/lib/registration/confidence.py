@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
-from ..pointcloud import depth_at
+from ..depth_reads import depth_at
 from .model import PreparedModel, model_depth
 from .params import Registration, RegistrationParams
 from .uncertainty import pose_uncertainty

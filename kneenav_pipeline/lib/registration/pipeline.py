@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from ..errors import InputError
-from ..pointcloud import WindowMedianDepth
+from ..depth_reads import WindowMedianDepth
 from .confidence import ConfidenceParams, judge_pose, pose_evidence
 from .model import PreparedModel, as_mesh, prepare_model
 from .params import Registration, RegistrationParams

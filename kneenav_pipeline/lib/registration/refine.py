@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..camera import Intrinsics
-from ..pointcloud import depth_at
+from ..depth_reads import depth_at
 from .icp import IcpSettings, point_to_plane_icp
 from .model import PreparedModel, model_depth
 from .params import RegistrationParams
