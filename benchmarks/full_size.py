@@ -123,14 +123,14 @@ def results_markdown(runs, steps, repeats: int, sensor: dict, results: Path) -> 
             return (a + b * FULL_FRAMES) / 3600, b
 
         h, b = hours_and_slope(g)
-        # the same fit on each repeat alone: how far the run-to-run spread moves it
-        by_rep = [hours_and_slope(gg) for _, gg in g.groupby("repeat")]
-        for rep, (hr, _) in zip(sorted(g["repeat"].unique()), by_rep):
+        slopes = []                          # the same fit on each repeat alone: the run-to-run spread
+        for rep, gg in g.groupby("repeat"):
+            hr, br = hours_and_slope(gg)
             totals[rep] = totals.get(rep, 0.0) + hr
+            slopes.append(br)
         if trains:
             row["step"] = f"{step} (training {g['train_s'].median():.0f} s of it)"
-        row["ms a frame (repeats)"] = (f"{1000 * b:.0f} ({1000 * min(x for _, x in by_rep):.0f}-"
-                                       f"{1000 * max(x for _, x in by_rep):.0f})")
+        row["ms a frame (repeats)"] = f"{1000 * b:.0f} ({1000 * min(slopes):.0f}-{1000 * max(slopes):.0f})"
         row["6000 frames, h"] = f"{h:.2f}"
         per.append(row)
     per.sort(key=lambda r: -float(r["6000 frames, h"]))

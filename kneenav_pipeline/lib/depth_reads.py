@@ -27,16 +27,14 @@ class AlignedDepthOnDemand:
 
     def depth_at(self, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
         H, W = self.shape
-        u, v = np.round(uv_px[:, 0]), np.round(uv_px[:, 1])
-        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        u, v, inside = _pixels(uv_px, self.shape)
         if inside.any():
             r = window // 2
-            need = (max(int(u[inside].min()) - r, 0), max(int(v[inside].min()) - r, 0),
-                    min(int(u[inside].max()) + r, W - 1), min(int(v[inside].max()) + r, H - 1))
-            box = self._box
-            if box is None or need[0] < box[0] or need[1] < box[1] or need[2] > box[2] or need[3] > box[3]:
-                if box is not None:
-                    need = (min(need[0], box[0]), min(need[1], box[1]), max(need[2], box[2]), max(need[3], box[3]))
+            need = (max(u[inside].min() - r, 0), max(v[inside].min() - r, 0),
+                    min(u[inside].max() + r, W - 1), min(v[inside].max() + r, H - 1))
+            if self._box is not None:     # the union: the aligned box itself when it holds the reads
+                need = (*np.minimum(need[:2], self._box[:2]), *np.maximum(need[2:], self._box[2:]))
+            if need != self._box:
                 # grown by a tenth of the image each way: the next reads (the other landmarks of
                 # the same knee) mostly fall inside, and each growth projects the box again
                 mu, mv = W // 10, H // 10
@@ -102,11 +100,9 @@ class WindowMedianDepth:
         """:func:`depth_at` of the image at (n,2) pixels (u, v)."""
         if window != self.window:
             return depth_at(self.depth_mm, uv_px, window)
-        H, W = self.shape
-        u = np.round(uv_px[:, 0]).astype(int)
-        v = np.round(uv_px[:, 1]).astype(int)
+        W = self.shape[1]
+        u, v, inside = _pixels(uv_px, self.shape)
         out = np.full(len(u), np.nan)
-        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
         u, v = u[inside], v[inside]
         todo = ~self._done[v, u]
         if todo.any():
@@ -125,13 +121,18 @@ def depth_at(depth_mm, uv_px: np.ndarray, window: int = 5) -> np.ndarray:
     :class:`AlignedDepthOnDemand`: aligned only where read)."""
     if not isinstance(depth_mm, np.ndarray):
         return depth_mm.depth_at(uv_px, window)     # WindowMedianDepth, AlignedDepthOnDemand
-    H, W = depth_mm.shape
-    u = np.round(uv_px[:, 0]).astype(int)
-    v = np.round(uv_px[:, 1]).astype(int)
-    inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    u, v, inside = _pixels(uv_px, depth_mm.shape)
     out = np.full(len(u), np.nan)
     out[inside] = _window_median(depth_mm, u[inside], v[inside], window)
     return out
+
+
+def _pixels(uv_px: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, inside): the (n,2) pixel coordinates rounded to int columns and rows, and which lie
+    in an image of ``shape`` (H, W)."""
+    u = np.round(uv_px[:, 0]).astype(int)
+    v = np.round(uv_px[:, 1]).astype(int)
+    return u, v, (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
 
 
 def _window_median(depth_mm: np.ndarray, u: np.ndarray, v: np.ndarray, window: int) -> np.ndarray:

@@ -117,9 +117,11 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
         # PNG at zlib level 1: lossless either way; re-encoding 10 simulated 1920x1080 frames took
         # FFmpeg 2.4 s at its default level and 1.0 s at level 1 (decoding included), for files
         # 4 % larger
-        out_args = {"start_number": 0} if ext == "jpg" else {"start_number": 0, "compression_level": 1}
+        out_args = {"start_number": 0}
         if ext == "jpg":
             out_args["q:v"] = max(1, int(round((100 - jpeg_quality) / 3)) + 1)
+        else:
+            out_args["compression_level"] = 1
         proc = (ffmpeg.input("pipe:", format="rawvideo", pix_fmt="rgb24", s=f"{color.width}x{color.height}",
                              r=src_fps)
                 .filter("fps", fps=fps)

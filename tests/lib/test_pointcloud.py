@@ -173,3 +173,26 @@ def test_window_medians_kept_per_frame_equal_depth_at():
     # by hand: the median of the valid values of a 5x5 window
     win = depth_mm[28:33, 38:43]
     assert depth_at(kept, np.array([[40.0, 30.0]]))[0] == pytest.approx(np.median(win[win > 0]))
+
+
+def test_depth_aligned_on_demand_reads_as_the_whole_frames_alignment():
+    """Reads spread over a frame, each growing the aligned box, with the color camera on either
+    side and a near occluder: every value as from the whole frame's alignment."""
+    from kneenav_pipeline.lib.depth_reads import AlignedDepthOnDemand
+
+    depth, color = Intrinsics.from_hfov(320, 180, 87), Intrinsics.from_hfov(640, 360, 69)
+    rng = np.random.default_rng(2)
+    yy, xx = np.mgrid[0:180, 0:320]
+    for tx in (-15.0, 15.0):
+        T = np.eye(4)
+        T[0, 3] = tx
+        z = 400 + 60 * np.sin(xx / 25.0) + 40 * np.cos(yy / 20.0) + rng.normal(0, 1, (180, 320))
+        z[70:100, 150:180] = 150.0
+        raw = z.astype(np.uint16)
+        raw[rng.random(raw.shape) < 0.3] = 0
+        whole = align_depth_to_color(raw, 0.001, depth, color, T)
+        lazy = AlignedDepthOnDemand(raw, 0.001, depth, color, T)
+        centre = np.array([300.0, 180.0])
+        for spread in (5, 20, 60, 200):                  # later reads fall outside the box
+            uv = centre + rng.normal(0, spread, (40, 2))
+            np.testing.assert_array_equal(depth_at(lazy, uv), depth_at(whole, uv))

@@ -56,7 +56,7 @@ def project_landmark(path_model_mm: np.ndarray, kind: str, T_cam_model: np.ndarr
     """Pose and project a landmark's surface samples and test each for visibility.
 
     ``bone_mask``: (H,W) bool of the landmark's bone, or None to skip the label test;
-    ``depth_mm``: (H,W) depth aligned to the color image (0 = none; or what ``pointcloud.depth_at``
+    ``depth_mm``: (H,W) depth aligned to the color image (0 = none; or what ``depth_reads.depth_at``
     reads, such as ``AlignedDepthOnDemand``), or None to skip the depth test.
     """
     p = np.asarray(path_model_mm, float) @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
