@@ -145,15 +145,17 @@ class KneeScene:
         return pull + self.station(t)["subluxation"]
 
     def T_world_tibia_anat(self, t: float) -> np.ndarray:
-        return self.T_world_tibia_anat_at(self.flexion_deg(t), self.subluxation_mm(t))
+        return self.T_world_tibia_anat_at(self.flexion_deg(t), self.subluxation_mm(t), self.station(t)["distraction"])
 
-    def T_world_tibia_anat_at(self, flexion_deg: float, subluxation_mm: float = 0.0) -> np.ndarray:
-        """The tibia rotates about the flexion axis (x, through the posterior condyle centres) and
-        slides ``subluxation_mm`` anteriorly (+y of its own frame)."""
+    def T_world_tibia_anat_at(self, flexion_deg: float, subluxation_mm: float = 0.0,
+                              distraction_mm: float = 0.0) -> np.ndarray:
+        """The tibia rotates about the flexion axis (x, through the posterior condyle centres),
+        slides ``subluxation_mm`` anteriorly (+y of its own frame) and ``distraction_mm`` distally
+        along its own axis (-z: the joint gap opened by a spreader)."""
         pivot = np.array([0.0, -8.0, -4.0])
         R = rotation_about([1.0, 0, 0], -flexion_deg)
         T_ext = make_T(t=[0.0, -2.0, -26.0])       # tibia frame at extension: plateau under condyles
-        return make_T(t=pivot) @ make_T(R) @ make_T(t=-pivot) @ T_ext @ make_T(t=[0.0, subluxation_mm, 0.0])
+        return make_T(t=pivot) @ make_T(R) @ make_T(t=-pivot) @ T_ext @ make_T(t=[0.0, subluxation_mm, -distraction_mm])
 
     def T_world_parent(self, parent: str, t: float) -> np.ndarray:
         if parent == "femur":

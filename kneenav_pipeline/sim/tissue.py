@@ -13,6 +13,13 @@ from ..lib.camera import make_T, rotation_about
 from . import shapes
 
 
+# the joint space behind and below the posterior condyles (femur frame, mm): in deep flexion the
+# condyles' posterior faces look down the tibia into it, and with the tibia distracted the camera
+# sees them through it (the gap station of :mod:`.camera_path`)
+GAP_POCKET_CENTRE_MM = (0.0, -40.0, -12.0)
+GAP_POCKET_RADII_MM = (42.0, 14.0, 24.0)
+
+
 def draw_exposure(ex: np.random.Generator) -> dict:
     """The tibia's exposure of one subject (mm, s, rad): the wound's height and half sizes, the
     fat pad's offset and half width, the subluxation's amplitude, period and phase."""
@@ -31,8 +38,8 @@ def envelopes(r: np.random.Generator, e: dict) -> list[dict]:
     surgical opening; ``r`` draws the femoral wound, ``e`` is the subject's :func:`draw_exposure`.
 
     The opening is a medial parapatellar arthrotomy with the patella everted: it exposes the
-    distal femur widely (proximally to the anterior cortex, and at the epicondyles through the
-    retracted medial and lateral gutters) and, on the tibia, the anterior half of the plateau and the proximal
+    distal femur widely (proximally to the anterior cortex, at the epicondyles through the
+    retracted medial and lateral gutters, and the posterior condyles through the flexion gap) and, on the tibia, the anterior half of the plateau and the proximal
     anterior cortex down to ~15 mm below the joint line, through the skin in front of the
     tibia. The menisci and the infrapatellar fat pad (:func:`tibial_soft_tissue`) partly
     cover that rim. The tibial opening's size varies per subject (``exposure``); through the
@@ -50,9 +57,10 @@ def envelopes(r: np.random.Generator, e: dict) -> list[dict]:
         # the arthrotomy, its proximal extension over the anterior cortex, and the medial and
         # lateral gutters held open by retractors (the epicondyles are seen through them)
         d = shapes.ellipsoid_sdf(p, fw_c, fw_r)
-        d = np.minimum(d, shapes.ellipsoid_sdf(p, np.array([0.0, 30.0, 62.0]), np.array([28.0, 40.0, 40.0])))
+        d = np.minimum(d, shapes.ellipsoid_sdf(p, np.array([0.0, 34.0, 56.0]), np.array([30.0, 44.0, 48.0])))
         for side in (-1.0, 1.0):
             d = np.minimum(d, shapes.ellipsoid_sdf(p, np.array([side * 50.0, -6.0, 8.0]), np.array([22.0, 24.0, 24.0])))
+        d = np.minimum(d, shapes.ellipsoid_sdf(p, np.array(GAP_POCKET_CENTRE_MM), np.array(GAP_POCKET_RADII_MM)))
         return d
 
     def thigh(p):

@@ -169,7 +169,7 @@ def test_markers_are_detected_with_their_ids(sim_bag):
     markers = yaml.safe_load(manifest)["markers"]
     expected = set(markers["femur"]) | set(markers["tibia"])
     detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, markers["dictionary"])))
-    found, frames = set(), 0
+    found, frames, foreign = set(), 0, 0
     with AnyReader([Path(row["recording"])]) as reader:
         conn = next(c for c in reader.connections if c.topic.endswith("Color_0/image/data"))
         for _, _, raw in reader.messages(connections=[conn]):
@@ -177,10 +177,13 @@ def test_markers_are_detected_with_their_ids(sim_bag):
             rgb = np.asarray(msg.data, np.uint8).reshape(msg.height, msg.width, 3)
             _, ids, _ = detector.detectMarkers(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
             if ids is not None:
-                assert set(ids.ravel()) <= expected
-                found |= set(ids.ravel().tolist())
+                # the wound's speckled tissue can decode as a 4x4 code, as real tissue does: rare,
+                # and marker_poses names such an id's bone "unknown"
+                foreign += bool(set(ids.ravel().tolist()) - expected)
+                found |= set(ids.ravel().tolist()) & expected
             frames += 1
     assert frames == row["frames"] and found == expected
+    assert foreign <= 0.1 * frames, foreign
 
 
 def test_reproducible_with_a_seed(tmp_path):
