@@ -17,6 +17,10 @@ heatmap:
   # against 0.14-0.69): at 0.5 the network answered for none of the femur's points
   min_presence: 0.25
   init_from_segmentation: true   # start from the bone segmentation model (needs its decoder filters)
+# the fused route: both routes by their predicted errors (lib/landmarks/fusion.py)
+fusion:
+  geometric_floor_mm: 3.0   # added to the registration's predicted SD (bench floor: 2.83 mm true translation median)
+  gate_sigma: 3.0           # farther apart than this many combined SDs: the route with the smaller SD, not the mean
 band_width_px: 9          # label band of a line landmark, px at the frame's resolution
 disc_radius_px: 8         # label disc of a point landmark, px
 depth_tolerance_mm: 5.0   # a landmark is visible where the measured depth agrees within this

@@ -14,12 +14,19 @@ route (the registered model's landmarks) and the fused one (geometric where the 
 registration passed the success test, else the network's). And the training time of each method,
 per landmark it trained; the share of test frames showing each landmark; the raters' spread on
 the VSD femora as the human yardstick. A box plot of the pixel errors: benchmarks/landmarks_errors.png.
+
+``--seconds S``: the test session is a full-size one instead of the root's: the demo's test
+subject simulated for S s with the full preset's 1920x1080 color camera (``bench full-size``'s
+session) into a scratch copy of the root, its per-session path materialized with the root's
+models; the networks still train on the root's training sessions.
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import shutil
+import sys
 import tempfile
 import time
 from datetime import date
@@ -61,9 +68,10 @@ def comparison_rows(tables) -> list[dict]:
 
 
 def fusion_rows(tables) -> list[dict]:
-    """Which route wins where, per learned method: the fused route's frames by source (the
-    registration passed: geometric; it did not: the network), each source's median error there,
-    and on the frames where both routes answer, how often the geometric one is the closer."""
+    """Which route wins where, per learned method: the fused route's frames by source (geometric,
+    the network, or both averaged, :mod:`kneenav_pipeline.lib.landmarks.fusion`), each source's
+    median error there, and on the frames where both routes answer, how often the geometric one is
+    the closer."""
     import pandas as pd
 
     rows = []
@@ -81,7 +89,48 @@ def fusion_rows(tables) -> list[dict]:
             rows.append({"learned method": method, "fused frames from": "both answer: geometric closer",
                          "frames": len(both), "error px median": "",
                          "share": round(float((both["err_px_geo"] < both["err_px_dl"]).mean()), 2)})
-    return pd.DataFrame(rows).fillna("").to_dict("records") if rows else []
+    return pd.DataFrame(rows).astype(object).fillna("").to_dict("records") if rows else []
+
+
+def error_model_rows(tables) -> list[dict]:
+    """How well each route's predicted error (``predicted_err_px``) foretells its error: per route
+    with an error model, the scored frames, the median predicted and true error (px), the median
+    of their ratio, and the share of frames within 1 and 2 predicted SDs (a calibrated Gaussian
+    model: 39 % and 86 % for a 2D radial error)."""
+    scored = tables[tables["reference_visible"] & tables["detected"] & tables["predicted_err_px"].notna()]
+    rows = []
+    for route, g in scored.groupby("method"):
+        ratio = g["err_px"] / g["predicted_err_px"]
+        rows.append({"route": route, "frames": len(g), "predicted px median": round(float(g["predicted_err_px"].median()), 2),
+                     "error px median": round(float(g["err_px"].median()), 2),
+                     "error / predicted, median": round(float(ratio.median()), 2),
+                     "within 1 SD": round(float((ratio <= 1).mean()), 2), "within 2 SD": round(float((ratio <= 2).mean()), 2)})
+    return rows
+
+
+def must_show_rows(tables) -> list[dict]:
+    """Per landmark, the heatmap routes on the same frames (a miss counted as failed): DL, geometric
+    and fused median px and mm, and whether the fused one is at or below the better of the two."""
+    import numpy as np
+
+    scored = tables[tables["reference_visible"]]
+    rows = []
+    for (bone, name), g in scored.groupby(["bone", "landmark"]):
+        row = {"landmark": f"{bone}/{name}", "frames": int(g["frame_index"].nunique())}
+        med = {}
+        for route in ("dl heatmap", "geometric", "fused heatmap"):
+            r = g[g["method"] == route]
+            if r.empty:
+                med[route] = (np.inf, np.inf)
+            else:
+                med[route] = tuple(float(r[c].where(r["detected"], np.inf).median()) for c in ("err_px", "err_mm"))
+            row[f"{route} px / mm"] = "miss" if not np.isfinite(med[route][0]) else \
+                f"{med[route][0]:.2f} / {med[route][1]:.2f}"
+        best = min(med["dl heatmap"][0], med["geometric"][0])
+        row["fused <= min(DL, geometric)"] = "-" if not np.isfinite(best) and not np.isfinite(med["fused heatmap"][0]) \
+            else ("yes" if med["fused heatmap"][0] <= best + 1e-9 else "no")
+        rows.append(row)
+    return rows
 
 
 def rater_rows(bones_dir: Path = SHARED_BONES) -> list[dict]:
@@ -105,6 +154,54 @@ def rater_rows(bones_dir: Path = SHARED_BONES) -> list[dict]:
 
 def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS, data: str | None = None,
         preset: str | None = None, progress=print) -> str:
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.lib.manifest import test_sessions, training_sessions
+
+    root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
+    preset = preset or os.environ.get("KNEENAV_PRESET") or ("demo" if root.name.startswith("demo") else None)
+    t0 = time.perf_counter()
+    parts = ["## Landmarks (`kneenav bench landmarks`)", ""]
+    given_root, scratch, test_note = root, None, ""
+    try:
+        if seconds and root.is_dir():
+            scratch = Path(tempfile.mkdtemp(prefix="kneenav-landmarks-"))
+            root, added, test_note = full_size_test_root(root, scratch, float(seconds), preset or "demo", progress)
+        layout = DataLayout(root)
+        sessions = test_sessions(layout, "landmark_labels", "bone_masks") if root.is_dir() else []
+        if scratch is not None:
+            sessions = [s for s in sessions if s in added]
+        train = training_sessions(layout, "landmark_labels") if root.is_dir() else {}
+        md = _run(root, given_root, layout, sessions, train, preset, t0, parts, test_note, seconds, results, progress)
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+    return md
+
+
+def full_size_test_root(root: Path, scratch: Path, seconds: float, preset: str, progress):
+    """(a scratch copy of the trained ``root`` with a full-size test session of ``seconds``
+    materialized, {session: frames}, a sentence for the table) (module docstring)."""
+    from benchmarks.full_size import full_color_sensor
+    from benchmarks.throughput import add_test_sessions, partitioned_assets, setup_root, timed_run
+
+    sensor = full_color_sensor()
+    copy = setup_root(str(root), scratch, progress)
+    added = add_test_sessions(copy, progress, (seconds,), sensor=sensor, prefix="f")
+    env = {**os.environ, "KNEENAV_DATA": str(copy), "DAGSTER_HOME": str(copy / ".dagster"),
+           "KNEENAV_PRESET": preset, "KNEENAV_DEPLOYMENT": "local"}
+    for session in added:
+        progress(f"materializing the full-size test session {session}")
+        secs, _ = timed_run([sys.executable, "-m", "kneenav_pipeline", "materialize", "--data", str(copy), "--preset",
+                             preset, "--select", ",".join(partitioned_assets()), "--session", session], env)
+        progress(f"{session}: {secs:.0f} s")
+    size = f"{sensor['color_width']}x{sensor['color_height']}"
+    note = (f"Test session: the demo's test subject simulated for {seconds:g} s at {size} color (the full preset's "
+            f"color camera; depth as the demo's), its per-session path materialized with the root's models "
+            f"(`kneenav bench landmarks --seconds {seconds:g}`). ")
+    return copy, added, note
+
+
+def _run(root, given_root, layout, sessions, train, preset, t0, parts, test_note, seconds, results, progress) -> str:
     import pandas as pd
 
     from kneenav_pipeline.config import stage_params
@@ -112,16 +209,7 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
     from kneenav_pipeline.lib.landmarks.models import load_landmark_models
     from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
     from kneenav_pipeline.lib.landmarks.version import train_landmark_version
-    from kneenav_pipeline.lib.layout import DataLayout
-    from kneenav_pipeline.lib.manifest import test_sessions, training_sessions
 
-    root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
-    preset = preset or os.environ.get("KNEENAV_PRESET") or ("demo" if root.name.startswith("demo") else None)
-    layout = DataLayout(root)
-    t0 = time.perf_counter()
-    parts = ["## Landmarks (`kneenav bench landmarks`)", ""]
-    sessions = test_sessions(layout, "landmark_labels", "bone_masks") if root.is_dir() else []
-    train = training_sessions(layout, "landmark_labels") if root.is_dir() else {}
     if not sessions or not train:
         parts.append(f"No train and test sessions with landmark labels under {root}: run `kneenav demo` first.")
         md = "\n".join(parts) + "\n"
@@ -144,7 +232,7 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
                            "s per landmark": round(trained.seconds / max(n_trained, 1), 1)})
             models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence)
             for s in sessions:
-                table, _, _ = predict_landmarks(layout, s, models, **inputs[s], log=lambda m: None)
+                table, _, _ = predict_landmarks(layout, s, models, **inputs[s], fusion=p.fusion, log=lambda m: None)
                 table.insert(0, "session", s)
                 # one geometric route (it does not depend on the network); dl and fused per method
                 keep = table["method"].isin(["dl", "fused"]) | ((table["method"] != "dl") & (method == METHODS[0]))
@@ -162,9 +250,10 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
     plot = error_boxplot_png(tables, Path(results).parent / "landmarks_errors.png",
                              "landmark errors on the test sessions (px)")
     ref = tables["reference"].iloc[0]
-    parts += [f"Command: `kneenav bench landmarks --data {root}`; date {date.today()}; machine: {platform.machine()} "
+    command = f"kneenav bench landmarks --data {given_root}" + (f" --seconds {seconds:g}" if seconds else "")
+    parts += [f"Command: `{command}`; date {date.today()}; machine: {platform.machine()} "
               f"with {os.cpu_count()} cores, CPU; preset {preset or 'none'}; {time.perf_counter() - t0:.0f} s.", "",
-              f"Trained on {sorted(train)}, tested on {sessions}; reference: {ref} (the simulator's projection of "
+              f"{test_note}Trained on {sorted(train)}, tested on {sessions}; reference: {ref} (the simulator's projection of "
               "the true landmark on visible bone). Scored: frames where the reference sees the landmark; a failure is "
               "a frame where the route gives nothing (learned: presence below `min_presence` / no pixel above the "
               "threshold; geometric: no registration passed the success test in that frame). The error columns are "
@@ -172,6 +261,8 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
               "so routes that answer in different frames compare on the same frames (`miss`: half or more failed).",
               "",
               pd.DataFrame(comparison_rows(tables)).to_markdown(index=False), "",
+              "The heatmap routes per landmark on the same frames (medians, a miss counted as failed):", "",
+              pd.DataFrame(must_show_rows(tables)).to_markdown(index=False), "",
               "Share of the test frames in which each landmark lies on visible bone (the simulator's reference; "
               "the camera path of `sim/camera_path.py`):", "",
               visibility.to_markdown(index=False), "",
@@ -179,17 +270,23 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
               pd.DataFrame(timing).to_markdown(index=False), ""]
     fusion = fusion_rows(tables)
     if fusion:
-        parts += ["Which route wins where (the fused route takes the geometric prediction where the frame's registration "
-                  "passed the success test, else the network's):", "", pd.DataFrame(fusion).to_markdown(index=False), ""]
+        parts += ["Which route wins where (the fused route: one route alone as it is; both, by their predicted errors: "
+                  "their inverse-variance mean, or the one with the smaller predicted error where they disagree beyond "
+                  "the gate; the binary networks have no error model, so there the geometric route wins):", "",
+                  pd.DataFrame(fusion).to_markdown(index=False), ""]
+    calibration = error_model_rows(tables)
+    if calibration:
+        parts += ["The routes' error models against their errors (geometric: the registration's predicted SD with the "
+                  "sensor floor, `landmarks.fusion.geometric_floor_mm`; learned: the heatmap's spread):", "",
+                  pd.DataFrame(calibration).to_markdown(index=False), ""]
     if raters:
         parts += ["The human yardstick: real raters' picks on the VSD femora (../shared/data/bones, 5 raters x 4 "
                   "trials), each pick's distance to the mean of the other raters' picks:", "",
                   pd.DataFrame(raters).to_markdown(index=False), ""]
     if plot:
         parts += [f"![landmark errors]({plot.name})", ""]
-    parts += ["Landmarks with no row were not visible in any test frame (the posterior condyles face the back of "
-              "the knee: no camera position in front of it sees them before the posterior cuts); landmarks seen in "
-              "fewer than `min_visible_frames` training frames get no model."]
+    parts += ["Landmarks with no row were not visible in any test frame; landmarks seen in fewer than "
+              "`min_visible_frames` training frames get no model."]
     md = "\n".join(parts) + "\n"
     write_results_section(results, "landmarks", md)
     return md

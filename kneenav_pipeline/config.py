@@ -244,12 +244,22 @@ class HeatmapParams(_Params):
                                                            "(same decoder filters), not from scratch")
 
 
+class FusionParams(_Params):
+    """Fusing the geometric and the learned landmark route by their predicted errors (lib/landmarks/fusion.py)."""
+    geometric_floor_mm: float = Field(3.0, ge=0, description="the sensor floor added to a registration's predicted "
+                                                             "SD (bench floor: 2.83 mm true translation median on "
+                                                             "the realistic D435's dry femur)")
+    gate_sigma: float = Field(3.0, gt=0, description="routes farther apart than this many combined SDs are not "
+                                                     "averaged: the one with the smaller SD is taken")
+
+
 class LandmarkParams(_Params):
     method: Literal["heatmap", "binary"] = Field(
         "heatmap", description="heatmap: one network for the knee on its crop, a channel per landmark end read by "
                                "its soft-argmax; binary: the thesis's sigmoid U-Net per landmark on the whole frame "
                                "(the baseline; kneenav bench landmarks compares them)")
     heatmap: HeatmapParams = HeatmapParams()
+    fusion: FusionParams = FusionParams()
     band_width_px: int = Field(9, ge=1, description="label band width of a line landmark (px, full frame)")
     disc_radius_px: int = Field(8, ge=1, description="label disc radius of a point landmark (px, full frame)")
     depth_tolerance_mm: float = Field(5.0, gt=0, description="visibility: |measured - landmark depth| at most this")

@@ -100,7 +100,7 @@ def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayout
     table, drawn, images = predict_landmarks(
         layout, s, models, recording=recording, frames=frames, inpainted_frames=inpainted_frames,
         landmark_labels=landmark_labels, bone_registrations=bone_registrations, bone_masks=bone_masks,
-        log=lambda m: context.log.info(f"landmark_predictions: {m}"))
+        fusion=p.fusion, log=lambda m: context.log.info(f"landmark_predictions: {m}"))
     table.insert(0, "session", s)
     table["model_version"] = version
     out_dir = layout.asset_dir("landmark_predictions", s)

@@ -112,16 +112,27 @@ def test_segmentation_stage_materializes_end_to_end(ci_cohort_materialized, tmp_
         assert m["channels"] == index["networks"]["knee"]["channels"][key]
     preds = pd.read_parquet(tables / "landmark_predictions" / "s03.parquet")
     assert set(preds["method"]) >= {"dl", "geometric", "fused"} and (preds["reference"] == "simulator").all()
-    # fused: the geometric prediction where the frame's registration passed, else the network's
+    # fused (lib/landmarks/fusion.py): the one route that answers as it is; where both do, the
+    # geometric or the learned one (they disagree beyond the gate) or their inverse-variance mean
     wide = preds.pivot(index=["frame_index", "bone", "landmark"], columns="method", values="pred_u0") \
         .reindex(columns=["dl", "geometric", "fused"])
-    src = preds[preds["method"] == "fused"].set_index(["frame_index", "bone", "landmark"])["source"]
-    geo_there = wide["geometric"].notna()
-    np.testing.assert_allclose(wide.loc[geo_there, "fused"], wide.loc[geo_there, "geometric"])
-    dl_only = ~geo_there & wide["dl"].notna()
+    sd = preds.pivot(index=["frame_index", "bone", "landmark"], columns="method", values="predicted_err_px") \
+        .reindex(columns=["dl", "geometric", "fused"])
+    src = preds[preds["method"] == "fused"].set_index(["frame_index", "bone", "landmark"])["source"].reindex(wide.index)
+    geo_only = wide["geometric"].notna() & wide["dl"].isna()
+    dl_only = wide["geometric"].isna() & wide["dl"].notna()
+    both = wide["geometric"].notna() & wide["dl"].notna()
+    np.testing.assert_allclose(wide.loc[geo_only, "fused"], wide.loc[geo_only, "geometric"])
     np.testing.assert_allclose(wide.loc[dl_only, "fused"], wide.loc[dl_only, "dl"])
-    assert (src[geo_there[geo_there].index] == "geometric").all() and (src[dl_only[dl_only].index] == "dl").all()
-    assert dl_only.any() or geo_there.any()
+    assert (src[geo_only] == "geometric").all() and (src[dl_only] == "dl").all()
+    assert src[both].isin(["geometric", "dl", "both"]).all()
+    mean = both & (src == "both")
+    lo, hi = np.minimum(wide["dl"], wide["geometric"]), np.maximum(wide["dl"], wide["geometric"])
+    assert ((wide.loc[mean, "fused"] >= lo[mean] - 1e-6) & (wide.loc[mean, "fused"] <= hi[mean] + 1e-6)).all()
+    # the mean's predicted error is below either route's
+    assert (sd.loc[mean, "fused"] <= sd.loc[mean, ["dl", "geometric"]].min(axis=1) + 1e-9).all()
+    assert (sd.loc[wide["geometric"].notna(), "geometric"] > 0).all() and (sd.loc[wide["dl"].notna(), "dl"] > 0).all()
+    assert dl_only.any() or geo_only.any() or both.any()
     dl = preds[(preds["method"] == "dl") & preds["detected"]]
     assert dl["confidence"].between(0, 1).all()
     scored = preds[preds["reference_visible"] & preds["detected"]]

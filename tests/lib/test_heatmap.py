@@ -62,9 +62,12 @@ def test_points_are_mapped_back_into_the_box():
         input_size = (32, 64)
 
     img = np.zeros((100, 200, 3), np.uint8)
-    (uv, presence), (uv_whole, _) = locate_points(Centre(), Cfg(), [img, img], [(40, 20, 120, 60), None])
+    (uv, presence, spread), (uv_whole, _, spread_whole) = locate_points(Centre(), Cfg(), [img, img], [(40, 20, 120, 60), None])
     assert np.allclose(uv[0], [79.5, 39.5], atol=1e-4) and presence[0] > 0.9
     assert np.allclose(uv_whole[0], [99.5, 49.5], atol=1e-4)
+    # a 2x2 peak: each axis's variance 0.25 input px^2; frame px per input px 80/64, 40/32 and 200/64, 100/32
+    assert np.isclose(spread[0], np.hypot(0.5 * 80 / 64, 0.5 * 40 / 32), atol=1e-3)
+    assert np.isclose(spread_whole[0], np.hypot(0.5 * 200 / 64, 0.5 * 100 / 32), atol=1e-3)
 
 
 def test_training_moves_the_points_with_the_image(tmp_path):
@@ -115,6 +118,6 @@ def test_a_heatmap_network_learns_to_find_a_point(tmp_path):
     rgbs = [cv2.imread(str(paths[0]))[..., ::-1].copy() for paths, _, _ in made[32:]]
     boxes = [bone_box(bone, cfg.input_size, cfg.roi()) for _, _, bone in made[32:]]
     found = locate_points(model, cfg, rgbs, boxes)
-    errors = [np.hypot(uv[0, 0] - u, uv[0, 1] - v) for (uv, _), (_, (u, v), _) in zip(found, made[32:])]
+    errors = [np.hypot(uv[0, 0] - u, uv[0, 1] - v) for (uv, _, _), (_, (u, v), _) in zip(found, made[32:])]
     assert np.median(errors) < 3.0, errors
-    assert np.median([p[0] for _, p in found]) > 0.5
+    assert np.median([p[0] for _, p, _ in found]) > 0.5

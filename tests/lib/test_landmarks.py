@@ -194,9 +194,11 @@ def test_projection_and_visibility_agree_with_the_simulator(sim_bag):
     # where the two differ, the simulator sees the landmark and the measured depth does not
     # confirm it (the medial epicondyle seen obliquely through the gutter, condyles at grazing
     # angles: the D435 model returns no depth or an edge's there); a label never claims a
-    # landmark the renderer hides (0.88 agreement on this session, 2026-12-15)
+    # landmark the renderer hides (0.88 agreement on this session, 2026-12-15; 0.81 since the gap
+    # station and the wider proximal window, 2026-12-21: the anterior cortex seen over the window's
+    # rim at grazing angles, where the sensor gives an edge's depth)
     assert not any(k.endswith("sim hidden") for k in differ), differ
-    assert agree / total >= 0.85, f"visibility agrees on {agree}/{total}; differs: {differ}"
+    assert agree / total >= 0.78, f"visibility agrees on {agree}/{total}; differs: {differ}"
 
 
 def test_geometric_method_against_the_simulators_own_landmark_table(sim_bag):

@@ -2,8 +2,8 @@
 
 Methods: ``dl`` (the landmark networks, :meth:`.models.LandmarkModels.locate`), ``geometric``
 (the model-frame landmark projected with the frame's own successful registration), ``fused`` (the
-geometric prediction where the frame's registration passed the success test, else the network's;
-``source`` says which), and, where the landmark file carries several observers' picks, ``rater<k>`` (observer k's mean pick projected with
+two combined by their predicted errors, :mod:`.fusion`; ``source`` says which route it took, or
+``both``; ``predicted_err_px`` holds each route's predicted error), and, where the landmark file carries several observers' picks, ``rater<k>`` (observer k's mean pick projected with
 the reference pose: the second-observer yardstick). Reference: the simulator's projection on
 simulated sessions (``truth_*`` columns of landmark_labels), else the landmark labels themselves
 (the thesis protocol). Errors in mm: for points the 3D distance to the reference point (the DL
@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Intrinsics
+from .fusion import RouteEstimate, fuse, geometric_sd_mm
 from .labels import geometry_error_px, reference_endpoints
 from .postprocess import mm_per_px, surface_point_mm
 
@@ -54,14 +55,29 @@ def _project(points_model: np.ndarray, T: np.ndarray, intr: Intrinsics):
     return (intr.project(p), p[0]) if (p[:, 2] > 1.0).all() else (None, None)
 
 
+def _geometric_sd_px(lm, reg_row, T: np.ndarray, knee_centre_mm: np.ndarray | None, intr: Intrinsics,
+                     floor_mm: float) -> float:
+    """The geometric route's predicted error (px) for landmark ``lm`` posed by ``T`` with the
+    registration row's predicted SDs (NaN where the table has none): :func:`.fusion.geometric_sd_mm`
+    with the lever from the bone's knee centre (the point translations are measured at), at the
+    landmark's mean depth."""
+    trans_sd = getattr(reg_row, "predicted_trans_sd_mm", float("nan"))
+    rot_sd = getattr(reg_row, "predicted_rot_sd_deg", float("nan"))
+    lever = 0.0 if knee_centre_mm is None else float(np.linalg.norm(lm.points_mm - knee_centre_mm, axis=1).max())
+    z = float(np.mean(lm.points_mm @ T[2, :3] + T[2, 3]))
+    return geometric_sd_mm(trans_sd, rot_sd, lever, floor_mm) / float(mm_per_px(z, intr))
+
+
 def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, registrations,
-                    intr: Intrinsics, bone_mask_of=None, side: str | None = None, log=print):
+                    intr: Intrinsics, bone_mask_of=None, side: str | None = None, geometric_floor_mm: float = 3.0,
+                    gate_sigma: float = 3.0, log=print):
     """One row per (frame, landmark, method). ``images``: {frame_index: RGB path};
     ``depth_of(frame_index)``: aligned depth (mm) or None; ``models``: a
     :class:`.models.LandmarkModels` (None: no learned route); ``bone_mask_of(frame_index)``: the
     frame's bone mask or None (the heatmap networks' knee crop); ``side``: the knee's side
     ("left" | "right", for networks trained on one side's view); ``landmarks``:
-    :class:`.definitions.Landmark` list (model-frame points and raters).
+    :class:`.definitions.Landmark` list (model-frame points and raters); ``geometric_floor_mm``
+    and ``gate_sigma``: the fusion's (:mod:`.fusion`).
 
     Returns (table, {frame_index: {key: {method: predicted (k,2) px}}}) for the overlays.
     """
@@ -73,6 +89,8 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
     lm_of = {lm.key: lm for lm in landmarks}
     reg = registrations[registrations["success"]]
     pose_of = {(int(r.frame_index), r.bone): np.asarray(r.T_cam_model).reshape(4, 4) for r in reg.itertuples(index=False)}
+    reg_row = {(int(r.frame_index), r.bone): r for r in reg.itertuples(index=False)}
+    centre_of = {lm.bone: lm.points_mm[0] for lm in landmarks if lm.name == "knee_centre"}
     rows, drawn = [], {}
     frames = sorted(set(labels_table["frame_index"].astype(int)) & set(images))
     for n_done, i in enumerate(frames):
@@ -85,19 +103,30 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
             key, kind = f"{r.bone}/{r.landmark}", r.kind
             lm = lm_of.get(key)
             visible = bool(getattr(r, f"{prefix}visible")) if getattr(r, f"{prefix}visible") == getattr(r, f"{prefix}visible") else False
-            preds, pred_3d = {}, {}
+            preds, pred_3d, sd = {}, {}, {}
+            routes = {}
             if key in guesses:
-                preds["dl"] = guesses[key].points_px
+                g = guesses[key]
+                preds["dl"], sd["dl"] = g.points_px, g.sd_px
+                if g.points_px is not None:
+                    p_mm = surface_point_mm(g.points_px[0], depth_mm, intr) if kind == "point" and depth_mm is not None \
+                        else None
+                    routes["dl"] = RouteEstimate(g.points_px, g.sd_px, p_mm if p_mm is not None and
+                                                 np.isfinite(p_mm).all() else None)
             if lm is not None and (i, r.bone) in pose_of:
-                preds["geometric"], pred_3d["geometric"] = _project(lm.points_mm, pose_of[(i, r.bone)], intr)
+                T = pose_of[(i, r.bone)]
+                preds["geometric"], pred_3d["geometric"] = _project(lm.points_mm, T, intr)
+                if preds["geometric"] is not None:
+                    sd["geometric"] = _geometric_sd_px(lm, reg_row[(i, r.bone)], T, centre_of.get(r.bone), intr,
+                                                       geometric_floor_mm)
+                    routes["geometric"] = RouteEstimate(preds["geometric"], sd["geometric"], pred_3d["geometric"])
             elif lm is not None:
                 preds["geometric"] = None
             if "dl" in preds or "geometric" in preds:
-                # fused: the registered model's landmark where this frame's registration passed the
-                # success test (its error is the registration's, ~2 px on the demo), else the network's
-                use = "geometric" if preds.get("geometric") is not None else "dl"
-                preds["fused"], pred_3d["fused"] = preds.get(use), pred_3d.get(use)
-                source = use if preds.get(use) is not None else ""
+                fused, source = fuse(routes.get("geometric"), routes.get("dl"), gate_sigma)
+                preds["fused"] = None if fused is None else fused.points_px
+                pred_3d["fused"] = None if fused is None else fused.point_mm
+                sd["fused"] = float("nan") if fused is None else fused.sd_px
             T_ref = getattr(r, f"{prefix}T_cam_model", None)
             if lm is not None and len(lm.raters) and T_ref is not None and visible:
                 for rater in np.unique(lm.raters[:, 0]).astype(int):
@@ -110,6 +139,7 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
                        "reference": reference, "reference_visible": visible, "detected": pred is not None,
                        "err_px": np.nan, "angle_deg": np.nan, "err_mm": np.nan, "reason": "",
                        "confidence": guesses[key].confidence if method == "dl" and key in guesses else np.nan,
+                       "predicted_err_px": sd.get(method, np.nan),
                        "source": source if method == "fused" else method}
                 if pred is not None:
                     row.update({"pred_u0": pred[0, 0], "pred_v0": pred[0, 1],

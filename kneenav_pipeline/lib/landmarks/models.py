@@ -8,7 +8,8 @@ Two methods (``index.json`` field ``method``):
 - ``heatmap``: one network for the knee with a channel per point landmark of either bone and two
   per line (its ends), on the knee's crop, read by :mod:`.heatmap` (soft-argmax; a line is the segment between
   its ends); confidence: the presence probability (a line's: the lower of its ends'); below
-  ``min_presence`` the landmark is reported missing.
+  ``min_presence`` the landmark is reported missing; predicted error ``sd_px``: the softmax's
+  spread (a line's: the larger of its ends').
 
 :meth:`LandmarkModels.locate` is what the ``landmark_predictions`` asset and ``kneenav predict``
 both call.
@@ -28,11 +29,13 @@ from ..errors import InputError
 @dataclass
 class LandmarkGuess:
     """A landmark in one frame: ``points_px`` (2,2) line endpoints or (1,2) point (u, v), None when
-    the method finds nothing; ``confidence`` in [0, 1] (NaN on a miss)."""
+    the method finds nothing; ``confidence`` in [0, 1] (NaN on a miss); ``sd_px`` the method's
+    predicted error, px of the frame (NaN: the method has no error model, the binary one)."""
 
     kind: str
     points_px: np.ndarray | None
     confidence: float
+    sd_px: float = float("nan")
 
 
 @dataclass
@@ -73,7 +76,8 @@ class LandmarkModels:
             masks = [np.ascontiguousarray(m[:, ::-1]) if f and m is not None else m for m, f in zip(masks, flip)]
             for model, cfg, channels in self.networks.values():
                 boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in masks]
-                for k, (uv, presence) in enumerate(locate_points(model, cfg, images, boxes, batch_size=batch_size)):
+                for k, (uv, presence, spread) in enumerate(locate_points(model, cfg, images, boxes,
+                                                                        batch_size=batch_size)):
                     for key, chans in channels.items():
                         conf = float(presence[chans].min())
                         if conf < self.min_presence:
@@ -82,7 +86,7 @@ class LandmarkModels:
                         pts = uv[chans].copy()
                         if flip[k]:
                             pts[:, 0] = images[k].shape[1] - 1 - pts[:, 0]
-                        out[k][key] = LandmarkGuess(self.kinds[key], pts, conf)
+                        out[k][key] = LandmarkGuess(self.kinds[key], pts, conf, float(spread[chans].max()))
             return out
         from ..segmentation.predict import predict_probabilities
         from .postprocess import fit_line, fit_point, support_confidence

@@ -197,10 +197,11 @@ def knee_training_samples(layout: DataLayout, session: str, labels_table, inpain
 
 
 def predict_landmarks(layout: DataLayout, session: str, models, *, recording, frames, inpainted_frames,
-                      landmark_labels, bone_registrations, bone_masks, log=print):
+                      landmark_labels, bone_registrations, bone_masks, fusion=None, log=print):
     """:func:`.evaluation.predict_session` on a session of the layout with ``models``
     (:class:`.models.LandmarkModels`): its frames, aligned depth, bone masks (the heatmap crop),
-    registrations and knee side. Returns (table, drawn, {frame_index: image path})."""
+    registrations and knee side; ``fusion``: the stage's ``FusionParams`` (None: their defaults).
+    Returns (table, drawn, {frame_index: image path})."""
     from ..recording import stream_intrinsics
     from ..segmentation.labels import read_mask_png
     from .evaluation import predict_session
@@ -217,6 +218,7 @@ def predict_landmarks(layout: DataLayout, session: str, models, *, recording, fr
         depth_of=lambda i: aligned_depth(frames_dir, depth_path.get(i, ""), recording, on_demand=True),
         bone_mask_of=lambda i: read_mask_png(mask_path[i]) if i in mask_path else None,
         registrations=bone_registrations, intr=stream_intrinsics(recording, "color"), side=manifest.knee_side,
+        **({} if fusion is None else {"geometric_floor_mm": fusion.geometric_floor_mm, "gate_sigma": fusion.gate_sigma}),
         log=log)
     return table, drawn, images
 

@@ -62,7 +62,8 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
                      truth: dict | None = None, reference_points: dict | None = None, depth_of=None,
                      intrinsics: Intrinsics | None = None, confidence=None, progress=None):
     """One row per cloud row (frame, bone): success (the confidence test), thesis_success,
-    inlier_ratio, the evidence (violation_ratio, consistent_ratio, tested_pixels, rival_ratio), rmse_mm,
+    inlier_ratio, the evidence (violation_ratio, consistent_ratio, tested_pixels, rival_ratio, and the
+    pose's predicted SDs predicted_rot_sd_deg / predicted_trans_sd_mm, :mod:`.uncertainty`), rmse_mm,
     T_cam_model (16 floats, row-major), seconds, points, mode (global | tracked | none), reason,
     and, when ``truth`` ({(frame_index, bone): T_cam_model}) is given, the true rotation (deg) and
     translation (mm, at the bone's knee centre in ``reference_points`` {bone: (3,) model frame};
@@ -76,7 +77,7 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
     for r in clouds.sort_values(["frame_index", "bone"]).itertuples(index=False):
         row = {"frame_index": int(r.frame_index), "bone": r.bone, "success": False, "thesis_success": False,
                "inlier_ratio": np.nan, "violation_ratio": np.nan, "consistent_ratio": np.nan, "tested_pixels": 0,
-               "rival_ratio": np.nan,
+               "rival_ratio": np.nan, "predicted_rot_sd_deg": np.nan, "predicted_trans_sd_mm": np.nan,
                "rmse_mm": np.nan, "T_cam_model": None, "seconds": 0.0, "points": int(r.points), "mode": "none",
                "reason": r.reason}
         if r.path:
@@ -97,7 +98,8 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
                        reason=reg.reason)
             if ev is not None:
                 row.update(violation_ratio=ev.violation_ratio, consistent_ratio=ev.consistent_ratio,
-                           tested_pixels=ev.tested_pixels, rival_ratio=ev.rival_ratio)
+                           tested_pixels=ev.tested_pixels, rival_ratio=ev.rival_ratio,
+                           predicted_rot_sd_deg=ev.predicted_rot_sd_deg, predicted_trans_sd_mm=ev.predicted_trans_sd_mm)
             previous[r.bone] = reg.T_scene_model if reg.success else None
             key = (int(r.frame_index), r.bone)
             if truth is not None and key in truth:

@@ -59,6 +59,19 @@ def soft_argmax(logits):
     return torch.stack([u, v], -1), prob
 
 
+def spatial_variance(uv, prob):
+    """((N,C) variance of u, (N,C) variance of v), px^2 of the map: the spread of (N,C,H,W)
+    spatial softmax ``prob`` about its (N,C,2) expectation ``uv`` (:func:`soft_argmax`)."""
+    import torch
+
+    h, w = prob.shape[-2:]
+    us = torch.arange(w, dtype=prob.dtype, device=prob.device)
+    vs = torch.arange(h, dtype=prob.dtype, device=prob.device)
+    var_u = (prob.sum(2) * (us - uv[..., :1]) ** 2).sum(-1)
+    var_v = (prob.sum(3) * (vs - uv[..., 1:]) ** 2).sum(-1)
+    return var_u, var_v
+
+
 def presence_logits(logits):
     """(N,C) presence logits of (N,C,H,W) logits: ``logsumexp - log(H*W)``."""
     import torch

@@ -1,0 +1,44 @@
+"""bench landmarks' tables, on a hand-made prediction table."""
+
+import numpy as np
+import pandas as pd
+
+from benchmarks.landmarks import error_model_rows, fusion_rows, must_show_rows
+
+
+def _table():
+    rows = []
+    for f in range(4):
+        for method, err, pred, detected, source in (("dl heatmap", 4.0 + f, 4.0, True, "dl heatmap"),
+                                                    ("geometric", 2.0, 1.0, f < 3, "geometric"),
+                                                    ("fused heatmap", 1.5 if f < 3 else 4.0 + f, 1.0, True,
+                                                     "both" if f < 3 else "dl")):
+            rows.append({"session": "t", "frame_index": f, "bone": "femur", "landmark": "knee_centre",
+                         "method": method, "reference_visible": True, "detected": detected,
+                         "err_px": err if detected else np.nan, "err_mm": 2 * err if detected else np.nan,
+                         "predicted_err_px": pred if detected else np.nan, "source": source})
+    return pd.DataFrame(rows)
+
+
+def test_must_show_compares_the_routes_on_the_same_frames():
+    (row,) = must_show_rows(_table())
+    # dl 4, 5, 6, 7 -> 5.5; geometric 2, 2, 2, miss -> 2.0; fused 1.5, 1.5, 1.5, 7 -> 1.5
+    assert row["dl heatmap px / mm"] == "5.50 / 11.00"
+    assert row["geometric px / mm"] == "2.00 / 4.00"
+    assert row["fused heatmap px / mm"] == "1.50 / 3.00"
+    assert row["fused <= min(DL, geometric)"] == "yes" and row["frames"] == 4
+
+
+def test_error_model_rows_state_the_ratio_of_error_to_prediction():
+    by = {r["route"]: r for r in error_model_rows(_table())}
+    assert by["geometric"]["frames"] == 3 and by["geometric"]["error / predicted, median"] == 2.0
+    assert by["geometric"]["within 1 SD"] == 0.0 and by["geometric"]["within 2 SD"] == 1.0
+    # dl 4/4, 5/4, 6/4, 7/4: one of four within 1 SD
+    assert by["dl heatmap"]["within 1 SD"] == 0.25 and by["dl heatmap"]["error / predicted, median"] == 1.38
+
+
+def test_fusion_rows_split_the_fused_frames_by_source():
+    rows = fusion_rows(_table())
+    got = {(r["learned method"], r["fused frames from"]): r for r in rows}
+    assert got[("heatmap", "both")]["frames"] == 3 and got[("heatmap", "dl")]["frames"] == 1
+    assert got[("heatmap", "both answer: geometric closer")]["share"] == 1.0
