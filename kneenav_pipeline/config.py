@@ -242,6 +242,8 @@ class HeatmapParams(_Params):
                                                           "reported missing")
     init_from_segmentation: bool = Field(True, description="start from the newest bone segmentation model's weights "
                                                            "(same decoder filters), not from scratch")
+    test_time_crops: int = Field(1, ge=1, le=7, description="crops of a frame the network reads, shifted and "
+                                                            "scaled, averaged (lib/landmarks/heatmap.py; 1: the box)")
 
 
 class FusionParams(_Params):

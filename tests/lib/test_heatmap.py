@@ -3,6 +3,7 @@ head that learns to find a point it is shown."""
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from kneenav_pipeline.lib.landmarks.heatmap import bone_box, locate_points
@@ -121,3 +122,37 @@ def test_a_heatmap_network_learns_to_find_a_point(tmp_path):
     errors = [np.hypot(uv[0, 0] - u, uv[0, 1] - v) for (uv, _, _), (_, (u, v), _) in zip(found, made[32:])]
     assert np.median(errors) < 3.0, errors
     assert np.median([p[0] for _, p, _ in found]) > 0.5
+
+
+def test_test_time_crops_average_the_crops_and_add_their_disagreement_to_the_spread():
+    """A network that always answers the crop's centre: each crop's point is its own centre, the
+    mean is their mean, and their spread between crops enters the total variance."""
+    import torch
+
+    from kneenav_pipeline.lib.landmarks.heatmap import CROP_JITTER, jittered_box
+
+    class Centre(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.p = torch.nn.Parameter(torch.zeros(1))
+
+        def forward(self, x):
+            n, _, h, w = x.shape
+            out = torch.full((n, 1, h, w), -50.0)
+            out[:, :, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1] = 10.0
+            return out
+
+    class Cfg:
+        input_size = (32, 64)
+
+    img = np.zeros((200, 400, 3), np.uint8)
+    box = (100, 50, 228, 114)
+    (one,), (three,) = (locate_points(Centre(), Cfg(), [img], [box], crops=c) for c in (1, 3))
+    boxes = [jittered_box(box, j, img.shape[:2]) for j in CROP_JITTER[:3]]
+    assert boxes == [(100, 50, 228, 114), (108, 50, 236, 114), (92, 50, 220, 114)]
+    centres = np.array([[(b[0] + b[2]) / 2 - 0.5, (b[1] + b[3]) / 2 - 0.5] for b in boxes])
+    np.testing.assert_allclose(three[0][0], centres.mean(axis=0), atol=1e-3)
+    between = ((centres - centres.mean(axis=0)) ** 2).sum(-1).mean()    # (0 + 64 + 64) / 3 px^2
+    assert three[2][0] == pytest.approx(np.sqrt(one[2][0] ** 2 + between), abs=1e-3)
+    # a box at the image's edge stays inside it
+    assert jittered_box((0, 0, 100, 50), (-0.06, -0.06, 1.1), (200, 400)) == (0, 0, 99, 50)

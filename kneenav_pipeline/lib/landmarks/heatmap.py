@@ -8,11 +8,33 @@ the box (pixel centres to pixel centres); its confidence is the presence probabi
 predicted error the spread of its spatial softmax (the radial RMS distance from the soft-argmax,
 scaled to frame pixels: training pulls a confident map to the target Gaussian, a doubtful one
 stays wide). A line is the segment between its two ends' points (:mod:`.models`).
+
+Test-time crops (``crops`` > 1): the network also sees the box shifted by 6 % of its size each way
+and scaled by 0.9 and 1.1 (:data:`CROP_JITTER`, in that order), each answer mapped back to the
+frame; the point is their mean, the presence their mean, and the spread the total variance (the
+mean within-map variance plus the variance between the crops' points: where the answer moves with
+the crop, the network is less sure than one map says).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+# (shift u, shift v as shares of the box's size, scale about its centre) of the test-time crops
+CROP_JITTER = ((0.0, 0.0, 1.0), (0.06, 0.0, 1.0), (-0.06, 0.0, 1.0), (0.0, 0.06, 1.0), (0.0, -0.06, 1.0),
+               (0.0, 0.0, 0.9), (0.0, 0.0, 1.1))
+
+
+def jittered_box(box: tuple[int, int, int, int], jitter: tuple[float, float, float], shape: tuple[int, int]):
+    """``box`` (x0, y0, x1, y1 px) shifted and scaled by ``jitter`` (:data:`CROP_JITTER`), kept
+    inside an image of ``shape`` (H, W) and at least 2 px wide and high."""
+    x0, y0, x1, y1 = box
+    du, dv, scale = jitter
+    cu, cv = (x0 + x1) / 2 + du * (x1 - x0), (y0 + y1) / 2 + dv * (y1 - y0)
+    hw, hh = scale * (x1 - x0) / 2, scale * (y1 - y0) / 2
+    h, w = shape
+    nx0, ny0 = int(np.clip(round(cu - hw), 0, w - 2)), int(np.clip(round(cv - hh), 0, h - 2))
+    return nx0, ny0, int(np.clip(round(cu + hw), nx0 + 2, w)), int(np.clip(round(cv + hh), ny0 + 2, h))
 
 
 def bone_box(mask: np.ndarray | None, input_size: tuple[int, int], roi) -> tuple[int, int, int, int] | None:
@@ -26,10 +48,23 @@ def bone_box(mask: np.ndarray | None, input_size: tuple[int, int], roi) -> tuple
 
 
 def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = None, *, device=None,
-                  batch_size: int = 8) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                  batch_size: int = 8, crops: int = 1) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per RGB frame ((C,2) ``u, v`` px of the frame, (C,) presence probabilities in [0, 1], (C,)
     spreads in px of the frame): the network on the frame's box (``x0, y0, x1, y1`` px, or None:
-    the whole frame)."""
+    the whole frame), with ``crops`` test-time crops (module docstring; 1: the box alone)."""
+    if crops > 1:
+        jitters = CROP_JITTER[:crops]
+        boxes = boxes if boxes is not None else [None] * len(images)
+        full = [b or (0, 0, im.shape[1], im.shape[0]) for im, b in zip(images, boxes)]
+        many = [jittered_box(b, j, im.shape[:2]) for im, b in zip(images, full) for j in jitters]
+        answers = locate_points(model, cfg, [im for im in images for _ in jitters], many, device=device,
+                                batch_size=batch_size)
+        out = []
+        for k in range(len(images)):
+            uv, presence, spread = (np.stack(x) for x in zip(*answers[k * len(jitters):(k + 1) * len(jitters)]))
+            between = ((uv - uv.mean(axis=0)) ** 2).sum(-1).mean(axis=0)       # (C,) px^2
+            out.append((uv.mean(axis=0), presence.mean(axis=0), np.sqrt((spread ** 2).mean(axis=0) + between)))
+        return out
     import torch
 
     from ..segmentation.heatmaps import presence_logits, soft_argmax, spatial_variance

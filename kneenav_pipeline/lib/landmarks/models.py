@@ -50,6 +50,7 @@ class LandmarkModels:
     threshold: float = 0.5
     min_presence: float = 0.25
     index: dict = field(default_factory=dict)
+    test_time_crops: int = 1
 
     @property
     def keys(self) -> list[str]:
@@ -77,7 +78,8 @@ class LandmarkModels:
             for model, cfg, channels in self.networks.values():
                 boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in masks]
                 for k, (uv, presence, spread) in enumerate(locate_points(model, cfg, images, boxes,
-                                                                        batch_size=batch_size)):
+                                                                        batch_size=batch_size,
+                                                                        crops=self.test_time_crops)):
                     for key, chans in channels.items():
                         conf = float(presence[chans].min())
                         if conf < self.min_presence:
@@ -106,8 +108,9 @@ class LandmarkModels:
 
 
 def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
-                         min_presence: float = 0.25) -> LandmarkModels:
-    """The models of a version folder (``index.json`` and a checkpoint per network)."""
+                         min_presence: float = 0.25, test_time_crops: int = 1) -> LandmarkModels:
+    """The models of a version folder (``index.json`` and a checkpoint per network); heatmap
+    networks read ``test_time_crops`` crops of a frame (:func:`.heatmap.locate_points`)."""
     from ..segmentation.train import load_checkpoint
     from .training import landmark_kind
 
@@ -132,4 +135,4 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
             if cfg.head != "sigmoid":
                 raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
             networks[key] = (model, cfg)
-    return LandmarkModels(method, networks, kinds, threshold, min_presence, index)
+    return LandmarkModels(method, networks, kinds, threshold, min_presence, index, test_time_crops)
