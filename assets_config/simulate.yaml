@@ -58,8 +58,9 @@ scene:
   camera_distance_mm: [250.0, 600.0]   # hand-held camera, 25-60 cm from the knee
   flexion_deg: [70.0, 100.0]           # knee flexion range at the anterior station
   # the surgeon's views, visited in a cycle (sim/camera_path.py): front; medial and lateral (the
-  # epicondyles through the gutters); distal (95-110 deg, tibia pulled forward: the plateau)
-  camera_stations: [anterior, medial, distal, lateral]
+  # epicondyles through the gutters); distal (95-110 deg, tibia pulled forward: the plateau); gap
+  # (115-125 deg, tibia distracted: the posterior condyles)
+  camera_stations: [anterior, medial, distal, gap, lateral]
   occluders: true
   markers: true
   marker_size_mm: 20.0

@@ -72,8 +72,8 @@ class SceneParams(_Params):
     camera_distance_mm: list[float] = Field(default=[250.0, 600.0], min_length=2, max_length=2)
     flexion_deg: list[float] = Field(default=[70.0, 100.0], min_length=2, max_length=2,
                                      description="knee flexion at the anterior station")
-    camera_stations: list[Literal["anterior", "medial", "distal", "lateral"]] = Field(
-        default=["anterior", "medial", "distal", "lateral"], min_length=1,
+    camera_stations: list[Literal["anterior", "medial", "distal", "gap", "lateral"]] = Field(
+        default=["anterior", "medial", "distal", "gap", "lateral"], min_length=1,
         description="the surgeon's views the camera cycles through (sim/camera_path.py); [anterior]: the "
                     "first round's front-only path")
     occluders: bool = True
