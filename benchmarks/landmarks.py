@@ -231,7 +231,7 @@ def _run(root, given_root, layout, sessions, train, preset, t0, parts, test_note
                            "training s (all, incl. search)": round(trained.seconds, 1),
                            "s per landmark": round(trained.seconds / max(n_trained, 1), 1)})
             models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence,
-                                          test_time_crops=p.heatmap.test_time_crops)
+                                          test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading)
             for s in sessions:
                 table, _, _ = predict_landmarks(layout, s, models, **inputs[s], fusion=p.fusion, log=lambda m: None)
                 table.insert(0, "session", s)

@@ -244,6 +244,8 @@ class HeatmapParams(_Params):
                                                            "(same decoder filters), not from scratch")
     test_time_crops: int = Field(1, ge=1, le=7, description="crops of a frame the network reads, shifted and "
                                                             "scaled, averaged (lib/landmarks/heatmap.py; 1: the box)")
+    reading: Literal["mean", "peak"] = Field("mean", description="a channel's point: the soft-argmax (mean) or the "
+                                                                 "map's mode refined in a 7x7 window (peak)")
 
 
 class FusionParams(_Params):

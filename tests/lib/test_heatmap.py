@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from kneenav_pipeline.lib.landmarks.heatmap import bone_box, locate_points
-from kneenav_pipeline.lib.segmentation.heatmaps import (gaussian_maps, heatmap_loss, point_targets,
+from kneenav_pipeline.lib.segmentation.heatmaps import (gaussian_maps, heatmap_loss, peak_points, point_targets,
                                                          presence_logits, soft_argmax)
 
 
@@ -156,3 +156,12 @@ def test_test_time_crops_average_the_crops_and_add_their_disagreement_to_the_spr
     assert three[2][0] == pytest.approx(np.sqrt(one[2][0] ** 2 + between), abs=1e-3)
     # a box at the image's edge stays inside it
     assert jittered_box((0, 0, 100, 50), (-0.06, -0.06, 1.1), (200, 400)) == (0, 0, 99, 50)
+
+
+def test_the_peak_reading_takes_the_mode_where_the_mean_falls_between_two_bumps():
+    prob = torch.zeros(1, 1, 32, 48)
+    prob[0, 0, 5, 10], prob[0, 0, 5, 11], prob[0, 0, 20, 30] = 0.5, 0.1, 0.4
+    # the mode's 7x7 window holds (10, 5) and (11, 5): u = (10 x 0.5 + 11 x 0.1) / 0.6
+    np.testing.assert_allclose(peak_points(prob)[0, 0].numpy(), [61 / 6, 5.0], atol=1e-5)
+    uv, _ = soft_argmax(torch.log(prob.clamp(min=1e-30)))
+    np.testing.assert_allclose(uv[0, 0].numpy(), [18.1, 11.0], atol=1e-3)      # between the bumps

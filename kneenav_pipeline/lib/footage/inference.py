@@ -70,10 +70,10 @@ def version_folder(layout: DataLayout, name: str, wanted: str | None) -> tuple[s
 
 def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landmarks: str | None = None,
                    device: str = "auto", landmark_threshold: float = 0.5, min_presence: float = 0.25,
-                   test_time_crops: int = 1) -> ModelSet:
+                   test_time_crops: int = 1, reading: str = "mean") -> ModelSet:
     """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks);
-    ``landmark_threshold`` / ``min_presence`` / ``test_time_crops``: the landmark stage's reading of
-    binary maps / heatmaps.
+    ``landmark_threshold`` / ``min_presence``, ``test_time_crops``, ``reading``: the landmark
+    stage's reading of binary maps / heatmaps.
     InputError when there is no segmentation model, or a named version is missing."""
     from ..landmarks.models import load_landmark_models
     from ..segmentation.train import load_checkpoint, resolve_device
@@ -94,7 +94,8 @@ def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landm
         if found is not None:
             out.landmarks_version, lm_folder = found
             out.landmarks = load_landmark_models(lm_folder, dev, threshold=landmark_threshold,
-                                                 min_presence=min_presence, test_time_crops=test_time_crops)
+                                                 min_presence=min_presence, test_time_crops=test_time_crops,
+                                                 reading=reading)
     return out
 
 

@@ -48,17 +48,19 @@ def bone_box(mask: np.ndarray | None, input_size: tuple[int, int], roi) -> tuple
 
 
 def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = None, *, device=None,
-                  batch_size: int = 8, crops: int = 1) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                  batch_size: int = 8, crops: int = 1, reading: str = "mean") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per RGB frame ((C,2) ``u, v`` px of the frame, (C,) presence probabilities in [0, 1], (C,)
     spreads in px of the frame): the network on the frame's box (``x0, y0, x1, y1`` px, or None:
-    the whole frame), with ``crops`` test-time crops (module docstring; 1: the box alone)."""
+    the whole frame), with ``crops`` test-time crops (module docstring; 1: the box alone);
+    ``reading``: ``mean`` (the soft-argmax) or ``peak`` (the map's mode refined in a 7x7 window,
+    :func:`..segmentation.heatmaps.peak_points`)."""
     if crops > 1:
         jitters = CROP_JITTER[:crops]
         boxes = boxes if boxes is not None else [None] * len(images)
         full = [b or (0, 0, im.shape[1], im.shape[0]) for im, b in zip(images, boxes)]
         many = [jittered_box(b, j, im.shape[:2]) for im, b in zip(images, full) for j in jitters]
         answers = locate_points(model, cfg, [im for im in images for _ in jitters], many, device=device,
-                                batch_size=batch_size)
+                                batch_size=batch_size, reading=reading)
         out = []
         for k in range(len(images)):
             uv, presence, spread = (np.stack(x) for x in zip(*answers[k * len(jitters):(k + 1) * len(jitters)]))
@@ -67,7 +69,7 @@ def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = Non
         return out
     import torch
 
-    from ..segmentation.heatmaps import presence_logits, soft_argmax, spatial_variance
+    from ..segmentation.heatmaps import peak_points, presence_logits, soft_argmax, spatial_variance
     from ..segmentation.model import to_tensor
 
     dev = device or next(model.parameters()).device
@@ -82,6 +84,10 @@ def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = Non
             logits = model(torch.stack([to_tensor(c, (h, w)) for c in chunk]).to(dev))
             uv_t, prob = soft_argmax(logits)
             var_u, var_v = (x.cpu().numpy().astype(float) for x in spatial_variance(uv_t, prob))
+            if reading == "peak":
+                uv_t = peak_points(prob)
+            elif reading != "mean":
+                raise ValueError(f"heatmap reading must be mean or peak, got {reading!r}")
             uv = uv_t.cpu().numpy().astype(float)
             presence = torch.sigmoid(presence_logits(logits)).cpu().numpy().astype(float)
             for k, (x0, y0, x1, y1) in enumerate(boxes[i:i + batch_size]):

@@ -51,6 +51,7 @@ class LandmarkModels:
     min_presence: float = 0.25
     index: dict = field(default_factory=dict)
     test_time_crops: int = 1
+    reading: str = "mean"
 
     @property
     def keys(self) -> list[str]:
@@ -79,7 +80,8 @@ class LandmarkModels:
                 boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in masks]
                 for k, (uv, presence, spread) in enumerate(locate_points(model, cfg, images, boxes,
                                                                         batch_size=batch_size,
-                                                                        crops=self.test_time_crops)):
+                                                                        crops=self.test_time_crops,
+                                                                        reading=self.reading)):
                     for key, chans in channels.items():
                         conf = float(presence[chans].min())
                         if conf < self.min_presence:
@@ -108,9 +110,10 @@ class LandmarkModels:
 
 
 def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
-                         min_presence: float = 0.25, test_time_crops: int = 1) -> LandmarkModels:
+                         min_presence: float = 0.25, test_time_crops: int = 1,
+                         reading: str = "mean") -> LandmarkModels:
     """The models of a version folder (``index.json`` and a checkpoint per network); heatmap
-    networks read ``test_time_crops`` crops of a frame (:func:`.heatmap.locate_points`)."""
+    networks read ``test_time_crops`` crops of a frame by ``reading`` (:func:`.heatmap.locate_points`)."""
     from ..segmentation.train import load_checkpoint
     from .training import landmark_kind
 
@@ -135,4 +138,4 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
             if cfg.head != "sigmoid":
                 raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
             networks[key] = (model, cfg)
-    return LandmarkModels(method, networks, kinds, threshold, min_presence, index, test_time_crops)
+    return LandmarkModels(method, networks, kinds, threshold, min_presence, index, test_time_crops, reading)

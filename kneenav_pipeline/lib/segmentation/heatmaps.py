@@ -59,6 +59,26 @@ def soft_argmax(logits):
     return torch.stack([u, v], -1), prob
 
 
+def peak_points(prob, radius_px: int = 3):
+    """(N,C,2) ``u, v`` px: the centroid of (N,C,H,W) spatial softmax ``prob`` within
+    ``radius_px`` (a square window) of its highest pixel. On an unseen image the map can be wide
+    or have several bumps, and their mean (:func:`soft_argmax`) falls between them; the mode does
+    not."""
+    import torch
+
+    n, c, h, w = prob.shape
+    flat = prob.flatten(2).argmax(-1)                                  # (N,C)
+    pv, pu = (flat // w).to(prob.dtype), (flat % w).to(prob.dtype)
+    us = torch.arange(w, dtype=prob.dtype, device=prob.device)
+    vs = torch.arange(h, dtype=prob.dtype, device=prob.device)
+    near = ((us - pu[..., None]).abs() <= radius_px)[..., None, :] & ((vs - pv[..., None]).abs() <= radius_px)[..., :, None]
+    local = prob * near
+    mass = local.flatten(2).sum(-1).clamp(min=1e-12)
+    u = (local.sum(2) * us).sum(-1) / mass
+    v = (local.sum(3) * vs).sum(-1) / mass
+    return torch.stack([u, v], -1)
+
+
 def spatial_variance(uv, prob):
     """((N,C) variance of u, (N,C) variance of v), px^2 of the map: the spread of (N,C,H,W)
     spatial softmax ``prob`` about its (N,C,2) expectation ``uv`` (:func:`soft_argmax`)."""
