@@ -29,6 +29,8 @@ landmarks:
   # 4 epochs (8 until 2026-12-15): the tibia's A-P axis is now visible and trains a model too
   search_space: {epochs: [4], input_size: [[96, 128]], decoder_filters: [16], learning_rate: [3.0e-4, 6.0e-4], freeze_encoder: [false], dropout: [0.3, 0.5]}
   # one network per bone on the knee crop, at the binary models' input size (the crop is seen at
-  # about 2.5x the whole frame's scale); 30 epochs: at 12 and 15 (lr 1e-3 and 2e-3) the soft-argmax
-  # missed by 9-10 px of the input on the training frames, at 30 by 1.9 (2026-12-15)
-  heatmap: {epochs: 30, input_size: [96, 128], decoder_filters: 16}
+  # about 2.5x the whole frame's scale); 60 epochs: on the five-station camera path (2026-12-21, a
+  # demo root's s01+s02, DL median over landmarks of the per-landmark median px at 640x360) 30 missed
+  # by 10.9 px on the training subject s01 and 10.1 on the unseen s03, 60 by 4.6 and 10.8 (pooled
+  # 11.8 -> 5.2 and 15.4 -> 13.0); a 128x160 input at 30 did worse (16.0 and 11.4)
+  heatmap: {epochs: 60, input_size: [96, 128], decoder_filters: 16}
