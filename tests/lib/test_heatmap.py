@@ -44,26 +44,30 @@ def test_the_loss_is_lowest_on_the_target():
     assert torch.allclose(soft_argmax(on)[0][0, 0], torch.tensor([12.0, 9.0]), atol=1e-3)
 
 
+class CentreNet(torch.nn.Module):
+    """A heatmap network that always answers its input's centre (a 2x2 peak)."""
+    head = "heatmap"
+
+    def __init__(self):
+        super().__init__()
+        self.p = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, x):
+        n, _, h, w = x.shape
+        out = torch.full((n, 1, h, w), -50.0)
+        out[:, :, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1] = 10.0
+        return out
+
+
+class CentreCfg:
+    input_size = (32, 64)
+
+
 def test_points_are_mapped_back_into_the_box():
     """A network that always answers the input's centre answers the box's centre in the frame."""
-    class Centre(torch.nn.Module):
-        head = "heatmap"
-
-        def __init__(self):
-            super().__init__()
-            self.p = torch.nn.Parameter(torch.zeros(1))
-
-        def forward(self, x):
-            n, _, h, w = x.shape
-            out = torch.full((n, 1, h, w), -50.0)
-            out[:, :, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1] = 10.0
-            return out
-
-    class Cfg:
-        input_size = (32, 64)
-
     img = np.zeros((100, 200, 3), np.uint8)
-    (uv, presence, spread), (uv_whole, _, spread_whole) = locate_points(Centre(), Cfg(), [img, img], [(40, 20, 120, 60), None])
+    (uv, presence, spread), (uv_whole, _, spread_whole) = locate_points(CentreNet(), CentreCfg(), [img, img],
+                                                                        [(40, 20, 120, 60), None])
     assert np.allclose(uv[0], [79.5, 39.5], atol=1e-4) and presence[0] > 0.9
     assert np.allclose(uv_whole[0], [99.5, 49.5], atol=1e-4)
     # a 2x2 peak: each axis's variance 0.25 input px^2; frame px per input px 80/64, 40/32 and 200/64, 100/32
@@ -127,27 +131,11 @@ def test_a_heatmap_network_learns_to_find_a_point(tmp_path):
 def test_test_time_crops_average_the_crops_and_add_their_disagreement_to_the_spread():
     """A network that always answers the crop's centre: each crop's point is its own centre, the
     mean is their mean, and their spread between crops enters the total variance."""
-    import torch
-
     from kneenav_pipeline.lib.landmarks.heatmap import CROP_JITTER, jittered_box
-
-    class Centre(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.p = torch.nn.Parameter(torch.zeros(1))
-
-        def forward(self, x):
-            n, _, h, w = x.shape
-            out = torch.full((n, 1, h, w), -50.0)
-            out[:, :, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1] = 10.0
-            return out
-
-    class Cfg:
-        input_size = (32, 64)
 
     img = np.zeros((200, 400, 3), np.uint8)
     box = (100, 50, 228, 114)
-    (one,), (three,) = (locate_points(Centre(), Cfg(), [img], [box], crops=c) for c in (1, 3))
+    (one,), (three,) = (locate_points(CentreNet(), CentreCfg(), [img], [box], crops=c) for c in (1, 3))
     boxes = [jittered_box(box, j, img.shape[:2]) for j in CROP_JITTER[:3]]
     assert boxes == [(100, 50, 228, 114), (108, 50, 236, 114), (92, 50, 220, 114)]
     centres = np.array([[(b[0] + b[2]) / 2 - 0.5, (b[1] + b[3]) / 2 - 0.5] for b in boxes])
