@@ -251,8 +251,7 @@ class HeatmapParams(_Params):
 class FusionParams(_Params):
     """Fusing the geometric and the learned landmark route by their predicted errors (lib/landmarks/fusion.py)."""
     geometric_floor_mm: float = Field(3.0, ge=0, description="the sensor floor added to a registration's predicted "
-                                                             "SD (bench floor: 2.83 mm true translation median on "
-                                                             "the realistic D435's dry femur)")
+                                                             "SD (bench floor: 2.83 mm on the realistic D435)")
     gate_sigma: float = Field(3.0, gt=0, description="routes farther apart than this many combined SDs are not "
                                                      "averaged: the one with the smaller SD is taken")
 
