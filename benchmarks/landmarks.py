@@ -160,8 +160,8 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
     root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
     preset = preset or os.environ.get("KNEENAV_PRESET") or ("demo" if root.name.startswith("demo") else None)
     t0 = time.perf_counter()
-    parts = ["## Landmarks (`kneenav bench landmarks`)", ""]
-    given_root, scratch, test_note = root, None, ""
+    command = f"kneenav bench landmarks --data {root}" + (f" --seconds {seconds:g}" if seconds else "")
+    scratch, test_note = None, ""
     try:
         if seconds and root.is_dir():
             scratch = Path(tempfile.mkdtemp(prefix="kneenav-landmarks-"))
@@ -171,7 +171,7 @@ def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS,
         if scratch is not None:
             sessions = [s for s in sessions if s in added]
         train = training_sessions(layout, "landmark_labels") if root.is_dir() else {}
-        md = _run(root, given_root, layout, sessions, train, preset, t0, parts, test_note, seconds, results, progress)
+        md = _report(layout, sessions, train, preset, command, test_note, t0, results, progress)
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
@@ -201,7 +201,8 @@ def full_size_test_root(root: Path, scratch: Path, seconds: float, preset: str, 
     return copy, added, note
 
 
-def _run(root, given_root, layout, sessions, train, preset, t0, parts, test_note, seconds, results, progress) -> str:
+def _report(layout, sessions, train, preset, command: str, test_note: str, t0: float, results, progress) -> str:
+    """Train both methods on ``train``, score every route on ``sessions`` and write the section."""
     import pandas as pd
 
     from kneenav_pipeline.config import stage_params
@@ -210,8 +211,9 @@ def _run(root, given_root, layout, sessions, train, preset, t0, parts, test_note
     from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
     from kneenav_pipeline.lib.landmarks.version import train_landmark_version
 
+    parts = ["## Landmarks (`kneenav bench landmarks`)", ""]
     if not sessions or not train:
-        parts.append(f"No train and test sessions with landmark labels under {root}: run `kneenav demo` first.")
+        parts.append(f"No train and test sessions with landmark labels under {layout.root}: run `kneenav demo` first.")
         md = "\n".join(parts) + "\n"
         write_results_section(results, "landmarks", md)
         return md
@@ -251,7 +253,6 @@ def _run(root, given_root, layout, sessions, train, preset, t0, parts, test_note
     plot = error_boxplot_png(tables, Path(results).parent / "landmarks_errors.png",
                              "landmark errors on the test sessions (px)")
     ref = tables["reference"].iloc[0]
-    command = f"kneenav bench landmarks --data {given_root}" + (f" --seconds {seconds:g}" if seconds else "")
     parts += [f"Command: `{command}`; date {date.today()}; machine: {platform.machine()} "
               f"with {os.cpu_count()} cores, CPU; preset {preset or 'none'}; {time.perf_counter() - t0:.0f} s.", "",
               f"{test_note}Trained on {sorted(train)}, tested on {sessions}; reference: {ref} (the simulator's projection of "

@@ -88,7 +88,6 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
     prefix, reference = _ref_prefix(labels_table)
     lm_of = {lm.key: lm for lm in landmarks}
     reg = registrations[registrations["success"]]
-    pose_of = {(int(r.frame_index), r.bone): np.asarray(r.T_cam_model).reshape(4, 4) for r in reg.itertuples(index=False)}
     reg_row = {(int(r.frame_index), r.bone): r for r in reg.itertuples(index=False)}
     centre_of = {lm.bone: lm.points_mm[0] for lm in landmarks if lm.name == "knee_centre"}
     rows, drawn = [], {}
@@ -103,18 +102,19 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
             key, kind = f"{r.bone}/{r.landmark}", r.kind
             lm = lm_of.get(key)
             visible = bool(getattr(r, f"{prefix}visible")) if getattr(r, f"{prefix}visible") == getattr(r, f"{prefix}visible") else False
-            preds, pred_3d, sd = {}, {}, {}
-            routes = {}
+            preds, pred_3d, sd, routes = {}, {}, {}, {}
             if key in guesses:
                 g = guesses[key]
                 preds["dl"], sd["dl"] = g.points_px, g.sd_px
                 if g.points_px is not None:
-                    p_mm = surface_point_mm(g.points_px[0], depth_mm, intr) if kind == "point" and depth_mm is not None \
-                        else None
-                    routes["dl"] = RouteEstimate(g.points_px, g.sd_px, p_mm if p_mm is not None and
-                                                 np.isfinite(p_mm).all() else None)
-            if lm is not None and (i, r.bone) in pose_of:
-                T = pose_of[(i, r.bone)]
+                    # the surface point its pixel sees: read once, for the fusion and the error
+                    if kind == "point" and depth_mm is not None:
+                        pred_3d["dl"] = surface_point_mm(g.points_px[0], depth_mm, intr)
+                    p_mm = pred_3d.get("dl")
+                    routes["dl"] = RouteEstimate(g.points_px, g.sd_px,
+                                                 p_mm if p_mm is not None and np.isfinite(p_mm).all() else None)
+            if lm is not None and (i, r.bone) in reg_row:
+                T = np.asarray(reg_row[(i, r.bone)].T_cam_model).reshape(4, 4)
                 preds["geometric"], pred_3d["geometric"] = _project(lm.points_mm, T, intr)
                 if preds["geometric"] is not None:
                     sd["geometric"] = _geometric_sd_px(lm, reg_row[(i, r.bone)], T, centre_of.get(r.bone), intr,
