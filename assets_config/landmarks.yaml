@@ -17,13 +17,24 @@ heatmap:
   # against 0.14-0.69): at 0.5 the network answered for none of the femur's points
   min_presence: 0.25
   init_from_segmentation: true   # start from the bone segmentation model (needs its decoder filters)
+  # each landmark's presence from a map of its own: read from the location map's level (false, the
+  # first design) its training flattened the maps. On a demo root (2026-12-21, 60 epochs, train
+  # s01+s02, unseen s03, median of the per-landmark DL medians at 640x360, every frame answered):
+  # 10.8 px shared, 6.3 px with presence maps and the pose-checked labels
+  presence_maps: true
+  # turn each frame knee-up (tibia-to-femur direction at the top) before the crop: on the same root
+  # it helped the knee centre (5.1 -> 3.1 px) and hurt the A-P axis (3.8 -> 9.2 px); pooled 9.2 -> 10.4
+  upright: false
 # the fused route: both routes by their predicted errors (lib/landmarks/fusion.py)
 fusion:
   geometric_floor_mm: 3.0   # added to the registration's predicted SD (bench floor: 2.83 mm true translation median)
   gate_sigma: 3.0           # farther apart than this many combined SDs: the route with the smaller SD, not the mean
 band_width_px: 9          # label band of a line landmark, px at the frame's resolution
 disc_radius_px: 8         # label disc of a point landmark, px
-depth_tolerance_mm: 5.0   # a landmark is visible where the measured depth agrees within this
+depth_tolerance_mm: 5.0   # a landmark is visible where the measured depth agrees within this (the pose's offset out)
+# a marker pose farther from the measured depth (median over its bone's pixels) labels nothing in that
+# frame: on a demo root (2026-12-21) the marker poses' landmark depth was off by up to 130 mm in some frames
+max_pose_offset_mm: 10.0
 line_step_mm: 1.0
 pose: auto                # marker | simulator | auto (marker; simulator pose when a bone has no model-to-anatomy registration)
 seed: 0

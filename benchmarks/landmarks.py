@@ -19,6 +19,11 @@ the VSD femora as the human yardstick. A box plot of the pixel errors: benchmark
 subject simulated for S s with the full preset's 1920x1080 color camera (``bench full-size``'s
 session) into a scratch copy of the root, its per-session path materialized with the root's
 models; the networks still train on the root's training sessions.
+
+``--train-subjects N``: N more subjects of the demo cohort are simulated into the scratch copy as
+training sessions (their path to ``landmark_labels`` materialized there), both methods train on
+all of them, and the heatmap network also on the root's own, for a learning curve on the same
+test frames (the learned route's lever on 2 cores is the number of training subjects).
 """
 
 from __future__ import annotations
@@ -133,6 +138,26 @@ def must_show_rows(tables) -> list[dict]:
     return rows
 
 
+def learning_curve_rows(runs: dict) -> list[dict]:
+    """The heatmap route by training set: ``runs`` {label: (training sessions, training s, its
+    prediction tables)}; per set, Whiteside's line's DL median px, mm and angle deg over the frames
+    it answers, and the median over landmarks of each landmark's DL median px (a miss failed)."""
+    import numpy as np
+
+    rows = []
+    for label, (sessions, seconds, t) in runs.items():
+        d = t[t["reference_visible"] & (t["method"] == "dl heatmap")]
+        per_landmark = d.assign(err=d["err_px"].where(d["detected"], np.inf)).groupby(["bone", "landmark"])["err"].median()
+        w = d[(d["bone"] == "femur") & (d["landmark"] == "whitesides_line") & d["detected"]]
+        rows.append({"trained on": label, "sessions": len(sessions), "training s": round(seconds, 1),
+                     "Whiteside's line px / mm / deg": "-" if w.empty else
+                     f"{w['err_px'].median():.2f} / {w['err_mm'].median():.2f} / {w['angle_deg'].median():.1f}",
+                     "median over landmarks, px (a miss failed)": "-" if per_landmark.empty else
+                     ("miss" if not np.isfinite(per_landmark.median()) else f"{per_landmark.median():.2f}"),
+                     "landmarks scored": len(per_landmark)})
+    return rows
+
+
 def rater_rows(bones_dir: Path = SHARED_BONES) -> list[dict]:
     """The human yardstick: per femoral landmark, the median and IQR (mm) of each rater's pick
     to the mean of the other raters' (VSD femora, 5 raters x 4 trials; empty without the data)."""
@@ -153,63 +178,139 @@ def rater_rows(bones_dir: Path = SHARED_BONES) -> list[dict]:
 
 
 def run(seconds: float | None = None, repeats: int = 1, results: Path = RESULTS, data: str | None = None,
-        preset: str | None = None, progress=print) -> str:
+        preset: str | None = None, train_subjects: int | None = None, progress=print) -> str:
     from kneenav_pipeline.lib.layout import DataLayout
     from kneenav_pipeline.lib.manifest import test_sessions, training_sessions
 
     root = Path(data or os.environ.get("KNEENAV_DATA") or REPO / "data" / "demo")
     preset = preset or os.environ.get("KNEENAV_PRESET") or ("demo" if root.name.startswith("demo") else None)
     t0 = time.perf_counter()
-    command = f"kneenav bench landmarks --data {root}" + (f" --seconds {seconds:g}" if seconds else "")
-    scratch, test_note = None, ""
+    command = (f"kneenav bench landmarks --data {root}" + (f" --seconds {seconds:g}" if seconds else "")
+               + (f" --train-subjects {train_subjects}" if train_subjects else ""))
+    scratch, test_note, root_train, added = None, "", None, None
     try:
-        if seconds and root.is_dir():
+        if (seconds or train_subjects) and root.is_dir():
+            from benchmarks.throughput import setup_root
+
+            root_train = sorted(training_sessions(DataLayout(root), "landmark_labels"))
             scratch = Path(tempfile.mkdtemp(prefix="kneenav-landmarks-"))
-            root, added, test_note = full_size_test_root(root, scratch, float(seconds), preset or "demo", progress)
+            root = setup_root(str(root), scratch, progress)
+            if train_subjects:
+                test_note += add_training_subjects(root, int(train_subjects), preset or "demo", progress)
+            if seconds:
+                added, note = full_size_test_root(root, float(seconds), preset or "demo", progress)
+                test_note += note
         layout = DataLayout(root)
         sessions = test_sessions(layout, "landmark_labels", "bone_masks") if root.is_dir() else []
-        if scratch is not None:
+        if added is not None:
             sessions = [s for s in sessions if s in added]
         train = training_sessions(layout, "landmark_labels") if root.is_dir() else {}
-        md = _report(layout, sessions, train, preset, command, test_note, t0, results, progress)
+        subsets = {"the root's": root_train} if train_subjects and root_train else {}
+        md = _report(layout, sessions, train, preset, command, test_note, t0, results, progress, subsets)
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
     return md
 
 
-def full_size_test_root(root: Path, scratch: Path, seconds: float, preset: str, progress):
-    """(a scratch copy of the trained ``root`` with a full-size test session of ``seconds``
-    materialized, {session: frames}, a sentence for the table) (module docstring)."""
+def _materialize(root: Path, preset: str, assets: list[str], session: str, progress) -> None:
+    """Materialize ``assets`` of ``session`` in ``root`` in a fresh process (the CLI's own path)."""
+    from benchmarks.throughput import timed_run
+
+    env = {**os.environ, "KNEENAV_DATA": str(root), "DAGSTER_HOME": str(root / ".dagster"),
+           "KNEENAV_PRESET": preset, "KNEENAV_DEPLOYMENT": "local"}
+    progress(f"materializing {session}: {len(assets)} assets")
+    secs, _ = timed_run([sys.executable, "-m", "kneenav_pipeline", "materialize", "--data", str(root), "--preset",
+                         preset, "--select", ",".join(assets), "--session", session], env)
+    progress(f"{session}: {secs:.0f} s")
+
+
+def upstream_partitioned(key: str) -> list[str]:
+    """The per-session assets ``key`` needs (itself included), upstream first."""
+    from benchmarks.throughput import partitioned_assets
+    from kneenav_pipeline.definitions import ALL_ASSETS
+
+    deps = {k.to_user_string(): {d.to_user_string() for d in a.asset_deps[k]} for a in ALL_ASSETS for k in a.keys}
+    need, todo = set(), [key]
+    while todo:
+        k = todo.pop()
+        if k not in need:
+            need.add(k)
+            todo += deps.get(k, ())
+    return [k for k in partitioned_assets() if k in need]
+
+
+def add_training_subjects(root: Path, n: int, preset: str, progress) -> str:
+    """Simulate ``n`` more subjects of the demo cohort (its seed, the subjects after its three) as
+    train-role sessions ``s04``... into the scratch ``root``, materialize their path to
+    ``landmark_labels``; returns a sentence for the table."""
+    import dataclasses
+
+    from kneenav_pipeline.config import load_stage_params
+    from kneenav_pipeline.lib.layout import DataLayout
+    from kneenav_pipeline.sim.cohort import subject_specs
+    from kneenav_pipeline.sim.session import build_manifest, simulate_session, write_preop
+
+    layout = DataLayout(root)
+    params = load_stage_params("simulate", "demo", overrides={"subjects": 3 + n})
+    assets = upstream_partitioned("landmark_labels")
+    for k, spec in enumerate(subject_specs(params, seed=0)[3:], start=4):
+        spec, key = dataclasses.replace(spec, role="train"), f"s{k:02d}"
+        preop = write_preop(layout, spec)
+        res = simulate_session(layout, key, spec, params)
+        build_manifest(layout, key, spec, res.recording, preop, params)
+        progress(f"simulated the training session {key} ({spec.side} knee): {res.frames} source frames")
+        _materialize(root, preset, assets, key, progress)
+    return (f"Training: the root's training sessions and {n} more subjects of the demo cohort ({params.seconds:g} s "
+            f"each, `--train-subjects {n}`), their path to `landmark_labels` materialized here. ")
+
+
+def full_size_test_root(root: Path, seconds: float, preset: str, progress):
+    """({session: frames}, a sentence for the table): a full-size test session of ``seconds``
+    simulated and materialized into the scratch ``root`` (module docstring)."""
     from benchmarks.full_size import full_color_sensor
-    from benchmarks.throughput import add_test_sessions, partitioned_assets, setup_root, timed_run
+    from benchmarks.throughput import add_test_sessions, partitioned_assets
 
     sensor = full_color_sensor()
-    copy = setup_root(str(root), scratch, progress)
-    added = add_test_sessions(copy, progress, (seconds,), sensor=sensor, prefix="f")
-    env = {**os.environ, "KNEENAV_DATA": str(copy), "DAGSTER_HOME": str(copy / ".dagster"),
-           "KNEENAV_PRESET": preset, "KNEENAV_DEPLOYMENT": "local"}
+    added = add_test_sessions(root, progress, (seconds,), sensor=sensor, prefix="f")
     for session in added:
-        progress(f"materializing the full-size test session {session}")
-        secs, _ = timed_run([sys.executable, "-m", "kneenav_pipeline", "materialize", "--data", str(copy), "--preset",
-                             preset, "--select", ",".join(partitioned_assets()), "--session", session], env)
-        progress(f"{session}: {secs:.0f} s")
+        _materialize(root, preset, partitioned_assets(), session, progress)
     size = f"{sensor['color_width']}x{sensor['color_height']}"
     note = (f"Test session: the demo's test subject simulated for {seconds:g} s at {size} color (the full preset's "
             f"color camera; depth as the demo's), its per-session path materialized with the root's models "
             f"(`kneenav bench landmarks --seconds {seconds:g}`). ")
-    return copy, added, note
+    return added, note
 
 
-def _report(layout, sessions, train, preset, command: str, test_note: str, t0: float, results, progress) -> str:
-    """Train both methods on ``train``, score every route on ``sessions`` and write the section."""
+def _trained_tables(layout, train, p, method: str, sessions, inputs, folder: Path):
+    """(the trained version, its prediction tables on ``sessions``, routes renamed by ``method``)."""
+    from kneenav_pipeline.lib.landmarks.models import load_landmark_models
+    from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
+    from kneenav_pipeline.lib.landmarks.version import train_landmark_version
+
+    trained = train_landmark_version(layout, train, p, method=method, models_dir=folder, log=lambda m: None)
+    models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence,
+                                  test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading)
+    tables = []
+    for s in sessions:
+        table, _, _ = predict_landmarks(layout, s, models, **inputs[s], fusion=p.fusion, log=lambda m: None)
+        table.insert(0, "session", s)
+        # one geometric route (it does not depend on the network); dl and fused per method
+        keep = table["method"].isin(["dl", "fused"]) | ((table["method"] != "dl") & (method == METHODS[0]))
+        table = table[keep].copy()
+        table["method"] = table["method"].map(lambda m: f"{m} {method}" if m in ("dl", "fused") else m)
+        tables.append(table)
+    return trained, tables
+
+
+def _report(layout, sessions, train, preset, command: str, test_note: str, t0: float, results, progress,
+            subsets: dict | None = None) -> str:
+    """Train both methods on ``train``, score every route on ``sessions`` and write the section;
+    ``subsets`` {label: sessions}: the heatmap also trained on each of these, for the learning curve."""
     import pandas as pd
 
     from kneenav_pipeline.config import stage_params
     from kneenav_pipeline.lib.landmarks.evaluation import error_boxplot_png
-    from kneenav_pipeline.lib.landmarks.models import load_landmark_models
-    from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
-    from kneenav_pipeline.lib.landmarks.version import train_landmark_version
 
     parts = ["## Landmarks (`kneenav bench landmarks`)", ""]
     if not sessions or not train:
@@ -221,28 +322,25 @@ def _report(layout, sessions, train, preset, command: str, test_note: str, t0: f
     inputs = {s: {a: pd.read_parquet(layout.table_path(a, s)) for a in
                   ("recording", "frames", "inpainted_frames", "landmark_labels", "bone_registrations", "bone_masks")}
               for s in sessions}
-    tables, timing = [], []
+    tables, timing, curve = [], [], {}
     with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:
         for method in METHODS:
             progress(f"training {method} on {sorted(train)}")
-            trained = train_landmark_version(layout, train, p, method=method, models_dir=Path(tmp) / method,
-                                             log=lambda m: None)
+            trained, got = _trained_tables(layout, train, p, method, sessions, inputs, Path(tmp) / method)
+            tables += got
             n_trained = len(trained.index["models"])
             networks = len(trained.index.get("networks", {})) if method == "heatmap" else n_trained
             timing.append({"method": method, "networks": networks, "landmarks trained": n_trained,
                            "training s (all, incl. search)": round(trained.seconds, 1),
                            "s per landmark": round(trained.seconds / max(n_trained, 1), 1)})
-            models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence,
-                                          test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading)
-            for s in sessions:
-                table, _, _ = predict_landmarks(layout, s, models, **inputs[s], fusion=p.fusion, log=lambda m: None)
-                table.insert(0, "session", s)
-                # one geometric route (it does not depend on the network); dl and fused per method
-                keep = table["method"].isin(["dl", "fused"]) | ((table["method"] != "dl") & (method == METHODS[0]))
-                table = table[keep].copy()
-                table["method"] = table["method"].map(lambda m: f"{m} {method}" if m in ("dl", "fused") else m)
-                tables.append(table)
             progress(f"{method}: {n_trained} landmarks in {trained.seconds:.0f} s")
+            if method == "heatmap":
+                curve["all training sessions"] = (sorted(train), trained.seconds, pd.concat(got, ignore_index=True))
+        for k, (label, subset) in enumerate((subsets or {}).items()):
+            progress(f"training heatmap on {label} sessions {subset}")
+            trained, got = _trained_tables(layout, {s: train[s] for s in subset if s in train}, p, "heatmap",
+                                           sessions, inputs, Path(tmp) / f"subset{k}")
+            curve[f"{label} training sessions"] = (subset, trained.seconds, pd.concat(got, ignore_index=True))
     tables = pd.concat(tables, ignore_index=True)
     labels = pd.concat([inputs[s]["landmark_labels"] for s in sessions], ignore_index=True)
     ref_col = "truth_visible" if "truth_visible" in labels else "visible"
@@ -270,6 +368,9 @@ def _report(layout, sessions, train, preset, command: str, test_note: str, t0: f
               visibility.to_markdown(index=False), "",
               "Training, both methods on the same frames in this run:", "",
               pd.DataFrame(timing).to_markdown(index=False), ""]
+    if len(curve) > 1:
+        parts += ["The learned (heatmap) route by training set, on the same test frames (the networks trained in "
+                  "this run):", "", pd.DataFrame(learning_curve_rows(dict(reversed(curve.items())))).to_markdown(index=False), ""]
     fusion = fusion_rows(tables)
     if fusion:
         parts += ["Which route wins where (the fused route: one route alone as it is; both, by their predicted errors: "

@@ -38,10 +38,11 @@ def cmd_bench(args) -> int:
     accepted = inspect.signature(bench.run).parameters
     if getattr(args, "data", None) and "data" in accepted:
         kwargs["data"] = args.data      # benches that read a materialized data root
-    for option, name in (("frames", "frames"), ("json", "json_path"), ("preset", "preset")):
+    for option, name in (("frames", "frames"), ("json", "json_path"), ("preset", "preset"),
+                         ("train_subjects", "train_subjects")):
         if getattr(args, option, None) is not None:
             if name not in accepted:
-                raise KneeNavError(f"kneenav bench {args.what} takes no --{option}")
+                raise KneeNavError(f"kneenav bench {args.what} takes no --{option.replace('_', '-')}")
             kwargs[name] = getattr(args, option)
     md = bench.run(**kwargs, progress=lambda m: print(f"bench {args.what}: {m}", flush=True))
     print(md)

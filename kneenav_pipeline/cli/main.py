@@ -109,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, metavar="PATH", help="floor: also write the medians as JSON")
     p.add_argument("--preset", choices=["ci", "demo"], default=None,
                    help="landmarks: the parameter preset the root was made with (default: demo for a demo root)")
+    p.add_argument("--train-subjects", type=int, default=None, metavar="N",
+                   help="landmarks: simulate N more training subjects into a scratch copy of the root")
 
     p = sub.add_parser("results", parents=[common], help="the result table of a data root")
     p.add_argument("--json", metavar="PATH", help="write JSON here ('-' for stdout)")

@@ -15,13 +15,16 @@ def _label_params(p):
     from ..lib.landmarks.labels import LabelParams
 
     return LabelParams(band_width_px=p.band_width_px, disc_radius_px=p.disc_radius_px,
-                       depth_tol_mm=p.depth_tolerance_mm, line_step_mm=p.line_step_mm, pose=p.pose)
+                       depth_tol_mm=p.depth_tolerance_mm, line_step_mm=p.line_step_mm, pose=p.pose,
+                       max_pose_offset_mm=p.max_pose_offset_mm)
 
 
-@asset(**asset_kwargs("landmark_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("landmark_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="Model-frame landmarks (the manifest's landmark file) projected into every frame with the "
                    "tracked bone marker and the model-to-anatomy registration (median registration in the marker "
-                   "frame), kept where they lie on visible bone (bone label and depth test), rasterized as bands "
+                   "frame), kept where they lie on visible bone (bone label, the mesh's own front surface and the "
+                   "depth test with the pose's depth offset out; a marker pose the depth contradicts labels "
+                   "nothing), rasterized as bands "
                    "(lines) or discs (points): 16-bit PNG bit masks under out/landmark_labels/{session}; table of "
                    "2D geometry and visibility per frame and landmark, and the simulator's reference where simulated.")
 def landmark_labels(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,

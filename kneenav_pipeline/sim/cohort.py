@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import SimulateParams, load_stage_params
+from ..config import load_stage_params
+from ..params import SimulateParams
 from ..lib.errors import InputError
 from ..lib.layout import DataLayout
 from .bones import load_real_bone, procedural_knee

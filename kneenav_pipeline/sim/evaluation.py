@@ -40,7 +40,7 @@ def sensor_floor(gt_dir: Path, frames, meshes: dict, reference_points: dict, prm
     truth. ``meshes``: {bone: trimesh, mm}; ``reference_points``: {bone: knee centre, model frame}."""
     import cv2
 
-    from ..config import SensorParams
+    from ..params import SensorParams
     from ..lib.pointcloud import clean_cloud
     from ..lib.registration import register
     from ..lib.registration.evaluation import pose_error

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import SensorParams
+from ..params import SensorParams
 from ..lib.camera import Intrinsics, make_T, rotation_about
 
 MIN_Z_MM = 105.0                          # D435 minimum depth (thesis Table 3.1)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import SimulateParams
+from ..params import SimulateParams
 from ..lib.atomic import atomic_path, write_parquet_atomic, write_text_atomic
 from ..lib.camera import Intrinsics, invert_T
 from ..lib.layout import DataLayout

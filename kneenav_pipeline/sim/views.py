@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import SensorParams
+from ..params import SensorParams
 from ..lib.camera import Intrinsics, invert_T, look_at, make_T
 from .sensor import D435
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pandas as pd
 
-from benchmarks.landmarks import error_model_rows, fusion_rows, must_show_rows
+from benchmarks.landmarks import error_model_rows, fusion_rows, learning_curve_rows, must_show_rows, upstream_partitioned
 
 
 def _table():
@@ -42,3 +42,23 @@ def test_fusion_rows_split_the_fused_frames_by_source():
     got = {(r["learned method"], r["fused frames from"]): r for r in rows}
     assert got[("heatmap", "both")]["frames"] == 3 and got[("heatmap", "dl")]["frames"] == 1
     assert got[("heatmap", "both answer: geometric closer")]["share"] == 1.0
+
+
+def test_learning_curve_rows_count_a_miss_as_failed():
+    t = _table()
+    line = t.assign(landmark="whitesides_line", angle_deg=3.0)
+    t = pd.concat([t.assign(angle_deg=np.nan), line], ignore_index=True)
+    missing = t.copy()
+    missing.loc[(missing["method"] == "dl heatmap") & (missing["landmark"] == "knee_centre"), "detected"] = False
+    rows = learning_curve_rows({"all": (["s01", "s04"], 12.04, t), "root": (["s01"], 5.0, missing)})
+    assert rows[0] == {"trained on": "all", "sessions": 2, "training s": 12.0,
+                       "Whiteside's line px / mm / deg": "5.50 / 11.00 / 3.0",
+                       "median over landmarks, px (a miss failed)": "5.50", "landmarks scored": 2}
+    # the knee centre failed in every frame: the median of (inf, 5.5) over two landmarks is inf
+    assert rows[1]["median over landmarks, px (a miss failed)"] == "miss"
+
+
+def test_the_training_subjects_path_ends_at_the_landmark_labels():
+    assets = upstream_partitioned("landmark_labels")
+    assert assets[-1] == "landmark_labels" and "recording" in assets and "inpainted_frames" in assets
+    assert "landmark_predictions" not in assets and "session_report" not in assets

@@ -8,7 +8,7 @@ import torch
 
 from kneenav_pipeline.lib.landmarks.heatmap import bone_box, locate_points
 from kneenav_pipeline.lib.segmentation.heatmaps import (gaussian_maps, heatmap_loss, peak_points, point_targets,
-                                                         presence_logits, soft_argmax)
+                                                         presence_logits, soft_argmax, split_logits)
 
 
 def test_targets_are_the_points_inside_the_grid():
@@ -42,6 +42,25 @@ def test_the_loss_is_lowest_on_the_target():
     assert heatmap_loss(on, target, 2.0) < heatmap_loss(off, target, 2.0)
     assert torch.isclose(g.flatten(2).sum(-1), torch.ones(1, 2)).all()
     assert torch.allclose(soft_argmax(on)[0][0, 0], torch.tensor([12.0, 9.0]), atol=1e-3)
+
+
+def test_presence_maps_leave_the_location_maps_to_the_location_loss():
+    """With presence maps, a frame labelled "not visible" sends no gradient into the location
+    map; on the shared map (the first design) it pushes the map down where it peaks. A channel
+    the frame says nothing of (-1) costs nothing either way."""
+    g = gaussian_maps(torch.tensor([[[12.0, 9.0]]]), (20, 30), 2.0)
+    loc = torch.log(g + 1e-9)
+    both = torch.cat([loc, torch.zeros_like(loc)], 1).requires_grad_(True)
+    located, presence = split_logits(both, presence_maps=True)
+    assert torch.equal(located, both[:, :1]) and torch.isclose(presence[0, 0], torch.tensor(0.0), atol=1e-6)
+    absent = torch.tensor([[[0.0, 0.0, 0.0]]])
+    heatmap_loss(both, absent, 2.0, presence_maps=True).backward()
+    assert both.grad[:, :1].abs().max() == 0 and both.grad[:, 1:].abs().max() > 0
+    shared = loc.clone().requires_grad_(True)
+    heatmap_loss(shared, absent, 2.0).backward()
+    assert shared.grad[0, 0, 9, 12] > 0                       # descent lowers the peak
+    unknown = torch.tensor([[[0.0, 0.0, -1.0]]])
+    assert heatmap_loss(both.detach(), unknown, 2.0, presence_maps=True) == 0
 
 
 class CentreNet(torch.nn.Module):

@@ -103,6 +103,37 @@ def test_projection_visibility_needs_bone_label_and_matching_depth():
     assert not project_landmark(path, "line", T_back, intr, None, None).visible
 
 
+def test_the_pose_depth_offset_is_taken_out_and_the_mesh_hides_what_is_behind_it():
+    """A pose 12 mm too far (a marker's weak axis) fails the raw 5 mm depth test; with the
+    plate's mesh the offset is measured on the labelled pixels (12 mm) and taken out. A second
+    plate 20 mm in front of the first hides a landmark on the back one, whatever the depth says."""
+    import trimesh
+
+    from kneenav_pipeline.lib.landmarks.projection import pose_depth_offset_mm
+    from kneenav_pipeline.lib.registration.model import mesh_raycaster
+
+    mesh, T, intr = _plane_scene()
+    line = Landmark("femur", "whitesides_line", "line", np.array([[-30.0, 0, 0], [30.0, 0, 0]]))
+    path = surface_path(line, mesh, step_mm=1.0)
+    depth = np.full((120, 160), 400.0, np.float32)
+    bone = np.zeros((120, 160), bool)
+    bone[40:80, 50:110] = True
+    T_far = T.copy()
+    T_far[2, 3] = 412.0
+    assert not project_landmark(path, "line", T_far, intr, bone, depth).visible
+    rc = mesh_raycaster(mesh.vertices, mesh.faces)
+    offset = pose_depth_offset_mm(rc, T_far, intr, bone, depth)
+    assert offset == pytest.approx(-12.0, abs=1e-3)
+    view = project_landmark(path, "line", T_far, intr, bone, depth, raycaster=rc, depth_offset_mm=offset)
+    assert view.visible and view.seen.all()
+    assert np.isnan(pose_depth_offset_mm(rc, T_far, intr, np.zeros_like(bone), depth))     # nothing to measure
+    # the same landmark on the back of a two-plate bone: the front plate's surface is hit first
+    front = mesh.vertices + [0.0, 0.0, -20.0]
+    two = trimesh.Trimesh(np.vstack([mesh.vertices, front]), [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], process=False)
+    hidden = project_landmark(path, "line", T, intr, bone, None, raycaster=mesh_raycaster(two.vertices, two.faces))
+    assert not hidden.visible
+
+
 def test_label_frame_bits_round_trip_through_a_16_bit_png(tmp_path):
     from PIL import Image
 

@@ -128,3 +128,28 @@ def test_given_boxes_replace_the_coarse_pass():
     truth = rgb[..., 0] > 0
     assert ((told.argmax(0) == 1) == truth).mean() > ((blind.argmax(0) == 1) == truth).mean()
     assert (told.argmax(0) == 1)[114, 314]
+
+
+def test_upright_turns_the_tibia_to_femur_direction_to_the_top_and_back():
+    """Femur to the right of the tibia (the knee lying on its side): a quarter turn
+    counter-clockwise as displayed puts the femur above; the inverse maps points back exactly;
+    without both bones, the identity."""
+    import cv2
+
+    from kneenav_pipeline.lib.segmentation.roi import apply_affine, invert_affine, upright_affine
+
+    labels = np.zeros((100, 200), np.uint8)
+    labels[40:60, 20:40] = 2
+    labels[40:60, 100:120] = 1
+    A = upright_affine(labels)
+    # a counter-clockwise quarter turn as displayed (v down) about the bones' centroid (69.5, 49.5)
+    np.testing.assert_allclose(A[:, :2], [[0.0, 1.0], [-1.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(apply_affine(A, [[69.5, 49.5]]), [[69.5, 49.5]], atol=1e-9)
+    turned = cv2.warpAffine(labels, A, (200, 100), flags=cv2.INTER_NEAREST)
+    fy, fx = np.nonzero(turned == 1)
+    ty, tx = np.nonzero(turned == 2)
+    assert fy.mean() < ty.mean() - 70 and abs(fx.mean() - tx.mean()) < 1
+    np.testing.assert_allclose(apply_affine(invert_affine(A), apply_affine(A, [[3.0, 4.0]])), [[3.0, 4.0]])
+    labels[labels == 2] = 0
+    np.testing.assert_array_equal(upright_affine(labels), np.eye(3)[:2])
+    np.testing.assert_array_equal(upright_affine(None), np.eye(3)[:2])

@@ -63,7 +63,7 @@ def _femur_depth_residual(root, session, frame_number, depth_raw):
     scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
     rays = np.concatenate([np.zeros(intr.pixel_rays().shape), intr.pixel_rays()], -1).astype(np.float32)
     z = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    from kneenav_pipeline.config import SensorParams
+    from kneenav_pipeline.params import SensorParams
     from kneenav_pipeline.sim.sensor import D435
 
     sensor = D435.from_params(SensorParams(**cam["sensor_params"]))
@@ -124,7 +124,7 @@ def test_ground_truth_depth_lands_on_the_model_surface(sim_bag):
 
     from kneenav_pipeline.lib.camera import Intrinsics, invert_T, transform_points
     from kneenav_pipeline.sim.sensor import D435
-    from kneenav_pipeline.config import SensorParams
+    from kneenav_pipeline.params import SensorParams
 
     root, row = sim_bag
     cam, frames, gt = _gt(root, row["session"])

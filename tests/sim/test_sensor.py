@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kneenav_pipeline.config import SensorParams, parse_set_overrides
+from kneenav_pipeline.config import parse_set_overrides
+from kneenav_pipeline.params import SensorParams
 from kneenav_pipeline.lib.depth_quality import recording_depth_quality
 from kneenav_pipeline.lib.errors import InputError
 from kneenav_pipeline.sim.cohort import simulate_cohort

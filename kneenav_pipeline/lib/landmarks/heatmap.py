@@ -47,6 +47,25 @@ def bone_box(mask: np.ndarray | None, input_size: tuple[int, int], roi) -> tuple
     return mask_box(np.asarray(mask), w / h, roi)
 
 
+def upright_views(images: list[np.ndarray], masks: list) -> tuple[list, list, list[np.ndarray]]:
+    """(images, masks, affines back to the frame): each frame and its (H,W) 0/1/2 bone mask (or
+    None) turned knee-up (:func:`..segmentation.roi.upright_affine`, the networks trained with
+    ``upright``); a point found in a turned view maps back by its affine."""
+    import cv2
+
+    from ..segmentation.roi import invert_affine, upright_affine
+
+    seen, seen_masks, back = [], [], []
+    for im, m in zip(images, masks):
+        A = upright_affine(m)
+        h, w = im.shape[:2]
+        seen.append(cv2.warpAffine(im, A, (w, h), flags=cv2.INTER_LINEAR))
+        seen_masks.append(None if m is None else cv2.warpAffine(np.asarray(m, np.uint8), A, (w, h),
+                                                                flags=cv2.INTER_NEAREST))
+        back.append(invert_affine(A))
+    return seen, seen_masks, back
+
+
 def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = None, *, device=None,
                   batch_size: int = 8, crops: int = 1, reading: str = "mean") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per RGB frame ((C,2) ``u, v`` px of the frame, (C,) presence probabilities in [0, 1], (C,)
@@ -69,7 +88,7 @@ def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = Non
         return out
     import torch
 
-    from ..segmentation.heatmaps import peak_points, presence_logits, soft_argmax, spatial_variance
+    from ..segmentation.heatmaps import peak_points, soft_argmax, spatial_variance, split_logits
     from ..segmentation.model import to_tensor
 
     dev = device or next(model.parameters()).device
@@ -81,7 +100,8 @@ def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = Non
     with torch.inference_mode():
         for i in range(0, len(images), batch_size):
             chunk = [im[b[1]:b[3], b[0]:b[2]] for im, b in zip(images[i:i + batch_size], boxes[i:i + batch_size])]
-            logits = model(torch.stack([to_tensor(c, (h, w)) for c in chunk]).to(dev))
+            logits, presence_t = split_logits(model(torch.stack([to_tensor(c, (h, w)) for c in chunk]).to(dev)),
+                                              getattr(cfg, "presence_maps", False))
             uv_t, prob = soft_argmax(logits)
             var_u, var_v = (x.cpu().numpy().astype(float) for x in spatial_variance(uv_t, prob))
             if reading == "peak":
@@ -89,7 +109,7 @@ def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = Non
             elif reading != "mean":
                 raise ValueError(f"heatmap reading must be mean or peak, got {reading!r}")
             uv = uv_t.cpu().numpy().astype(float)
-            presence = torch.sigmoid(presence_logits(logits)).cpu().numpy().astype(float)
+            presence = torch.sigmoid(presence_t).cpu().numpy().astype(float)
             for k, (x0, y0, x1, y1) in enumerate(boxes[i:i + batch_size]):
                 sx, sy = (x1 - x0) / w, (y1 - y0) / h        # frame px per input px
                 frame_uv = np.empty_like(uv[k])

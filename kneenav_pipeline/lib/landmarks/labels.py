@@ -23,7 +23,7 @@ from ..camera import Intrinsics
 from ..errors import InputError
 from .definitions import Landmark, surface_path
 from .postprocess import LineFit, line_errors
-from .projection import LandmarkView, project_landmark, rasterize
+from .projection import LandmarkView, pose_depth_offset_mm, project_landmark, rasterize
 
 BONE_LABEL = {"femur": 1, "tibia": 2}
 
@@ -35,6 +35,7 @@ class LabelParams:
     depth_tol_mm: float = 5.0
     line_step_mm: float = 1.0
     pose: str = "auto"         # "marker" | "simulator" | "auto" (marker, else the simulator's pose)
+    max_pose_offset_mm: float = 10.0   # a marker pose farther than this from the measured depth labels nothing
 
 
 def geometry_columns(view: LandmarkView, prefix: str = "") -> dict:
@@ -72,10 +73,14 @@ def posed_point(landmark: Landmark, T_cam_model: np.ndarray) -> np.ndarray:
 
 def label_frame(landmarks: list[Landmark], paths: dict[str, np.ndarray], poses: dict[str, np.ndarray],
                 bone_labels: np.ndarray | None, depth_mm: np.ndarray | None, intr: Intrinsics,
-                params: LabelParams) -> tuple[np.ndarray, list[tuple[Landmark, LandmarkView | None]]]:
+                params: LabelParams, raycasters: dict | None = None, depth_offsets_mm: dict | None = None
+                ) -> tuple[np.ndarray, list[tuple[Landmark, LandmarkView | None]]]:
     """(uint16 bitmask (H,W), [(landmark, view or None when its bone has no pose)]) of one frame.
 
-    ``poses``: {bone: T_cam_model}; ``bone_labels``: (H,W) 0/1/2 label image (None: no label test).
+    ``poses``: {bone: T_cam_model}; ``bone_labels``: (H,W) 0/1/2 label image (None: no label test);
+    ``raycasters``: {bone: its mesh's raycaster} for the self-occlusion test, and
+    ``depth_offsets_mm`` {bone: the pose's depth offset} (:func:`pose_depth_offsets`) for the
+    depth test, of :func:`.projection.project_landmark` (None: the depth test against the raw pose).
     """
     shape = (intr.height, intr.width)
     bits = np.zeros(shape, np.uint16)
@@ -86,12 +91,24 @@ def label_frame(landmarks: list[Landmark], paths: dict[str, np.ndarray], poses: 
             out.append((lm, None))
             continue
         bone_mask = None if bone_labels is None else bone_labels == BONE_LABEL[lm.bone]
-        view = project_landmark(paths[lm.key], lm.kind, T, intr, bone_mask, depth_mm, params.depth_tol_mm)
+        view = project_landmark(paths[lm.key], lm.kind, T, intr, bone_mask, depth_mm, params.depth_tol_mm,
+                                raycaster=(raycasters or {}).get(lm.bone),
+                                depth_offset_mm=(depth_offsets_mm or {}).get(lm.bone, 0.0))
         m = rasterize(view, shape, band_width_px=params.band_width_px, disc_radius_px=params.disc_radius_px,
                       clip_mask=bone_mask)
         bits[m] |= np.uint16(1 << k)
         out.append((lm, view))
     return bits, out
+
+
+def pose_depth_offsets(poses: dict[str, np.ndarray], raycasters: dict, bone_labels: np.ndarray | None,
+                       depth_mm, intr: Intrinsics) -> dict[str, float]:
+    """{bone: the pose's depth offset, mm (NaN: not measurable)} of a frame's posed bones
+    (:func:`.projection.pose_depth_offset_mm` on the bone's labelled pixels)."""
+    if bone_labels is None or depth_mm is None:
+        return {b: float("nan") for b in poses}
+    return {b: pose_depth_offset_mm(raycasters[b], T, intr, bone_labels == BONE_LABEL[b], depth_mm)
+            for b, T in poses.items()}
 
 
 def landmark_paths(landmarks: list[Landmark], meshes: dict, step_mm: float) -> dict[str, np.ndarray]:

@@ -69,7 +69,8 @@ class LandmarkModels:
         are mirrored back; None: the frame is taken as it is."""
         out = [dict() for _ in images]
         if self.method == "heatmap":
-            from .heatmap import bone_box, locate_points
+            from ..segmentation.roi import apply_affine
+            from .heatmap import bone_box, locate_points, upright_views
 
             masks = list(bone_masks) if bone_masks is not None else [None] * len(images)
             canonical = self.index.get("canonical_side")
@@ -77,8 +78,9 @@ class LandmarkModels:
             images = [np.ascontiguousarray(im[:, ::-1]) if f else im for im, f in zip(images, flip)]
             masks = [np.ascontiguousarray(m[:, ::-1]) if f and m is not None else m for m, f in zip(masks, flip)]
             for model, cfg, channels in self.networks.values():
-                boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in masks]
-                for k, (uv, presence, spread) in enumerate(locate_points(model, cfg, images, boxes,
+                seen, seen_masks, back = upright_views(images, masks) if cfg.upright else (images, masks, None)
+                boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in seen_masks]
+                for k, (uv, presence, spread) in enumerate(locate_points(model, cfg, seen, boxes,
                                                                         batch_size=batch_size,
                                                                         crops=self.test_time_crops,
                                                                         reading=self.reading)):
@@ -87,7 +89,7 @@ class LandmarkModels:
                         if conf < self.min_presence:
                             out[k][key] = LandmarkGuess(self.kinds[key], None, float("nan"))
                             continue
-                        pts = uv[chans].copy()
+                        pts = uv[chans].copy() if back is None else apply_affine(back[k], uv[chans])
                         if flip[k]:
                             pts[:, 0] = images[k].shape[1] - 1 - pts[:, 0]
                         out[k][key] = LandmarkGuess(self.kinds[key], pts, conf, float(spread[chans].max()))

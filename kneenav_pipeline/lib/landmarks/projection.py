@@ -6,6 +6,16 @@ the image, in front of the camera, on a pixel labelled as its bone, and the meas
 (median of the valid depths in a 5x5 window, mm) agrees with the sample's depth within
 ``depth_tol_mm``: a landmark behind the bone's own front surface, or behind tissue the label
 missed, fails the depth test. Labels are bands (lines) or discs (points) drawn over the seen part.
+
+With the bone's mesh (``raycaster``) the tests stand on the pose's own geometry first: a sample is
+seen only where it is the posed mesh's first surface along its pixel's ray (within
+:data:`SELF_OCCLUSION_TOL_MM`), and the depth test takes out the pose's depth offset
+(``depth_offset_mm``: :func:`pose_depth_offset_mm`, the median over the bone's labelled pixels of
+the measured depth minus the posed mesh's; the labels reject a marker pose whose offset is large,
+:mod:`.labels`). Why: the marker
+pose the labels are posed with is weakest along the camera's axis (a 20 mm marker at 25-60 cm;
+on a demo root, 2026-12-21, its error at the model origin was -32 to +78 mm in z), so a 5 mm test
+against the raw pose hid two thirds of the femoral landmarks the simulator saw on visible bone.
 """
 
 from __future__ import annotations
@@ -50,14 +60,39 @@ class LandmarkView:
         return z[[0, -1]] if self.kind == "line" else z[:1]
 
 
+SELF_OCCLUSION_TOL_MM = 2.0     # a sample this far behind the mesh's first hit on its ray is hidden by its own bone
+OFFSET_PIXELS = 400             # bone pixels (a regular subsample) that measure the pose's depth offset
+MIN_OFFSET_PIXELS = 20          # fewer with both depths: no offset is taken out
+MAX_OFFSET_MM = 100.0           # larger depth differences are not the pose's (a hole, tissue, another object)
+
+
+def pose_depth_offset_mm(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bone_mask: np.ndarray,
+                         depth_mm) -> float:
+    """Median over a subsample of ``bone_mask``'s pixels of the measured depth minus the posed
+    mesh's first surface (mm; NaN with fewer than :data:`MIN_OFFSET_PIXELS` pairs: the posed mesh
+    does not cover the labelled bone, or the bone has no depth)."""
+    from ..registration.model import pixel_depths
+
+    vs, us = np.nonzero(bone_mask)
+    if len(vs) < MIN_OFFSET_PIXELS:
+        return float("nan")
+    step = max(1, len(vs) // OFFSET_PIXELS)
+    uv = np.stack([us[::step], vs[::step]], 1).astype(float)
+    diff = depth_at(depth_mm, uv) - pixel_depths(raycaster, T_cam_model, intr, uv)
+    diff = diff[np.isfinite(diff) & (np.abs(diff) < MAX_OFFSET_MM)]
+    return float(np.median(diff)) if len(diff) >= MIN_OFFSET_PIXELS else float("nan")
+
+
 def project_landmark(path_model_mm: np.ndarray, kind: str, T_cam_model: np.ndarray, intr: Intrinsics,
                      bone_mask: np.ndarray | None, depth_mm: np.ndarray | None,
-                     depth_tol_mm: float = 5.0) -> LandmarkView:
+                     depth_tol_mm: float = 5.0, raycaster=None, depth_offset_mm: float = 0.0) -> LandmarkView:
     """Pose and project a landmark's surface samples and test each for visibility.
 
     ``bone_mask``: (H,W) bool of the landmark's bone, or None to skip the label test;
     ``depth_mm``: (H,W) depth aligned to the color image (0 = none; or what ``depth_reads.depth_at``
-    reads, such as ``AlignedDepthOnDemand``), or None to skip the depth test.
+    reads, such as ``AlignedDepthOnDemand``), or None to skip the depth test; ``raycaster``: the
+    bone mesh's (:func:`..registration.model.mesh_raycaster`) for the self-occlusion test, or None;
+    ``depth_offset_mm``: the pose's depth offset the depth test takes out (NaN: none).
     """
     p = np.asarray(path_model_mm, float) @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
     z = p[:, 2]
@@ -69,9 +104,15 @@ def project_landmark(path_model_mm: np.ndarray, kind: str, T_cam_model: np.ndarr
     seen = front & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
     if bone_mask is not None:
         seen[seen] = bone_mask[v[seen], u[seen]]
+    if raycaster is not None and seen.any():
+        from ..registration.model import pixel_depths
+
+        first = pixel_depths(raycaster, T_cam_model, intr, uv[seen])
+        seen[seen] = first >= z[seen] - SELF_OCCLUSION_TOL_MM                # NaN (a miss) fails
+    offset = float(depth_offset_mm) if np.isfinite(depth_offset_mm) else 0.0
     if depth_mm is not None and seen.any():
         measured = depth_at(depth_mm, uv[seen])
-        seen[seen] = np.abs(measured - z[seen]) <= depth_tol_mm        # NaN (no depth) fails
+        seen[seen] = np.abs(measured - z[seen] - offset) <= depth_tol_mm    # NaN (no depth) fails
     return LandmarkView(kind, uv, z, seen)
 
 

@@ -13,7 +13,8 @@ from ..errors import InputError
 from ..layout import DataLayout
 from ..depth_reads import aligned_depth
 from .definitions import Landmark, load_landmarks
-from .labels import LabelParams, geometry_columns, geometry_error_px, label_frame, landmark_paths, posed_point
+from .labels import (LabelParams, geometry_columns, geometry_error_px, label_frame, landmark_paths, pose_depth_offsets,
+                     posed_point)
 
 
 def session_landmarks(layout: DataLayout, session: str):
@@ -55,8 +56,11 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
     from ..segmentation.labels import read_mask_png
     from ..segmentation.stages import write_mask_png
 
+    from ..registration.model import mesh_raycaster
+
     _, landmarks, meshes = session_landmarks(layout, session)
     paths = landmark_paths(landmarks, meshes, params.line_step_mm)
+    raycasters = {b: mesh_raycaster(m.vertices, m.faces) for b, m in meshes.items()}
     intr = stream_intrinsics(recording, "color")
     T_marker_model = marker_model_transforms(bone_registrations, marker_poses)
     markers = bone_marker_poses(marker_poses)
@@ -77,20 +81,30 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
             elif (params.pose == "simulator" or (params.pose == "auto" and b not in T_marker_model)) \
                     and truth is not None and n in truth:
                 poses[b], source[b] = truth[n][0][b], "simulator"
-        bits, views = label_frame(landmarks, paths, poses, labels, depth_mm, intr, params)
+        offsets = pose_depth_offsets(poses, raycasters, labels, depth_mm, intr)
+        rejected = {}
+        for b in [b for b, src in source.items() if src == "marker"]:
+            # a marker pose the measured depth contradicts (or cannot check) labels nothing: its
+            # "not visible" would teach the networks that a landmark in plain view is absent
+            if not abs(offsets[b]) <= params.max_pose_offset_mm:
+                rejected[b] = (f"the marker pose disagrees with the measured depth by {offsets[b]:.0f} mm" if
+                               np.isfinite(offsets[b]) else "the marker pose does not cover the labelled bone")
+                del poses[b], source[b]
+        bits, views = label_frame(landmarks, paths, poses, labels, depth_mm, intr, params, raycasters, offsets)
         name = f"{i:06d}.png"
         write_mask_png(gen.dir / name, bits)
         truth_views = {}
         if truth is not None and n in truth:
             t_poses, t_mask = truth[n]
             t_labels = cv2.imread(str(t_mask), cv2.IMREAD_UNCHANGED)
-            _, tv = label_frame(landmarks, paths, t_poses, t_labels, depth_mm, intr, params)
+            _, tv = label_frame(landmarks, paths, t_poses, t_labels, depth_mm, intr, params, raycasters,
+                                pose_depth_offsets(t_poses, raycasters, t_labels, depth_mm, intr))
             truth_views = {lm.key: (v, t_poses[lm.bone]) for lm, v in tv}
         for k, (lm, view) in enumerate(views):
             row = {"frame_index": i, "color_frame_number": n, "bone": lm.bone, "landmark": lm.name,
                    "kind": lm.kind, "bit": k, "mask_path": name, "depth": depth_mm is not None,
                    "pose": source.get(lm.bone, "none"),
-                   "reason": "" if view is not None else (
+                   "reason": "" if view is not None else rejected.get(lm.bone) or (
                        f"no {lm.bone} marker tracked in this frame" if lm.bone in T_marker_model
                        else f"no successful {lm.bone} registration with its marker (no T_marker_model)"),
                    "label_px": int(((bits >> k) & 1).sum())}
@@ -159,8 +173,9 @@ def knee_training_samples(layout: DataLayout, session: str, labels_table, inpain
     """A heatmap network's samples in one session: every frame where one of ``bones`` is labelled
     and posed. Channels: one per point landmark of those bones, two per line (its ends), in bit
     order; a sample's ``points`` are the labels' pixels of each channel (None where the landmark
-    is not labelled in that frame); its crop is placed by the frame's bone label (both bones: the
-    knee); flipped left-right when ``mirror`` (a left knee shown as a right one). Returns
+    is not labelled in that frame), its ``unknown`` the channels of a bone with no pose there; its
+    crop is placed by the frame's bone label (both bones: the knee); flipped left-right when
+    ``mirror`` (a left knee shown as a right one). Returns
     (samples, {key: its channels}, {key: frames where the landmark is labelled})."""
     from ..segmentation.config import Sample
 
@@ -183,16 +198,19 @@ def knee_training_samples(layout: DataLayout, session: str, labels_table, inpain
         i = int(i)
         if i not in has_bone or i not in path_of or (g["pose"] == "none").all():
             continue
-        points = [None] * n
+        points, unknown = [None] * n, []
         for r in g.itertuples(index=False):
             key = f"{r.bone}/{r.landmark}"
-            if r.label_px > 0 and bool(r.visible):
+            if r.pose == "none":
+                unknown += channels[key]        # no pose: the frame says nothing of this landmark
+            elif r.label_px > 0 and bool(r.visible):
                 positives[key] += 1
                 ends = [(r.u0, r.v0), (r.u1, r.v1)] if r.kind == "line" else [(r.u0, r.v0)]
                 for c, pt in zip(channels[key], ends):
                     points[c] = (float(pt[0]), float(pt[1]))
         samples.append(Sample(img_dir / path_of[i], lab_dir / g["mask_path"].iloc[0], f"{session}/{i}",
-                              roi_mask=bones_dir / label_of[i], mirror=mirror, points=tuple(points)))
+                              roi_mask=bones_dir / label_of[i], mirror=mirror, points=tuple(points),
+                              unknown=tuple(unknown)))
     return samples, channels, positives
 
 

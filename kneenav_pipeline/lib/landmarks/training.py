@@ -100,7 +100,8 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
                 old += chans
             if not kept or not train:
                 continue
-            train = [replace(x, points=tuple(x.points[c] for c in old)) for x in train]
+            train = [replace(x, points=tuple(x.points[c] for c in old),
+                             unknown=tuple(k for k, c in enumerate(old) if c in x.unknown)) for x in train]
             net_cfg = replace(cfg, head="heatmap", num_classes=len(old))
             log(f"{name}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
                 f"({len(old)} channels)")

@@ -68,7 +68,8 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
         h = p.heatmap
         cfg = TrainConfig(epochs=h.epochs, learning_rate=h.learning_rate, dropout=h.dropout,
                           decoder_filters=h.decoder_filters, input_size=tuple(h.input_size), head="heatmap",
-                          roi_share=h.roi_share, roi_margin=h.roi_margin, heatmap_sigma_px=h.sigma_px, **base)
+                          roi_share=h.roi_share, roi_margin=h.roi_margin, heatmap_sigma_px=h.sigma_px,
+                          upright=h.upright, presence_maps=h.presence_maps, **base)
         from ..manifest import load_manifest
 
         # one network for the knee: every landmark of both bones a channel (or two), trained once

@@ -116,14 +116,34 @@ def bbox_corners(mesh) -> np.ndarray:
     return np.array([[x, y, z] for x in b[:, 0] for y in b[:, 1] for z in b[:, 2]])
 
 
+def cast_pixels(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, u: np.ndarray, v: np.ndarray):
+    """(Open3D hit dict, rays in the model frame) of the rays through pixels ``u, v`` (px, any
+    shape) cast on the posed model; the rays have camera z = 1, so ``t_hit`` is the z-depth (mm)."""
+    import open3d as o3d
+
+    rays = np.stack([(u - intr.ppx) / intr.fx, (v - intr.ppy) / intr.fy, np.ones_like(u)], -1)
+    T_model_cam = np.linalg.inv(T_cam_model)
+    d = rays @ T_model_cam[:3, :3].T
+    o = np.broadcast_to(T_model_cam[:3, 3], d.shape)
+    return raycaster.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32))), d
+
+
+def pixel_depths(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, uv: np.ndarray) -> np.ndarray:
+    """(n,) z-depth (mm) of the posed model's first surface along the rays through (n,2) pixels
+    ``uv``; NaN where a ray misses it."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    if not len(uv):
+        return np.zeros(0)
+    t = cast_pixels(raycaster, T_cam_model, intr, uv[:, 0], uv[:, 1])[0]["t_hit"].numpy().astype(float)
+    return np.where(np.isfinite(t), t, np.nan)
+
+
 def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model: np.ndarray,
                 max_incidence_deg: float = 90.0, with_normals: bool = False):
     """(H,W) z-depth (mm; 0 = no model) of the posed model seen from the camera: rays through the
     pixels of the model's projected bounding box cast on the mesh. ``bbox_model``: (8,3) corners.
     Pixels where the surface is seen more obliquely than ``max_incidence_deg`` are left 0. With
     ``with_normals``: (depth, (H,W,3) unit surface normals in the camera frame, 0 off the model)."""
-    import open3d as o3d
-
     H, W = intr.height, intr.width
     out = np.zeros((H, W), np.float32)
     normals_cam = np.zeros((H, W, 3), np.float32)
@@ -144,11 +164,7 @@ def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model
     if u1 < u0 or v1 < v0:
         return result()
     u, v = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
-    rays = np.stack([(u - intr.ppx) / intr.fx, (v - intr.ppy) / intr.fy, np.ones_like(u)], -1)
-    T_model_cam = np.linalg.inv(T_cam_model)
-    d = rays @ T_model_cam[:3, :3].T
-    o = np.broadcast_to(T_model_cam[:3, 3], d.shape)
-    hit = raycaster.cast_rays(o3d.core.Tensor(np.concatenate([o, d], -1).astype(np.float32)))
+    hit, d = cast_pixels(raycaster, T_cam_model, intr, u, v)
     t = hit["t_hit"].numpy()
     ok = np.isfinite(t)
     if max_incidence_deg < 90.0 or with_normals:

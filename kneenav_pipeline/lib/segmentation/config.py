@@ -28,6 +28,9 @@ class TrainConfig:
     roi_margin: float = 0.35                     # ROI box growth each side, share of the bones' extent
     class_weights: str = "none"                  # "none" | "inverse_sqrt": CE weighted by 1/sqrt(class share)
     heatmap_sigma_px: float = 2.0                # heatmap head: target Gaussian, px of the network input
+    upright: bool = False                        # heatmap head: each frame turned knee-up first (roi.upright_affine)
+    presence_maps: bool = False                  # heatmap head: presence read from C maps of its own (2C outputs;
+                                                 # False: from the location maps' level, the first design)
     precision: str = "auto"                      # training arithmetic: "fp32" | "bf16" (mixed: float32 weights
                                                  # and loss, bfloat16 convolutions) | "auto" (train.training_precision)
 
@@ -66,3 +69,5 @@ class Sample:
     roi_mask: Path | np.ndarray | None = None   # heatmap head: the bone label that places the knee's crop
     mirror: bool = False            # flip left and right (a left knee seen as a right one)
     points: tuple | None = None     # heatmap head: per channel the target pixel (u, v) of the frame, or None
+    unknown: tuple = ()             # heatmap head: channels not labelled either way in this frame (no pose):
+                                    # no presence target (None in ``points`` alone means "not visible")

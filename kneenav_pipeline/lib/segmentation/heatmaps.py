@@ -4,24 +4,32 @@ channel per target point of a bone).
 Each channel is one target point: a point landmark, or one end of a line landmark (a line is the
 segment between its two ends). A sample's target is a (C,3) float32 array of rows ``u, v,
 visible``: the point in px of the network input (pixel centres at integers), moved with the image
-(mirror, crop, resize, augmentation as keypoints); ``visible`` 0 where the landmark is not
-labelled in that frame or left the input.
+(mirror, crop, resize, augmentation as keypoints); ``visible`` 0 where the landmark is labelled
+not visible in that frame or left the input, -1 where the frame does not say (no pose for its
+bone: no presence target).
 
 Reading a channel's (H,W) logits (DSNT, Nibali et al. 2018, "Numerical coordinate regression with
 convolutional neural networks"):
 
 - the map ``P = softmax`` of its logits over the H*W pixels; the point is the expectation of the
   pixel coordinates under P (the soft-argmax: sub-pixel and differentiable);
-- the presence logit is the softmax's normaliser, ``logsumexp(logits) - log(H*W)`` (the log of
-  the channel's mean exp-logit). The softmax ignores that level, so where and whether are
-  learnt apart; the presence probability is its sigmoid.
+- the presence logit is a softmax normaliser, ``logsumexp(logits) - log(H*W)`` (the log of a
+  channel's mean exp-logit); the presence probability is its sigmoid. With ``presence_maps`` the
+  network has 2C outputs and reads it from the second C, maps of their own (:func:`split_logits`);
+  without (the first design), from the location map's own level. The softmax ignores that level,
+  but its gradient does not: d logsumexp / d logit = the softmax, so every frame labelled "not
+  visible" pushes the location map down where it peaks. Where the labels miss visible landmarks
+  (a marker pose's depth error failing the visibility test), that taught the map to stay flat: on
+  a demo root (2026-12-21, 60 epochs, train s01+s02, median of the per-landmark DL medians at
+  640x360) the distal condyles missed by 15-20 px on the training subject itself, and without the
+  presence term the median fell from 10.8 to 6.5 px on the unseen s03.
 
 Loss (:func:`heatmap_loss`): over the visible channels, ``distance_weight`` times the distance
 between the soft-argmax and the target in normalised coordinates ``(u/W, v/H)``, plus the
 Jensen-Shannon divergence between P
 and a normalised Gaussian of ``sigma_px`` on the target (it keeps one bump: a ring of mass around
-the point would average to it too); over every channel, the binary cross-entropy of the presence
-logit against ``visible``. A heatmap of Gaussian targets trained by a per-pixel BCE (the first
+the point would average to it too); over the channels labelled either way (``visible`` 0 or 1),
+the binary cross-entropy of the presence logit against ``visible``. A heatmap of Gaussian targets trained by a per-pixel BCE (the first
 try, 2026-12-15) put its peaks on the crop's edges on a demo root's femur frames. On the demo
 root of the four-station camera path (femur channels, 30 epochs, 96x128 input, train s01+s02,
 test s03; px of the input, median) the distance weight 1 gave 11.3 train / 12.7 test, 10 gave
@@ -79,6 +87,16 @@ def peak_points(prob, radius_px: int = 3):
     return torch.stack([u, v], -1)
 
 
+def split_logits(logits, presence_maps: bool = False):
+    """((N,C,H,W) location logits, (N,C) presence logits) of a heatmap network's outputs: with
+    ``presence_maps`` the first C channels locate and the last C tell presence; else every channel
+    does both (:func:`presence_logits` of the location maps)."""
+    if not presence_maps:
+        return logits, presence_logits(logits)
+    c = logits.shape[1] // 2
+    return logits[:, :c], presence_logits(logits[:, c:])
+
+
 def spatial_variance(uv, prob):
     """((N,C) variance of u, (N,C) variance of v), px^2 of the map: the spread of (N,C,H,W)
     spatial softmax ``prob`` about its (N,C,2) expectation ``uv`` (:func:`soft_argmax`)."""
@@ -113,14 +131,17 @@ def gaussian_maps(uv, shape: tuple[int, int], sigma_px: float):
     return g / g.flatten(2).sum(-1).clamp(min=1e-12)[..., None, None]
 
 
-def heatmap_loss(logits, target, sigma_px: float, distance_weight: float = 10.0):
-    """The loss of the module docstring: (N,C,H,W) logits against (N,C,3) targets (scalar)."""
+def heatmap_loss(logits, target, sigma_px: float, distance_weight: float = 10.0, presence_maps: bool = False):
+    """The loss of the module docstring: (N,C,H,W) logits (2C with ``presence_maps``) against
+    (N,C,3) targets (scalar)."""
     import torch
     import torch.nn.functional as F
 
+    logits, presence = split_logits(logits, presence_maps)
     h, w = logits.shape[-2:]
     target = target.to(logits.device).float()
-    visible = target[..., 2]
+    visible = (target[..., 2] > 0).float()
+    known = (target[..., 2] >= 0).float()
     uv, prob = soft_argmax(logits)
     scale = torch.tensor([w, h], dtype=uv.dtype, device=uv.device)
     dist = torch.sqrt((((uv - target[..., :2]) / scale) ** 2).sum(-1) + 1e-12)
@@ -130,4 +151,5 @@ def heatmap_loss(logits, target, sigma_px: float, distance_weight: float = 10.0)
     kl = lambda a: (a * (torch.log(a + eps) - torch.log(mid + eps))).flatten(2).sum(-1)  # noqa: E731
     js = 0.5 * (kl(prob) + kl(g))
     located = ((distance_weight * dist + js) * visible).sum() / visible.sum().clamp(min=1.0)
-    return located + F.binary_cross_entropy_with_logits(presence_logits(logits), visible)
+    presence_bce = F.binary_cross_entropy_with_logits(presence, visible, reduction="none")
+    return located + (presence_bce * known).sum() / known.sum().clamp(min=1.0)

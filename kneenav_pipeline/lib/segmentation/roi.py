@@ -120,3 +120,46 @@ def paste_probabilities(full: np.ndarray, crop: np.ndarray, box: tuple[int, int,
     for c, plane in zip(crop, out):
         plane[y0:y1, x0:x1] = cv2.resize(c, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
     return out
+
+
+def upright_affine(labels: np.ndarray | None, min_px: int = 20) -> np.ndarray:
+    """(2,3) float64 affine (frame px to frame px, ``cv2.warpAffine``'s convention) that turns the
+    knee upright: a rotation about the bones' centroid that points the vector from the tibia's
+    pixels' centroid (label 2) to the femur's (label 1) at the image's top. The identity when
+    ``labels`` is None or either bone has fewer than ``min_px`` pixels.
+
+    Why: the hand-held camera rolls, and looking up the femur from the foot end (the distal and gap
+    views) turns the image over, so the medial condyle (or Whiteside's proximal end) is on either
+    side of the crop; a network that sees every crop upright learns one layout."""
+    eye = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    if labels is None:
+        return eye
+    labels = np.asarray(labels)
+    fy, fx = np.nonzero(labels == 1)
+    ty, tx = np.nonzero(labels == 2)
+    if len(fy) < min_px or len(ty) < min_px:
+        return eye
+    du, dv = fx.mean() - tx.mean(), fy.mean() - ty.mean()
+    if du == 0 and dv == 0:
+        return eye
+    # the vector's angle counter-clockwise from the image's +u axis as displayed (v points down)
+    angle = np.arctan2(-dv, du)
+    turn = np.pi / 2 - angle                      # counter-clockwise turn that puts it at the top
+    c, s = np.cos(turn), np.sin(turn)
+    by, bx = np.nonzero(labels > 0)
+    cx, cy = bx.mean(), by.mean()
+    # counter-clockwise as displayed is clockwise in (u, v) with v down: [[c, s], [-s, c]]
+    R = np.array([[c, s], [-s, c]])
+    return np.hstack([R, (np.array([cx, cy]) - R @ np.array([cx, cy]))[:, None]])
+
+
+def apply_affine(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(N,2) points ``uv`` (px) mapped by the (2,3) affine ``A``."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    return uv @ A[:, :2].T + A[:, 2]
+
+
+def invert_affine(A: np.ndarray) -> np.ndarray:
+    """The (2,3) inverse of a (2,3) affine."""
+    R_inv = np.linalg.inv(A[:, :2])
+    return np.hstack([R_inv, (-R_inv @ A[:, 2])[:, None]])

@@ -135,6 +135,13 @@ class TrainingDataset:
         if s.mirror:
             rgb, place = np.ascontiguousarray(rgb[:, ::-1]), np.ascontiguousarray(place[:, ::-1])
             pts = [(c, W - 1 - u, v) for c, u, v in pts]
+        if self.cfg.upright:
+            from .roi import apply_affine, upright_affine
+
+            A = upright_affine(place)
+            rgb = cv2.warpAffine(rgb, A, (W, H), flags=cv2.INTER_LINEAR)
+            place = cv2.warpAffine(place, A, (W, H), flags=cv2.INTER_NEAREST)
+            pts = [(c, *apply_affine(A, [(u, v)])[0]) for c, u, v in pts]
         x0, y0, x1, y1 = self._crop_box(place) or (0, 0, W, H)
         h, w = self.cfg.input_size
         sx, sy = w / (x1 - x0), h / (y1 - y0)
@@ -145,7 +152,9 @@ class TrainingDataset:
         if self.aug is not None:
             out = self.aug(image=rgb, keypoints=np.array(xy, np.float32).reshape(-1, 2), channels=chans)
             rgb, xy, chans = out["image"], [tuple(k[:2]) for k in out["keypoints"]], [int(c) for c in out["channels"]]
-        return rgb, point_targets(zip(chans, xy), len(s.points), (h, w))
+        target = point_targets(zip(chans, xy), len(s.points), (h, w))
+        target[list(s.unknown), 2] = -1.0           # heatmaps.heatmap_loss: no presence target
+        return rgb, target
 
     def __getitem__(self, i):
         import cv2
@@ -217,7 +226,7 @@ def _loss(logits, target, cfg: TrainConfig):
     if cfg.head == "heatmap":
         from .heatmaps import heatmap_loss
 
-        return heatmap_loss(logits, target, cfg.heatmap_sigma_px)
+        return heatmap_loss(logits, target, cfg.heatmap_sigma_px, presence_maps=cfg.presence_maps)
     if cfg.head == "sigmoid":
         return bce_dice_loss(logits, target)
     return dice_ce_loss(logits, target, cfg.num_classes, cfg.class_weights)
@@ -228,7 +237,8 @@ def build_model(cfg: TrainConfig, vgg11_weights: str | None = None, init_weights
     output from another UNet11's ``model.pt`` (``init_weights``), when given."""
     from .model import UNet11, load_unet_weights, load_vgg11_weights
 
-    model = UNet11(num_classes=cfg.num_classes, num_filters=cfg.decoder_filters, dropout=cfg.dropout,
+    outputs = cfg.num_classes * (2 if cfg.head == "heatmap" and cfg.presence_maps else 1)
+    model = UNet11(num_classes=outputs, num_filters=cfg.decoder_filters, dropout=cfg.dropout,
                    freeze_encoder=cfg.freeze_encoder, head=cfg.head)
     try:
         if init_weights:
