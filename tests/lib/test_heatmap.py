@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from kneenav_pipeline.lib.landmarks.heatmap import bone_box, locate_points
+from kneenav_pipeline.lib.landmarks.heatmap import bone_box, locate_points, network_views
 from kneenav_pipeline.lib.segmentation.heatmaps import (gaussian_maps, heatmap_loss, peak_points, point_targets,
                                                          presence_logits, soft_argmax, split_logits)
 
@@ -61,6 +61,27 @@ def test_presence_maps_leave_the_location_maps_to_the_location_loss():
     assert shared.grad[0, 0, 9, 12] > 0                       # descent lowers the peak
     unknown = torch.tensor([[[0.0, 0.0, -1.0]]])
     assert heatmap_loss(both.detach(), unknown, 2.0, presence_maps=True) == 0
+
+
+def test_wider_frames_are_shrunk_to_the_training_frames_and_points_map_back():
+    """A 1920x1080 frame for a network trained on 640x360 frames is seen at 640x360 (a dot at
+    frame px (960.5, 540.5) lands on view px ~ (320, 180)); the affine back and the px scale
+    undo it; a frame at the training size, or narrower, is seen as it is."""
+    from kneenav_pipeline.lib.segmentation.roi import apply_affine, invert_affine
+
+    big = np.zeros((1080, 1920, 3), np.uint8)
+    big[539:543, 959:963] = 255
+    mask = np.zeros((1080, 1920), np.uint8)
+    mask[400:700, 800:1100] = 1
+    (view,), (view_mask,), (back,), (px_per,) = network_views([big], [mask], frame_size=(360, 640))
+    assert view.shape == (360, 640, 3) and view_mask.shape == (360, 640) and px_per == pytest.approx(3.0)
+    v, u = np.unravel_index(int(view.sum(-1).argmax()), view.shape[:2])
+    assert abs(u - 320) <= 1 and abs(v - 180) <= 1
+    np.testing.assert_allclose(apply_affine(back, apply_affine(invert_affine(back), [[960.5, 540.5]])), [[960.5, 540.5]])
+    np.testing.assert_allclose(apply_affine(back, [[319.5, 179.5]]), [[959.5, 539.5]])      # centres to centres
+    small = np.zeros((360, 640, 3), np.uint8)
+    (same,), _, (eye,), (one,) = network_views([small], [None], frame_size=(360, 640))
+    assert same is small and one == 1.0 and np.array_equal(eye, np.eye(3)[:2])
 
 
 class CentreNet(torch.nn.Module):

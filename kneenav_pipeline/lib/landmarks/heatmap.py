@@ -47,23 +47,40 @@ def bone_box(mask: np.ndarray | None, input_size: tuple[int, int], roi) -> tuple
     return mask_box(np.asarray(mask), w / h, roi)
 
 
-def upright_views(images: list[np.ndarray], masks: list) -> tuple[list, list, list[np.ndarray]]:
-    """(images, masks, affines back to the frame): each frame and its (H,W) 0/1/2 bone mask (or
-    None) turned knee-up (:func:`..segmentation.roi.upright_affine`, the networks trained with
-    ``upright``); a point found in a turned view maps back by its affine."""
+def network_views(images: list[np.ndarray], masks: list, *, upright: bool = False,
+                  frame_size: tuple[int, int] | None = None) -> tuple[list, list, list[np.ndarray], list[float]]:
+    """(views, their masks, (2,3) affines from view px back to frame px, frame px per view px):
+    each frame and its (H,W) 0/1/2 bone mask (or None) as the heatmap network was trained to see
+    them. A frame wider than the training frames (``frame_size`` (H, W), the index's) is first
+    shrunk to their width (area resampling; pixel centres to pixel centres): the network learnt
+    its crops from frames of that scale, and a 1920x1080 frame's crop resampled straight to the
+    input is sharper than any it saw. With ``upright``, the view is then turned knee-up
+    (:func:`..segmentation.roi.upright_affine`)."""
     import cv2
 
-    from ..segmentation.roi import invert_affine, upright_affine
+    from ..segmentation.roi import compose_affine, invert_affine, upright_affine
 
-    seen, seen_masks, back = [], [], []
+    views, view_masks, back, px_per = [], [], [], []
     for im, m in zip(images, masks):
-        A = upright_affine(m)
         h, w = im.shape[:2]
-        seen.append(cv2.warpAffine(im, A, (w, h), flags=cv2.INTER_LINEAR))
-        seen_masks.append(None if m is None else cv2.warpAffine(np.asarray(m, np.uint8), A, (w, h),
-                                                                flags=cv2.INTER_NEAREST))
+        A = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        if frame_size is not None and w > frame_size[1]:
+            nw, nh = int(frame_size[1]), max(2, int(round(h * frame_size[1] / w)))
+            sx, sy = nw / w, nh / h
+            A = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
+            im = cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA)
+            m = None if m is None else cv2.resize(np.asarray(m, np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST)
+        if upright:
+            R = upright_affine(m)
+            vh, vw = im.shape[:2]
+            im = cv2.warpAffine(im, R, (vw, vh), flags=cv2.INTER_LINEAR)
+            m = None if m is None else cv2.warpAffine(np.asarray(m, np.uint8), R, (vw, vh), flags=cv2.INTER_NEAREST)
+            A = compose_affine(R, A)
+        views.append(im)
+        view_masks.append(m)
         back.append(invert_affine(A))
-    return seen, seen_masks, back
+        px_per.append(float(np.sqrt(abs(np.linalg.det(back[-1][:, :2])))))
+    return views, view_masks, back, px_per
 
 
 def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = None, *, device=None,

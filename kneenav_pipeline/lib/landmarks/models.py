@@ -70,15 +70,17 @@ class LandmarkModels:
         out = [dict() for _ in images]
         if self.method == "heatmap":
             from ..segmentation.roi import apply_affine
-            from .heatmap import bone_box, locate_points, upright_views
+            from .heatmap import bone_box, locate_points, network_views
 
             masks = list(bone_masks) if bone_masks is not None else [None] * len(images)
             canonical = self.index.get("canonical_side")
             flip = [bool(canonical and side and side != canonical) for side in (sides or [None] * len(images))]
             images = [np.ascontiguousarray(im[:, ::-1]) if f else im for im, f in zip(images, flip)]
             masks = [np.ascontiguousarray(m[:, ::-1]) if f and m is not None else m for m, f in zip(masks, flip)]
+            size = self.index.get("frame_size")
             for model, cfg, channels in self.networks.values():
-                seen, seen_masks, back = upright_views(images, masks) if cfg.upright else (images, masks, None)
+                seen, seen_masks, back, px_per = network_views(images, masks, upright=cfg.upright,
+                                                               frame_size=tuple(size) if size else None)
                 boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in seen_masks]
                 for k, (uv, presence, spread) in enumerate(locate_points(model, cfg, seen, boxes,
                                                                         batch_size=batch_size,
@@ -89,10 +91,10 @@ class LandmarkModels:
                         if conf < self.min_presence:
                             out[k][key] = LandmarkGuess(self.kinds[key], None, float("nan"))
                             continue
-                        pts = uv[chans].copy() if back is None else apply_affine(back[k], uv[chans])
+                        pts = apply_affine(back[k], uv[chans])
                         if flip[k]:
                             pts[:, 0] = images[k].shape[1] - 1 - pts[:, 0]
-                        out[k][key] = LandmarkGuess(self.kinds[key], pts, conf, float(spread[chans].max()))
+                        out[k][key] = LandmarkGuess(self.kinds[key], pts, conf, float(spread[chans].max()) * px_per[k])
             return out
         from ..segmentation.predict import predict_probabilities
         from .postprocess import fit_line, fit_point, support_confidence

@@ -96,7 +96,8 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
                 "no segmentation model: heatmap networks start from scratch")
         index = train_heatmap_models(samples, channels, positives, cfg, folder, min_visible_frames=p.min_visible_frames,
                                      kinds=kinds, vgg11_weights=vgg11_weights, init_weights=init, device=device,
-                                     log=log, extra={**extra, "canonical_side": "right", "init_weights": init})
+                                     log=log, extra={**extra, "canonical_side": "right", "init_weights": init,
+                                                     "frame_size": training_frame_size(samples["knee"])})
         frames_of = {k: len(samples["knee"]) for k in kinds}
     elif method == "binary":
         if p.search_landmark not in kinds:
@@ -129,3 +130,17 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
              "train_seconds": index["models"].get(k, {}).get("train_seconds"), "version": folder.name,
              "path": str(folder)} for k in kinds]
     return TrainedVersion(folder.name, folder, index, rows, search, per_fold, time.perf_counter() - t0)
+
+
+def training_frame_size(samples: list) -> list[int] | None:
+    """[H, W] px of the training frames (the most common over the sessions' first frames; None
+    without samples): prediction shrinks wider frames to it (:func:`.heatmap.network_views`)."""
+    from collections import Counter
+
+    import cv2
+
+    first: dict[str, object] = {}
+    for x in samples:
+        first.setdefault(x.key.split("/")[0], x.image)
+    sizes = [cv2.imread(str(path), cv2.IMREAD_UNCHANGED).shape[:2] for path in first.values()]
+    return list(Counter(sizes).most_common(1)[0][0]) if sizes else None

@@ -159,6 +159,11 @@ def apply_affine(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return uv @ A[:, :2].T + A[:, 2]
 
 
+def compose_affine(second: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """The (2,3) affine applying ``first`` and then ``second``."""
+    return np.hstack([second[:, :2] @ first[:, :2], (second[:, :2] @ first[:, 2] + second[:, 2])[:, None]])
+
+
 def invert_affine(A: np.ndarray) -> np.ndarray:
     """The (2,3) inverse of a (2,3) affine."""
     R_inv = np.linalg.inv(A[:, :2])
