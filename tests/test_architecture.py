@@ -77,7 +77,8 @@ def layer(module: str) -> str | None:
         return None
     if len(parts) == 1:
         return "__init__"
-    return parts[1]
+    # params.py holds the config layer's schemas (split from config.py, the loader)
+    return "config" if parts[1] == "params" else parts[1]
 
 
 def _resolve(mod: str, names: list[str], known: set[str]) -> list[str]:
