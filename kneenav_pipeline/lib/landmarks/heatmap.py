@@ -55,10 +55,10 @@ def network_views(images: list[np.ndarray], masks: list, *, upright: bool = Fals
     shrunk to their width (area resampling; pixel centres to pixel centres): the network learnt
     its crops from frames of that scale, and a 1920x1080 frame's crop resampled straight to the
     input is sharper than any it saw. With ``upright``, the view is then turned knee-up
-    (:func:`..segmentation.roi.upright_affine`)."""
+    (:func:`..segmentation.roi.warp_upright`)."""
     import cv2
 
-    from ..segmentation.roi import compose_affine, invert_affine, upright_affine
+    from ..segmentation.roi import compose_affine, invert_affine, warp_upright
 
     views, view_masks, back, px_per = [], [], [], []
     for im, m in zip(images, masks):
@@ -71,10 +71,7 @@ def network_views(images: list[np.ndarray], masks: list, *, upright: bool = Fals
             im = cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA)
             m = None if m is None else cv2.resize(np.asarray(m, np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST)
         if upright:
-            R = upright_affine(m)
-            vh, vw = im.shape[:2]
-            im = cv2.warpAffine(im, R, (vw, vh), flags=cv2.INTER_LINEAR)
-            m = None if m is None else cv2.warpAffine(np.asarray(m, np.uint8), R, (vw, vh), flags=cv2.INTER_NEAREST)
+            im, m, R = warp_upright(im, m)
             A = compose_affine(R, A)
         views.append(im)
         view_masks.append(m)

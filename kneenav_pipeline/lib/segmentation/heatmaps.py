@@ -29,11 +29,12 @@ between the soft-argmax and the target in normalised coordinates ``(u/W, v/H)``,
 Jensen-Shannon divergence between P
 and a normalised Gaussian of ``sigma_px`` on the target (it keeps one bump: a ring of mass around
 the point would average to it too); over the channels labelled either way (``visible`` 0 or 1),
-the binary cross-entropy of the presence logit against ``visible``. A heatmap of Gaussian targets trained by a per-pixel BCE (the first
-try, 2026-12-15) put its peaks on the crop's edges on a demo root's femur frames. On the demo
-root of the four-station camera path (femur channels, 30 epochs, 96x128 input, train s01+s02,
-test s03; px of the input, median) the distance weight 1 gave 11.3 train / 12.7 test, 10 gave
-3.6 / 6.2, 30 gave 4.7 / 7.0, and 10 with hue and stronger affine augmentation 5.4 / 6.4.
+the binary cross-entropy of the presence logit against ``visible``. A heatmap of Gaussian targets
+trained by a per-pixel BCE (the first try, 2026-12-15) put its peaks on the crop's edges on a demo
+root's femur frames. On the demo root of the four-station camera path (femur channels, 30 epochs,
+96x128 input, train s01+s02, test s03; px of the input, median) the distance weight 1 gave 11.3
+train / 12.7 test, 10 gave 3.6 / 6.2, 30 gave 4.7 / 7.0, and 10 with hue and stronger affine
+augmentation 5.4 / 6.4.
 """
 
 from __future__ import annotations

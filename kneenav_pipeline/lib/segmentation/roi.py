@@ -153,6 +153,19 @@ def upright_affine(labels: np.ndarray | None, min_px: int = 20) -> np.ndarray:
     return np.hstack([R, (np.array([cx, cy]) - R @ np.array([cx, cy]))[:, None]])
 
 
+def warp_upright(image: np.ndarray, labels: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """(image, labels, the (2,3) affine from frame px to view px): a frame and its 0/1/2 bone
+    labels (or None) turned knee-up by :func:`upright_affine` (bilinear image, nearest labels)."""
+    import cv2
+
+    A = upright_affine(labels)
+    h, w = image.shape[:2]
+    image = cv2.warpAffine(image, A, (w, h), flags=cv2.INTER_LINEAR)
+    if labels is not None:
+        labels = cv2.warpAffine(np.asarray(labels, np.uint8), A, (w, h), flags=cv2.INTER_NEAREST)
+    return image, labels, A
+
+
 def apply_affine(A: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """(N,2) points ``uv`` (px) mapped by the (2,3) affine ``A``."""
     uv = np.asarray(uv, float).reshape(-1, 2)

@@ -136,11 +136,9 @@ class TrainingDataset:
             rgb, place = np.ascontiguousarray(rgb[:, ::-1]), np.ascontiguousarray(place[:, ::-1])
             pts = [(c, W - 1 - u, v) for c, u, v in pts]
         if self.cfg.upright:
-            from .roi import apply_affine, upright_affine
+            from .roi import apply_affine, warp_upright
 
-            A = upright_affine(place)
-            rgb = cv2.warpAffine(rgb, A, (W, H), flags=cv2.INTER_LINEAR)
-            place = cv2.warpAffine(place, A, (W, H), flags=cv2.INTER_NEAREST)
+            rgb, place, A = warp_upright(rgb, place)
             pts = [(c, *apply_affine(A, [(u, v)])[0]) for c, u, v in pts]
         x0, y0, x1, y1 = self._crop_box(place) or (0, 0, W, H)
         h, w = self.cfg.input_size
