@@ -35,6 +35,10 @@ depth_tolerance_mm: 5.0   # a landmark is visible where the measured depth agree
 # a marker pose farther from the measured depth (median over its bone's pixels) labels nothing in that
 # frame: on a demo root (2026-12-21) the marker poses' landmark depth was off by up to 130 mm in some frames
 max_pose_offset_mm: 10.0
+# ... and is off in the image plane too: the depth test under a marker pose takes the best depth within
+# this radius (mm on the bone) of the projection. Demo root, s03-s05 (2026-12-22), femoral landmark-frames,
+# true pos / false neg / false pos: 0 mm 70/42/7, 3 mm 80/32/12, 6 mm 85/27/12, 9 mm 85/27/14
+depth_search_mm: 6.0
 line_step_mm: 1.0
 pose: auto                # marker | simulator | auto (marker; simulator pose when a bone has no model-to-anatomy registration)
 seed: 0

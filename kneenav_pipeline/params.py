@@ -261,6 +261,9 @@ class LandmarkParams(StageParams):
     depth_tolerance_mm: float = Field(5.0, gt=0, description="visibility: |measured - landmark depth| at most this")
     max_pose_offset_mm: float = Field(10.0, gt=0, description="a marker pose whose depth is farther than this from "
                                                                 "the measured bone's (median) labels nothing in that frame")
+    depth_search_mm: float = Field(6.0, ge=0, description="visibility under a marker pose: the depth test takes the "
+                                                           "best depth within this radius on the bone around the "
+                                                           "projection (the pose's in-plane error; 0 = the pixel only)")
     line_step_mm: float = Field(1.0, gt=0, description="sampling of a line landmark along the surface")
     pose: Literal["marker", "simulator", "auto"] = Field(
         "auto", description="label pose: marker x model-to-anatomy registration; simulator; auto = marker, else "

@@ -16,10 +16,10 @@ def _label_params(p):
 
     return LabelParams(band_width_px=p.band_width_px, disc_radius_px=p.disc_radius_px,
                        depth_tol_mm=p.depth_tolerance_mm, line_step_mm=p.line_step_mm, pose=p.pose,
-                       max_pose_offset_mm=p.max_pose_offset_mm)
+                       max_pose_offset_mm=p.max_pose_offset_mm, depth_search_mm=p.depth_search_mm)
 
 
-@asset(**asset_kwargs("landmark_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
+@asset(**asset_kwargs("landmark_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="3",
        description="Model-frame landmarks (the manifest's landmark file) projected into every frame with the "
                    "tracked bone marker and the model-to-anatomy registration (median registration in the marker "
                    "frame), kept where they lie on visible bone (bone label, the mesh's own front surface and the "

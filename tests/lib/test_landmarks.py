@@ -134,6 +134,28 @@ def test_the_pose_depth_offset_is_taken_out_and_the_mesh_hides_what_is_behind_it
     assert not hidden.visible
 
 
+def test_the_depth_search_finds_the_agreeing_depth_beside_an_in_plane_pose_error():
+    """A point 400 mm away behind a band of 370 mm tissue (columns 50-83): its own pixel (column
+    80) fails the 5 mm test. The 5x5 window median reads 400 from column 84 on, 4 px away: a search
+    of 16 mm on the bone (fx 100 px at 400 mm: 4 px) reaches it, 8 mm (2 px) does not."""
+    from kneenav_pipeline.lib.landmarks.projection import nearest_depth_residual_mm
+
+    depth = np.full((120, 160), 400.0, np.float32)
+    depth[:, 50:84] = 370.0
+    uv = np.array([[80.0, 60.0], [80.0, 60.0], [80.0, 60.0], [20.0, 60.0]])
+    r = nearest_depth_residual_mm(depth, uv, np.array([400.0, 400.0, 400.0, 390.0]), np.array([0.0, 2.0, 4.0, 0.0]))
+    np.testing.assert_allclose(r, [30.0, 30.0, 0.0, 10.0])
+    assert np.isnan(nearest_depth_residual_mm(np.zeros_like(depth), uv[:1], np.array([400.0]), np.array([4.0])))[0]
+
+    mesh, T, intr = _plane_scene()
+    point = Landmark("femur", "knee_center", "point", np.array([[0.5, 0.0, 0.0]]))    # u = 79.5 + 0.125
+    path = surface_path(point, mesh, step_mm=1.0)
+    bone = np.ones((120, 160), bool)
+    assert not project_landmark(path, "point", T, intr, bone, depth).visible
+    assert not project_landmark(path, "point", T, intr, bone, depth, depth_search_mm=8.0).visible
+    assert project_landmark(path, "point", T, intr, bone, depth, depth_search_mm=16.0).visible
+
+
 def test_label_frame_bits_round_trip_through_a_16_bit_png(tmp_path):
     from PIL import Image
 

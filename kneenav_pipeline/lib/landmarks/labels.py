@@ -36,6 +36,7 @@ class LabelParams:
     line_step_mm: float = 1.0
     pose: str = "auto"         # "marker" | "simulator" | "auto" (marker, else the simulator's pose)
     max_pose_offset_mm: float = 10.0   # a marker pose farther than this from the measured depth labels nothing
+    depth_search_mm: float = 6.0       # a marker-posed landmark's depth test looks this far around its projection
 
 
 def geometry_columns(view: LandmarkView, prefix: str = "") -> dict:
@@ -73,14 +74,17 @@ def posed_point(landmark: Landmark, T_cam_model: np.ndarray) -> np.ndarray:
 
 def label_frame(landmarks: list[Landmark], paths: dict[str, np.ndarray], poses: dict[str, np.ndarray],
                 bone_labels: np.ndarray | None, depth_mm: np.ndarray | None, intr: Intrinsics,
-                params: LabelParams, raycasters: dict | None = None, depth_offsets_mm: dict | None = None
-                ) -> tuple[np.ndarray, list[tuple[Landmark, LandmarkView | None]]]:
+                params: LabelParams, raycasters: dict | None = None, depth_offsets_mm: dict | None = None,
+                depth_search_mm: dict | None = None) -> tuple[np.ndarray, list[tuple[Landmark, LandmarkView | None]]]:
     """(uint16 bitmask (H,W), [(landmark, view or None when its bone has no pose)]) of one frame.
 
     ``poses``: {bone: T_cam_model}; ``bone_labels``: (H,W) 0/1/2 label image (None: no label test);
     ``raycasters``: {bone: its mesh's raycaster} for the self-occlusion test, and
     ``depth_offsets_mm`` {bone: the pose's depth offset} (:func:`pose_depth_offsets`) for the
-    depth test, of :func:`.projection.project_landmark` (None: the depth test against the raw pose).
+    depth test, of :func:`.projection.project_landmark` (None: the depth test against the raw pose);
+    ``depth_search_mm``: {bone: the depth test's search radius, mm} for bones whose pose is off in
+    the image plane (a marker's; ``params.depth_search_mm``); other bones (None: all) are tested at
+    the projected pixel only.
     """
     shape = (intr.height, intr.width)
     bits = np.zeros(shape, np.uint16)
@@ -93,7 +97,8 @@ def label_frame(landmarks: list[Landmark], paths: dict[str, np.ndarray], poses: 
         bone_mask = None if bone_labels is None else bone_labels == BONE_LABEL[lm.bone]
         view = project_landmark(paths[lm.key], lm.kind, T, intr, bone_mask, depth_mm, params.depth_tol_mm,
                                 raycaster=(raycasters or {}).get(lm.bone),
-                                depth_offset_mm=(depth_offsets_mm or {}).get(lm.bone, 0.0))
+                                depth_offset_mm=(depth_offsets_mm or {}).get(lm.bone, 0.0),
+                                depth_search_mm=(depth_search_mm or {}).get(lm.bone, 0.0))
         m = rasterize(view, shape, band_width_px=params.band_width_px, disc_radius_px=params.disc_radius_px,
                       clip_mask=bone_mask)
         bits[m] |= np.uint16(1 << k)

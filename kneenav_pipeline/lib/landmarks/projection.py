@@ -16,6 +16,13 @@ the measured depth minus the posed mesh's; the labels reject a marker pose whose
 pose the labels are posed with is weakest along the camera's axis (a 20 mm marker at 25-60 cm;
 on a demo root, 2026-12-21, its error at the model origin was -32 to +78 mm in z), so a 5 mm test
 against the raw pose hid two thirds of the femoral landmarks the simulator saw on visible bone.
+
+The pose is off in the image plane too, so the depth test may look around the projection
+(``depth_search_mm``: a radius on the bone at the sample's depth, :func:`nearest_depth_residual_mm`)
+and take the best agreeing depth there. On a demo root's subjects s03-s05 under marker poses
+(2026-12-22, femoral landmark-frames against the simulator's truth: true positives / false
+negatives / false positives), a radius of 0, 3, 6 and 9 mm gave 70/42/7, 80/32/12, 85/27/12 and
+85/27/14; the labels use 6 mm (``landmarks.depth_search_mm``).
 """
 
 from __future__ import annotations
@@ -64,6 +71,27 @@ SELF_OCCLUSION_TOL_MM = 2.0     # a sample this far behind the mesh's first hit 
 OFFSET_PIXELS = 400             # bone pixels (a regular subsample) that measure the pose's depth offset
 MIN_OFFSET_PIXELS = 20          # fewer with both depths: no offset is taken out
 MAX_OFFSET_MM = 100.0           # larger depth differences are not the pose's (a hole, tissue, another object)
+SEARCH_STEPS = 5                # the depth search's grid: this many offsets a side over [-r, r]
+
+
+def nearest_depth_residual_mm(depth_mm, uv_px: np.ndarray, expected_mm: np.ndarray, radius_px: np.ndarray
+                              ) -> np.ndarray:
+    """(n,) the smallest |measured - expected| depth (mm) over a square grid of
+    :data:`SEARCH_STEPS` x :data:`SEARCH_STEPS` pixel offsets within ``radius_px`` (n,) of each
+    pixel ``uv_px`` (n,2); ``radius_px`` 0 reads the pixel itself. Measured depths are
+    :func:`..depth_reads.depth_at`'s; NaN where none of the grid has a depth."""
+    uv = np.asarray(uv_px, float).reshape(-1, 2)
+    n = len(uv)
+    steps = np.linspace(-1.0, 1.0, SEARCH_STEPS)
+    grid = np.stack(np.meshgrid(steps, steps), -1).reshape(-1, 2)                     # (k,2) in [-1,1]
+    r = np.broadcast_to(np.asarray(radius_px, float), (n,))
+    probes = uv[:, None, :] + grid[None] * r[:, None, None]                           # (n,k,2)
+    measured = depth_at(depth_mm, probes.reshape(-1, 2)).reshape(n, -1)
+    residual = np.abs(measured - np.asarray(expected_mm, float)[:, None])
+    out = np.full(n, np.nan)
+    has = np.isfinite(residual).any(1)
+    out[has] = np.nanmin(residual[has], 1)
+    return out
 
 
 def pose_depth_offset_mm(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bone_mask: np.ndarray,
@@ -85,14 +113,17 @@ def pose_depth_offset_mm(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, b
 
 def project_landmark(path_model_mm: np.ndarray, kind: str, T_cam_model: np.ndarray, intr: Intrinsics,
                      bone_mask: np.ndarray | None, depth_mm: np.ndarray | None,
-                     depth_tol_mm: float = 5.0, raycaster=None, depth_offset_mm: float = 0.0) -> LandmarkView:
+                     depth_tol_mm: float = 5.0, raycaster=None, depth_offset_mm: float = 0.0,
+                     depth_search_mm: float = 0.0) -> LandmarkView:
     """Pose and project a landmark's surface samples and test each for visibility.
 
     ``bone_mask``: (H,W) bool of the landmark's bone, or None to skip the label test;
     ``depth_mm``: (H,W) depth aligned to the color image (0 = none; or what ``depth_reads.depth_at``
     reads, such as ``AlignedDepthOnDemand``), or None to skip the depth test; ``raycaster``: the
     bone mesh's (:func:`..registration.model.mesh_raycaster`) for the self-occlusion test, or None;
-    ``depth_offset_mm``: the pose's depth offset the depth test takes out (NaN: none).
+    ``depth_offset_mm``: the pose's depth offset the depth test takes out (NaN: none);
+    ``depth_search_mm``: the depth test's search radius around the projection (mm on the bone,
+    ``fx * depth_search_mm / z`` px at the sample's depth; 0 = the projected pixel only).
     """
     p = np.asarray(path_model_mm, float) @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
     z = p[:, 2]
@@ -111,8 +142,9 @@ def project_landmark(path_model_mm: np.ndarray, kind: str, T_cam_model: np.ndarr
         seen[seen] = first >= z[seen] - SELF_OCCLUSION_TOL_MM                # NaN (a miss) fails
     offset = float(depth_offset_mm) if np.isfinite(depth_offset_mm) else 0.0
     if depth_mm is not None and seen.any():
-        measured = depth_at(depth_mm, uv[seen])
-        seen[seen] = np.abs(measured - z[seen] - offset) <= depth_tol_mm    # NaN (no depth) fails
+        radius_px = intr.fx * max(float(depth_search_mm), 0.0) / z[seen]
+        residual = nearest_depth_residual_mm(depth_mm, uv[seen], z[seen] + offset, radius_px)
+        seen[seen] = residual <= depth_tol_mm                                # NaN (no depth) fails
     return LandmarkView(kind, uv, z, seen)
 
 

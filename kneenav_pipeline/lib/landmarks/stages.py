@@ -90,7 +90,10 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
                 rejected[b] = (f"the marker pose disagrees with the measured depth by {offsets[b]:.0f} mm" if
                                np.isfinite(offsets[b]) else "the marker pose does not cover the labelled bone")
                 del poses[b], source[b]
-        bits, views = label_frame(landmarks, paths, poses, labels, depth_mm, intr, params, raycasters, offsets)
+        # only a marker's pose is off in the image plane: the simulator's is searched nowhere
+        search = {b: params.depth_search_mm for b, src in source.items() if src == "marker"}
+        bits, views = label_frame(landmarks, paths, poses, labels, depth_mm, intr, params, raycasters, offsets,
+                                  search)
         name = f"{i:06d}.png"
         write_mask_png(gen.dir / name, bits)
         truth_views = {}
