@@ -5,6 +5,7 @@
 method: heatmap
 heatmap:
   epochs: 30
+  max_steps: null        # at most this many optimizer steps (epochs cut to fit); null: every epoch
   learning_rate: 1.0e-3
   dropout: 0.3
   decoder_filters: 32

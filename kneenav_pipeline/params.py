@@ -217,6 +217,8 @@ class LandmarkSearchSpace(SearchSpace):
 class HeatmapParams(StageParams):
     """The heatmap method: one network for the knee, a channel per landmark end, on the knee's crop."""
     epochs: int = Field(30, ge=1)
+    max_steps: int | None = Field(None, ge=1, description="at most this many optimizer steps (fewer epochs when "
+                                                          "there are many training frames); None: the epochs")
     learning_rate: float = Field(1e-3, gt=0)
     dropout: float = Field(0.3, ge=0, lt=1)
     decoder_filters: Literal[16, 32] = 32

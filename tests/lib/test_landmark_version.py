@@ -58,3 +58,20 @@ def test_rater_spread_by_hand():
     picks = np.array([[1, 0.0, 0, 0], [2, 2.0, 0, 0], [3, 0.0, 0, 0]])
     np.testing.assert_allclose(rater_spread_mm(picks), [1.0, 2.0, 1.0])
     assert rater_spread_mm(np.array([[1, 0.0, 0, 0], [1, 1.0, 0, 0]])).size == 0
+
+
+def test_the_heatmap_step_budget_cuts_the_epochs(ci_cohort_materialized, tmp_path):
+    """``heatmap.max_steps`` bounds the optimizer steps: 3 epochs asked, a budget of one step's
+    worth of epochs (fewer steps than one epoch has) trains one epoch, and the log says so."""
+    import json
+
+    layout = DataLayout(ci_cohort_materialized)
+    p = stage_params("landmarks", "ci")
+    p = p.model_copy(update={"heatmap": p.heatmap.model_copy(update={"epochs": 3, "max_steps": 1})})
+    said = []
+    trained = train_landmark_version(layout, training_sessions(layout, "landmark_labels"), p, method="heatmap",
+                                     models_dir=tmp_path, log=said.append)
+    (net,) = trained.index["networks"].values()
+    history = json.loads((trained.folder / net["folder"] / "checkpoint.json").read_text())["metrics"]["history"]
+    assert [h["epoch"] for h in history] == [1]
+    assert any("1 epochs" in m for m in said)

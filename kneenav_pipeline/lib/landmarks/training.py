@@ -76,11 +76,13 @@ def train_landmark_models(samples: dict[str, list], cfg, out_dir: Path, *, min_v
 def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str, list[int]]],
                          positives: dict[str, int], cfg, out_dir: Path, *, min_visible_frames: int,
                          kinds: dict[str, str], vgg11_weights: str | None = None, init_weights: str | None = None,
-                         device: str = "auto", log=print, extra: dict | None = None) -> dict:
+                         device: str = "auto", log=print, extra: dict | None = None,
+                         max_steps: int | None = None) -> dict:
     """One heatmap network per entry of ``samples`` (``{"knee": [...]}``; their ``points`` per
     channel), ``channels[name]`` {key: its channels}, ``positives[key]``: training frames where the landmark
     is labelled (fewer than ``min_visible_frames``: left out, recorded); ``init_weights``: a UNet11
-    ``model.pt`` to start from (the bone segmentation model). Written like
+    ``model.pt`` to start from (the bone segmentation model); ``max_steps``: at most this many
+    optimizer steps (``cfg.epochs`` cut to fit; None: all of them). Written like
     :func:`train_landmark_models` (a hidden folder renamed when complete); returns the index, whose
     ``networks[name]["channels"]`` maps each landmark to its output channels."""
     from ..segmentation.train import fingerprint, save_checkpoint, train_model
@@ -103,8 +105,12 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
             train = [replace(x, points=tuple(x.points[c] for c in old),
                              unknown=tuple(k for k, c in enumerate(old) if c in x.unknown)) for x in train]
             net_cfg = replace(cfg, head="heatmap", num_classes=len(old))
+            if max_steps is not None:
+                # a fixed budget: more training frames buy variety, not time
+                steps_per_epoch = -(-len(train) // cfg.batch_size)
+                net_cfg = replace(net_cfg, epochs=max(1, min(cfg.epochs, max_steps // steps_per_epoch)))
             log(f"{name}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
-                f"({len(old)} channels)")
+                f"({len(old)} channels, {net_cfg.epochs} epochs)")
             res = train_model(train, net_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,
                               log=lambda m: log(f"{name}: {m}") if "step" not in m else None)
             fp = fingerprint(train)
