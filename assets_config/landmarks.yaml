@@ -23,6 +23,13 @@ heatmap:
   # s01+s02, unseen s03, median of the per-landmark DL medians at 640x360, every frame answered):
   # 10.8 px shared, 6.3 px with presence maps and the pose-checked labels
   presence_maps: true
+  # a line landmark as one channel whose target is its visible segment, read by a line fit weighted by
+  # the map (true), or a channel per end (false). On a demo root (2026-12-22, train s01+s02, 60 epochs,
+  # every frame answered) the fit did worse on the unseen s03 at 640x360: Whiteside's line 6.60 px /
+  # 18.7 deg -> 14.89 px / 79.2 deg, the A-P axis 5.95 px / 76.5 deg -> 8.59 px / 50.2 deg, the knee
+  # centre 4.04 -> 6.27 px. The labels' visible segments are 3-10 px long in the 96x128 input, about the
+  # band's width: the map holds no axis to fit
+  line_fit: false
   # turn each frame knee-up (tibia-to-femur direction at the top) before the crop: on the same root
   # it helped the knee centre (5.1 -> 3.1 px) and hurt the A-P axis (3.8 -> 9.2 px); pooled 9.2 -> 10.4
   upright: false

@@ -241,6 +241,9 @@ class HeatmapParams(StageParams):
                                              "at the top; lib/segmentation/roi.py upright_affine)")
     presence_maps: bool = Field(True, description="read each landmark's presence from maps of its own, so that its "
                                                   "training does not flatten the location maps (heatmaps.py)")
+    line_fit: bool = Field(False, description="a line landmark is one channel whose target is its visible segment, "
+                                              "read by a line fit weighted by the map; false: a channel per end "
+                                              "read by its soft-argmax")
 
 
 class FusionParams(StageParams):

@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from kneenav_pipeline.lib.landmarks.heatmap import bone_box, locate_points, network_views
-from kneenav_pipeline.lib.segmentation.heatmaps import (gaussian_maps, heatmap_loss, peak_points, point_targets,
-                                                         presence_logits, soft_argmax, split_logits)
+from kneenav_pipeline.lib.segmentation.heatmaps import (gaussian_maps, heatmap_loss, keypoint_pairs, line_ends,
+                                                         peak_points, point_targets, presence_logits, segment_maps,
+                                                         soft_argmax, spatial_variance, split_logits)
 
 
 def test_targets_are_the_points_inside_the_grid():
@@ -108,8 +109,8 @@ def test_points_are_mapped_back_into_the_box():
     img = np.zeros((100, 200, 3), np.uint8)
     (uv, presence, spread), (uv_whole, _, spread_whole) = locate_points(CentreNet(), CentreCfg(), [img, img],
                                                                         [(40, 20, 120, 60), None])
-    assert np.allclose(uv[0], [79.5, 39.5], atol=1e-4) and presence[0] > 0.9
-    assert np.allclose(uv_whole[0], [99.5, 49.5], atol=1e-4)
+    assert uv.shape == (1, 2, 2) and np.allclose(uv[0], [79.5, 39.5], atol=1e-4) and presence[0] > 0.9
+    assert np.allclose(uv_whole[0], [99.5, 49.5], atol=1e-4)          # a point's two ends are the point
     # a 2x2 peak: each axis's variance 0.25 input px^2; frame px per input px 80/64, 40/32 and 200/64, 100/32
     assert np.isclose(spread[0], np.hypot(0.5 * 80 / 64, 0.5 * 40 / 32), atol=1e-3)
     assert np.isclose(spread_whole[0], np.hypot(0.5 * 200 / 64, 0.5 * 100 / 32), atol=1e-3)
@@ -163,7 +164,7 @@ def test_a_heatmap_network_learns_to_find_a_point(tmp_path):
     rgbs = [cv2.imread(str(paths[0]))[..., ::-1].copy() for paths, _, _ in made[32:]]
     boxes = [bone_box(bone, cfg.input_size, cfg.roi()) for _, _, bone in made[32:]]
     found = locate_points(model, cfg, rgbs, boxes)
-    errors = [np.hypot(uv[0, 0] - u, uv[0, 1] - v) for (uv, _, _), (_, (u, v), _) in zip(found, made[32:])]
+    errors = [np.hypot(uv[0, 0, 0] - u, uv[0, 0, 1] - v) for (uv, _, _), (_, (u, v), _) in zip(found, made[32:])]
     assert np.median(errors) < 3.0, errors
     assert np.median([p[0] for _, p, _ in found]) > 0.5
 
@@ -179,7 +180,7 @@ def test_test_time_crops_average_the_crops_and_add_their_disagreement_to_the_spr
     boxes = [jittered_box(box, j, img.shape[:2]) for j in CROP_JITTER[:3]]
     assert boxes == [(100, 50, 228, 114), (108, 50, 236, 114), (92, 50, 220, 114)]
     centres = np.array([[(b[0] + b[2]) / 2 - 0.5, (b[1] + b[3]) / 2 - 0.5] for b in boxes])
-    np.testing.assert_allclose(three[0][0], centres.mean(axis=0), atol=1e-3)
+    np.testing.assert_allclose(three[0][0], [centres.mean(axis=0)] * 2, atol=1e-3)
     between = ((centres - centres.mean(axis=0)) ** 2).sum(-1).mean()    # (0 + 64 + 64) / 3 px^2
     assert three[2][0] == pytest.approx(np.sqrt(one[2][0] ** 2 + between), abs=1e-3)
     # a box at the image's edge stays inside it
@@ -193,3 +194,81 @@ def test_the_peak_reading_takes_the_mode_where_the_mean_falls_between_two_bumps(
     np.testing.assert_allclose(peak_points(prob)[0, 0].numpy(), [61 / 6, 5.0], atol=1e-5)
     uv, _ = soft_argmax(torch.log(prob.clamp(min=1e-30)))
     np.testing.assert_allclose(uv[0, 0].numpy(), [18.1, 11.0], atol=1e-3)      # between the bumps
+
+
+# ------------------------------------------------------------------ line channels
+def test_line_channels_take_two_keypoints_and_their_target_is_the_segment():
+    """Channels 0 (point), 1 (line), 2 (point) read keypoints 0, 1-2, 3. The segment's map is a
+    band: flat along the segment, Gaussian across it, its mean the segment's midpoint; a point's
+    map is the point's Gaussian."""
+    assert keypoint_pairs(3, (1,)) == ([0, 1, 3], [0, 2, 3]) and keypoint_pairs(2) == ([0, 1], [0, 1])
+    a, b = torch.tensor([[[6.0, 10.0]]]), torch.tensor([[[26.0, 10.0]]])
+    band = segment_maps(a, b, (20, 40), 1.5)
+    assert torch.isclose(band.sum(), torch.tensor(1.0))
+    assert torch.isclose(band[0, 0, 10, 8], band[0, 0, 10, 20]) and band[0, 0, 12, 20] < 0.5 * band[0, 0, 10, 20]
+    uv, _ = soft_argmax(torch.log(band + 1e-12))
+    np.testing.assert_allclose(uv[0, 0].numpy(), [16.0, 10.0], atol=1e-3)
+    assert torch.allclose(segment_maps(a, a, (20, 40), 1.5), gaussian_maps(a, (20, 40), 1.5))
+
+
+def test_the_line_loss_wants_the_line_not_its_visible_ends():
+    """A map on the whole line scores lower against a target whose visible segment is its left
+    half than a map turned 20 deg; both ends of a line must be visible for the channel to be."""
+    full = segment_maps(torch.tensor([[[6.0, 10.0]]]), torch.tensor([[[34.0, 10.0]]]), (20, 40), 1.5)
+    turned = segment_maps(torch.tensor([[[6.0, 5.0]]]), torch.tensor([[[34.0, 15.0]]]), (20, 40), 1.5)
+    half = torch.tensor([[[6.0, 10.0, 1.0], [20.0, 10.0, 1.0]]])
+    on, off = torch.log(full + 1e-9), torch.log(turned + 1e-9)
+    assert heatmap_loss(on, half, 1.5, line_channels=(0,)) < heatmap_loss(off, half, 1.5, line_channels=(0,))
+    one_end = torch.tensor([[[6.0, 10.0, 1.0], [0.0, 0.0, 0.0]]])
+    presence = torch.zeros(1, 1, 20, 40, requires_grad=True)
+    heatmap_loss(torch.cat([on, presence], 1), one_end, 1.5, presence_maps=True, line_channels=(0,)).backward()
+    assert presence.grad.sum() > 0                              # a "not visible" target lowers presence
+
+
+def test_line_ends_by_hand():
+    """A uniform segment 20 px long has variance 20^2 / 12 along it: the fit's ends lie 10 px
+    either side of its mean, ordered top first; the spread is the root of the minor variance."""
+    cov = np.array([[[400 / 12, 0.0], [0.0, 0.25]], [[0.0, 0.0], [0.0, 0.0]]])
+    c45 = 0.5 * np.array([[1.0, 1.0], [1.0, 1.0]]) * (400 / 12)
+    ends, spread = line_ends(np.array([[50.0, 20.0], [5.0, 5.0]]), cov)
+    np.testing.assert_allclose(ends[0], [[40.0, 20.0], [60.0, 20.0]], atol=1e-9)
+    np.testing.assert_allclose(ends[1], [[5.0, 5.0], [5.0, 5.0]], atol=1e-9)
+    np.testing.assert_allclose(spread, [0.5, 0.0], atol=1e-9)
+    (e45,), _ = line_ends(np.array([[0.0, 0.0]]), c45[None])
+    np.testing.assert_allclose(e45, [[-10 / np.sqrt(2)] * 2, [10 / np.sqrt(2)] * 2], atol=1e-9)
+    # the map's covariance: a diagonal band's u and v co-vary
+    diag = segment_maps(torch.tensor([[[4.0, 4.0]]]), torch.tensor([[[24.0, 24.0]]]), (30, 30), 1.0)
+    uv, prob = soft_argmax(torch.log(diag + 1e-12))
+    var_u, var_v, cov_uv = (float(x) for x in spatial_variance(uv, prob))
+    assert cov_uv > 0.9 * var_u and var_u == pytest.approx(var_v, rel=1e-4)
+
+
+class BandNet(torch.nn.Module):
+    """A heatmap network whose one channel is a horizontal band across the middle half of its input."""
+    head = "heatmap"
+
+    def __init__(self):
+        super().__init__()
+        self.p = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, x):
+        n, _, h, w = x.shape
+        out = torch.full((n, 1, h, w), -50.0)
+        out[:, :, h // 2 - 1:h // 2 + 1, w // 4:3 * w // 4] = 10.0
+        return out
+
+
+class BandCfg:
+    input_size = (32, 64)
+    line_channels = (0,)
+
+
+def test_a_line_channel_is_read_by_its_line_fit_in_frame_px():
+    """The band spans input columns 16-47 (32 px: variance (32^2 - 1) / 12): the fit's ends
+    lie sqrt(3 var) either side of its centre, scaled into the box (2 frame px per input px)."""
+    img = np.zeros((100, 200, 3), np.uint8)
+    ((ends, presence, spread),) = locate_points(BandNet(), BandCfg(), [img], [(20, 10, 148, 74)])
+    half = np.sqrt(3 * (32 ** 2 - 1) / 12) * 2.0
+    centre = np.array([20 + (31.5 + 0.5) * 2 - 0.5, 10 + (15.5 + 0.5) * 2 - 0.5])
+    np.testing.assert_allclose(ends[0], [centre - [half, 0], centre + [half, 0]], atol=1e-3)
+    assert spread[0] == pytest.approx(0.5 * 2.0, abs=1e-3) and presence[0] > 0.9

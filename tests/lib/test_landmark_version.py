@@ -60,18 +60,30 @@ def test_rater_spread_by_hand():
     assert rater_spread_mm(np.array([[1, 0.0, 0, 0], [1, 1.0, 0, 0]])).size == 0
 
 
-def test_the_heatmap_step_budget_cuts_the_epochs(ci_cohort_materialized, tmp_path):
+def test_the_heatmap_step_budget_cuts_the_epochs_and_line_channels_train_and_locate(ci_cohort_materialized, tmp_path):
     """``heatmap.max_steps`` bounds the optimizer steps: 3 epochs asked, a budget of one step's
-    worth of epochs (fewer steps than one epoch has) trains one epoch, and the log says so."""
+    worth of epochs (fewer steps than one epoch has) trains one epoch, and the log says so. With
+    ``line_fit`` each line is one channel of two keypoints, and it locates as two ends."""
     import json
 
     layout = DataLayout(ci_cohort_materialized)
     p = stage_params("landmarks", "ci")
-    p = p.model_copy(update={"heatmap": p.heatmap.model_copy(update={"epochs": 3, "max_steps": 1})})
+    p = p.model_copy(update={"heatmap": p.heatmap.model_copy(update={"epochs": 3, "max_steps": 1, "line_fit": True})})
     said = []
     trained = train_landmark_version(layout, training_sessions(layout, "landmark_labels"), p, method="heatmap",
                                      models_dir=tmp_path, log=said.append)
     (net,) = trained.index["networks"].values()
-    history = json.loads((trained.folder / net["folder"] / "checkpoint.json").read_text())["metrics"]["history"]
-    assert [h["epoch"] for h in history] == [1]
+    checkpoint = json.loads((trained.folder / net["folder"] / "checkpoint.json").read_text())
+    assert [h["epoch"] for h in checkpoint["metrics"]["history"]] == [1]
     assert any("1 epochs" in m for m in said)
+    lines = [k for k, m in trained.index["models"].items() if m["kind"] == "line"]
+    assert lines and all(len(trained.index["models"][k]["channels"]) == 1 for k in trained.index["models"])
+    assert sorted(checkpoint["config"]["line_channels"]) == sorted(trained.index["models"][k]["channels"][0] for k in lines)
+    models = load_landmark_models(trained.folder, "cpu", min_presence=1e-6)
+    inpainted = pd.read_parquet(layout.table_path("inpainted_frames", "s03"))
+    masks = pd.read_parquet(layout.table_path("bone_masks", "s03"))
+    image = read_rgb(layout.asset_dir("inpainted_frames", "s03") / inpainted["path"].iloc[0])
+    mask = read_mask_png(layout.asset_dir("bone_masks", "s03") / masks["mask_path"].iloc[0])
+    (guess,) = models.locate([image], [mask])
+    for k in lines:
+        assert guess[k].points_px.shape == (2, 2) and np.isfinite(guess[k].points_px).all()

@@ -82,11 +82,14 @@ def network_views(images: list[np.ndarray], masks: list, *, upright: bool = Fals
 
 def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = None, *, device=None,
                   batch_size: int = 8, crops: int = 1, reading: str = "mean") -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per RGB frame ((C,2) ``u, v`` px of the frame, (C,) presence probabilities in [0, 1], (C,)
-    spreads in px of the frame): the network on the frame's box (``x0, y0, x1, y1`` px, or None:
-    the whole frame), with ``crops`` test-time crops (module docstring; 1: the box alone);
-    ``reading``: ``mean`` (the soft-argmax) or ``peak`` (the map's mode refined in a 7x7 window,
-    :func:`..segmentation.heatmaps.peak_points`)."""
+    """Per RGB frame ((C,2,2) ends ``u, v`` px of the frame, (C,) presence probabilities in [0, 1],
+    (C,) spreads in px of the frame): the network on the frame's box (``x0, y0, x1, y1`` px, or
+    None: the whole frame), with ``crops`` test-time crops (module docstring; 1: the box alone).
+    A point channel's two ends are its point, read by ``reading``: ``mean`` (the soft-argmax) or
+    ``peak`` (the map's mode refined in a 7x7 window, :func:`..segmentation.heatmaps.peak_points`),
+    its spread the map's (root of the summed variances); a line channel (``cfg.line_channels``)
+    is the map-weighted line fit of :func:`..segmentation.heatmaps.line_ends`, its spread the
+    map's across the line."""
     if crops > 1:
         jitters = CROP_JITTER[:crops]
         boxes = boxes if boxes is not None else [None] * len(images)
@@ -96,18 +99,25 @@ def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = Non
                                 batch_size=batch_size, reading=reading)
         out = []
         for k in range(len(images)):
-            uv, presence, spread = (np.stack(x) for x in zip(*answers[k * len(jitters):(k + 1) * len(jitters)]))
-            between = ((uv - uv.mean(axis=0)) ** 2).sum(-1).mean(axis=0)       # (C,) px^2
-            out.append((uv.mean(axis=0), presence.mean(axis=0), np.sqrt((spread ** 2).mean(axis=0) + between)))
+            ends, presence, spread = (np.stack(x) for x in zip(*answers[k * len(jitters):(k + 1) * len(jitters)]))
+            # a line's ends in the first crop's order (the fit's direction has no sign)
+            flipped = np.linalg.norm(ends[:, :, ::-1] - ends[:1], axis=-1).sum(-1) < \
+                np.linalg.norm(ends - ends[:1], axis=-1).sum(-1)
+            ends[flipped] = ends[flipped][:, ::-1]
+            between = ((ends - ends.mean(axis=0)) ** 2).sum(-1).mean(axis=(0, 2))       # (C,) px^2
+            out.append((ends.mean(axis=0), presence.mean(axis=0), np.sqrt((spread ** 2).mean(axis=0) + between)))
         return out
     import torch
 
-    from ..segmentation.heatmaps import peak_points, soft_argmax, spatial_variance, split_logits
+    from ..segmentation.heatmaps import line_ends, peak_points, soft_argmax, spatial_variance, split_logits
     from ..segmentation.model import to_tensor
 
+    if reading not in ("mean", "peak"):
+        raise ValueError(f"heatmap reading must be mean or peak, got {reading!r}")
     dev = device or next(model.parameters()).device
     model.eval()
     h, w = cfg.input_size
+    lines = list(getattr(cfg, "line_channels", ()))
     boxes = boxes if boxes is not None else [None] * len(images)
     boxes = [b or (0, 0, im.shape[1], im.shape[0]) for im, b in zip(images, boxes)]
     out = []
@@ -117,17 +127,19 @@ def locate_points(model, cfg, images: list[np.ndarray], boxes: list | None = Non
             logits, presence_t = split_logits(model(torch.stack([to_tensor(c, (h, w)) for c in chunk]).to(dev)),
                                               getattr(cfg, "presence_maps", False))
             uv_t, prob = soft_argmax(logits)
-            var_u, var_v = (x.cpu().numpy().astype(float) for x in spatial_variance(uv_t, prob))
-            if reading == "peak":
-                uv_t = peak_points(prob)
-            elif reading != "mean":
-                raise ValueError(f"heatmap reading must be mean or peak, got {reading!r}")
-            uv = uv_t.cpu().numpy().astype(float)
+            var_u, var_v, cov_uv = (x.cpu().numpy().astype(float) for x in spatial_variance(uv_t, prob))
+            mean_uv = uv_t.cpu().numpy().astype(float)
+            uv = peak_points(prob).cpu().numpy().astype(float) if reading == "peak" else mean_uv
             presence = torch.sigmoid(presence_t).cpu().numpy().astype(float)
             for k, (x0, y0, x1, y1) in enumerate(boxes[i:i + batch_size]):
                 sx, sy = (x1 - x0) / w, (y1 - y0) / h        # frame px per input px
-                frame_uv = np.empty_like(uv[k])
-                frame_uv[:, 0] = x0 + (uv[k][:, 0] + 0.5) * sx - 0.5
-                frame_uv[:, 1] = y0 + (uv[k][:, 1] + 0.5) * sy - 0.5
-                out.append((frame_uv, presence[k], np.sqrt(var_u[k] * sx ** 2 + var_v[k] * sy ** 2)))
+                to_frame = lambda p: np.stack([x0 + (p[..., 0] + 0.5) * sx - 0.5,  # noqa: E731
+                                               y0 + (p[..., 1] + 0.5) * sy - 0.5], -1)
+                ends = np.repeat(to_frame(uv[k])[:, None], 2, axis=1)                  # (C,2,2)
+                spread = np.sqrt(var_u[k] * sx ** 2 + var_v[k] * sy ** 2)
+                if lines:
+                    cov = np.stack([np.stack([var_u[k] * sx * sx, cov_uv[k] * sx * sy], -1),
+                                    np.stack([cov_uv[k] * sx * sy, var_v[k] * sy * sy], -1)], -2)[lines]
+                    ends[lines], spread[lines] = line_ends(to_frame(mean_uv[k][lines]), cov)
+                out.append((ends, presence[k], spread))
     return out

@@ -82,16 +82,20 @@ class LandmarkModels:
                 seen, seen_masks, back, px_per = network_views(images, masks, upright=cfg.upright,
                                                                frame_size=tuple(size) if size else None)
                 boxes = [bone_box(m, cfg.input_size, cfg.roi()) for m in seen_masks]
-                for k, (uv, presence, spread) in enumerate(locate_points(model, cfg, seen, boxes,
-                                                                        batch_size=batch_size,
-                                                                        crops=self.test_time_crops,
-                                                                        reading=self.reading)):
+                for k, (ends, presence, spread) in enumerate(locate_points(model, cfg, seen, boxes,
+                                                                          batch_size=batch_size,
+                                                                          crops=self.test_time_crops,
+                                                                          reading=self.reading)):
                     for key, chans in channels.items():
                         conf = float(presence[chans].min())
                         if conf < self.min_presence:
                             out[k][key] = LandmarkGuess(self.kinds[key], None, float("nan"))
                             continue
-                        pts = apply_affine(back[k], uv[chans])
+                        # a point: its channel's point; a line: its channel's fit, or (the first
+                        # design) the points of its two end channels
+                        uv = ends[chans[0]][:1] if self.kinds[key] == "point" else (
+                            ends[chans[0]] if len(chans) == 1 else ends[chans, 0])
+                        pts = apply_affine(back[k], uv)
                         if flip[k]:
                             pts[:, 0] = images[k].shape[1] - 1 - pts[:, 0]
                         out[k][key] = LandmarkGuess(self.kinds[key], pts, conf, float(spread[chans].max()) * px_per[k])

@@ -77,12 +77,14 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
                          positives: dict[str, int], cfg, out_dir: Path, *, min_visible_frames: int,
                          kinds: dict[str, str], vgg11_weights: str | None = None, init_weights: str | None = None,
                          device: str = "auto", log=print, extra: dict | None = None,
-                         max_steps: int | None = None) -> dict:
+                         max_steps: int | None = None, line_fit: bool = False) -> dict:
     """One heatmap network per entry of ``samples`` (``{"knee": [...]}``; their ``points`` per
     channel), ``channels[name]`` {key: its channels}, ``positives[key]``: training frames where the landmark
     is labelled (fewer than ``min_visible_frames``: left out, recorded); ``init_weights``: a UNet11
     ``model.pt`` to start from (the bone segmentation model); ``max_steps``: at most this many
-    optimizer steps (``cfg.epochs`` cut to fit; None: all of them). Written like
+    optimizer steps (``cfg.epochs`` cut to fit; None: all of them); ``line_fit``: a line landmark
+    (two keypoints in ``channels``) is one output channel whose target is its segment
+    (:mod:`..segmentation.heatmaps`, ``line_channels``), else a channel per end. Written like
     :func:`train_landmark_models` (a hidden folder renamed when complete); returns the index, whose
     ``networks[name]["channels"]`` maps each landmark to its output channels."""
     from ..segmentation.train import fingerprint, save_checkpoint, train_model
@@ -91,26 +93,30 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
              **(extra or {})}
     with built_dir(out_dir) as work:
         for name, train in samples.items():
-            kept, old = {}, []
+            kept, old, lines, outputs = {}, [], [], 0
             for key, chans in channels[name].items():
                 if positives.get(key, 0) < min_visible_frames:
                     index["skipped"][key] = (f"visible in {positives.get(key, 0)} training frames, fewer than "
                                              f"{min_visible_frames}")
                     log(f"{key}: no channel ({index['skipped'][key]})")
                     continue
-                kept[key] = list(range(len(old), len(old) + len(chans)))
+                width = 1 if line_fit else len(chans)        # output channels; ``chans`` are keypoints
+                if line_fit and len(chans) == 2:
+                    lines.append(outputs)
+                kept[key] = list(range(outputs, outputs + width))
+                outputs += width
                 old += chans
             if not kept or not train:
                 continue
             train = [replace(x, points=tuple(x.points[c] for c in old),
                              unknown=tuple(k for k, c in enumerate(old) if c in x.unknown)) for x in train]
-            net_cfg = replace(cfg, head="heatmap", num_classes=len(old))
+            net_cfg = replace(cfg, head="heatmap", num_classes=outputs, line_channels=tuple(lines))
             if max_steps is not None:
                 # a fixed budget: more training frames buy variety, not time
                 steps_per_epoch = -(-len(train) // cfg.batch_size)
                 net_cfg = replace(net_cfg, epochs=max(1, min(cfg.epochs, max_steps // steps_per_epoch)))
             log(f"{name}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
-                f"({len(old)} channels, {net_cfg.epochs} epochs)")
+                f"({outputs} channels, {len(lines)} of them lines, {net_cfg.epochs} epochs)")
             res = train_model(train, net_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,
                               log=lambda m: log(f"{name}: {m}") if "step" not in m else None)
             fp = fingerprint(train)

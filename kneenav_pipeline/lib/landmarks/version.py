@@ -98,7 +98,7 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
                                      kinds=kinds, vgg11_weights=vgg11_weights, init_weights=init, device=device,
                                      log=log, extra={**extra, "canonical_side": "right", "init_weights": init,
                                                      "frame_size": training_frame_size(samples["knee"])},
-                                     max_steps=h.max_steps)
+                                     max_steps=h.max_steps, line_fit=h.line_fit)
         frames_of = {k: len(samples["knee"]) for k in kinds}
     elif method == "binary":
         if p.search_landmark not in kinds:

@@ -31,6 +31,8 @@ class TrainConfig:
     upright: bool = False                        # heatmap head: each frame turned knee-up first (roi.upright_affine)
     presence_maps: bool = False                  # heatmap head: presence read from C maps of its own (2C outputs;
                                                  # False: from the location maps' level, the first design)
+    line_channels: tuple = ()                    # heatmap head: channels whose target is a segment (two keypoints;
+                                                 # heatmaps.keypoint_pairs); (): one keypoint a channel
     precision: str = "auto"                      # training arithmetic: "fp32" | "bf16" (mixed: float32 weights
                                                  # and loss, bfloat16 convolutions) | "auto" (train.training_precision)
 
@@ -47,6 +49,7 @@ class TrainConfig:
         if h % 32 or w % 32 or h <= 0 or w <= 0:
             raise InputError(f"input size {self.input_size} must be positive multiples of 32")
         object.__setattr__(self, "input_size", (int(h), int(w)))
+        object.__setattr__(self, "line_channels", tuple(int(c) for c in self.line_channels))
 
     def roi(self):
         """The region-of-interest rule of prediction (:class:`.roi.RoiParams`), None when the model
@@ -58,6 +61,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["input_size"] = list(self.input_size)
+        d["line_channels"] = list(self.line_channels)
         return d
 
 

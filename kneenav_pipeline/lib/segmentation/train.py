@@ -224,7 +224,8 @@ def _loss(logits, target, cfg: TrainConfig):
     if cfg.head == "heatmap":
         from .heatmaps import heatmap_loss
 
-        return heatmap_loss(logits, target, cfg.heatmap_sigma_px, presence_maps=cfg.presence_maps)
+        return heatmap_loss(logits, target, cfg.heatmap_sigma_px, presence_maps=cfg.presence_maps,
+                            line_channels=cfg.line_channels)
     if cfg.head == "sigmoid":
         return bce_dice_loss(logits, target)
     return dice_ce_loss(logits, target, cfg.num_classes, cfg.class_weights)
