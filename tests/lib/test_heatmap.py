@@ -85,19 +85,24 @@ def test_wider_frames_are_shrunk_to_the_training_frames_and_points_map_back():
     assert same is small and one == 1.0 and np.array_equal(eye, np.eye(3)[:2])
 
 
-class CentreNet(torch.nn.Module):
-    """A heatmap network that always answers its input's centre (a 2x2 peak)."""
+class FixedMapNet(torch.nn.Module):
+    """A heatmap network whose one channel is high on a fixed block of its input: ``rows`` and
+    ``cols`` map the input's (h, w) to slices (default: a 2x2 peak at the centre)."""
     head = "heatmap"
 
-    def __init__(self):
+    def __init__(self, rows=lambda h: slice(h // 2 - 1, h // 2 + 1), cols=lambda w: slice(w // 2 - 1, w // 2 + 1)):
         super().__init__()
         self.p = torch.nn.Parameter(torch.zeros(1))
+        self.rows, self.cols = rows, cols
 
     def forward(self, x):
         n, _, h, w = x.shape
         out = torch.full((n, 1, h, w), -50.0)
-        out[:, :, h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1] = 10.0
+        out[:, :, self.rows(h), self.cols(w)] = 10.0
         return out
+
+
+CentreNet = FixedMapNet      # the input's centre
 
 
 class CentreCfg:
@@ -243,19 +248,9 @@ def test_line_ends_by_hand():
     assert cov_uv > 0.9 * var_u and var_u == pytest.approx(var_v, rel=1e-4)
 
 
-class BandNet(torch.nn.Module):
-    """A heatmap network whose one channel is a horizontal band across the middle half of its input."""
-    head = "heatmap"
-
-    def __init__(self):
-        super().__init__()
-        self.p = torch.nn.Parameter(torch.zeros(1))
-
-    def forward(self, x):
-        n, _, h, w = x.shape
-        out = torch.full((n, 1, h, w), -50.0)
-        out[:, :, h // 2 - 1:h // 2 + 1, w // 4:3 * w // 4] = 10.0
-        return out
+def BandNet():
+    """A horizontal band 2 rows high across the middle half of the input."""
+    return FixedMapNet(cols=lambda w: slice(w // 4, 3 * w // 4))
 
 
 class BandCfg:
