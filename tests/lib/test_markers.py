@@ -127,6 +127,19 @@ def test_inpainting_removes_every_marker_and_keeps_the_bones(sim_markers):
     assert not marker_mask(blank, [], Intrinsics.from_hfov(60, 40, 60), size).any()
 
 
+@pytest.mark.parametrize("method", ["telea", "ns"])
+def test_inpainting_in_the_masks_box_gives_the_whole_frames_result(method):
+    """cv2.inpaint on the mask's box (grown by the radius) is cv2.inpaint on the whole frame:
+    the same pixels, for two markers apart, one at the image's edge."""
+    rng = np.random.default_rng(3)
+    rgb = cv2.GaussianBlur(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8), (7, 7), 2.0)
+    mask = np.zeros((240, 320), np.uint8)
+    cv2.circle(mask, (80, 60), 14, 1, -1)
+    cv2.rectangle(mask, (290, 200), (319, 239), 1, -1)
+    flag = cv2.INPAINT_TELEA if method == "telea" else cv2.INPAINT_NS
+    np.testing.assert_array_equal(inpaint(rgb, mask > 0, method=method, radius_px=5), cv2.inpaint(rgb, mask, 5, flag))
+
+
 def test_plate_polygon_is_the_scaled_marker_square():
     intr = Intrinsics.from_hfov(640, 480, 60)
     T = make_T(np.diag([1.0, -1.0, -1.0]), [0, 0, 300])
