@@ -33,6 +33,8 @@ landmarks:
   # demo root's s01+s02, DL median over landmarks of the per-landmark median px at 640x360) 30 missed
   # by 10.9 px on the training subject s01 and 10.1 on the unseen s03, 60 by 4.6 and 10.8 (pooled
   # 11.8 -> 5.2 and 15.4 -> 13.0); a 128x160 input at 30 did worse (16.0 and 11.4)
-  # at most 600 steps: the 60 epochs of the root's 40 training frames (batch 4); more training subjects
-  # (`bench landmarks --train-subjects`) train the same time per landmark
-  heatmap: {epochs: 60, max_steps: 600, input_size: [96, 128], decoder_filters: 16}
+  # no step budget (heatmap.max_steps): at 600 steps (the 60 epochs of the root's 40 training frames)
+  # four training subjects trained in 16.2 s a landmark instead of 33.7, but missed by more on the
+  # full-size test subject (`bench landmarks --seconds 2 --train-subjects 2`, 2026-12-22: median over
+  # landmarks 66.8 px, Whiteside's line 9.67 mm / 24.6 deg; the root's two subjects, 60 epochs: 31.2 px)
+  heatmap: {epochs: 60, input_size: [96, 128], decoder_filters: 16}
