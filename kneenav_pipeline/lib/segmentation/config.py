@@ -72,6 +72,6 @@ class Sample:
     key: str = ""                   # "session/frame_index", for reports
     roi_mask: Path | np.ndarray | None = None   # heatmap head: the bone label that places the knee's crop
     mirror: bool = False            # flip left and right (a left knee seen as a right one)
-    points: tuple | None = None     # heatmap head: per channel the target pixel (u, v) of the frame, or None
-    unknown: tuple = ()             # heatmap head: channels not labelled either way in this frame (no pose):
+    points: tuple | None = None     # heatmap head: per keypoint (heatmaps.keypoint_pairs) its pixel (u, v), or None
+    unknown: tuple = ()             # heatmap head: keypoints not labelled either way in this frame (no pose):
                                     # no presence target (None in ``points`` alone means "not visible")

@@ -118,7 +118,7 @@ class TrainingDataset:
         return len(self.samples)
 
     def _heatmap_item(self, s: Sample):
-        """(image, (C,3) targets) of a heatmap sample: its points mirrored, cropped, resized and
+        """(image, (K,3) keypoint targets) of a heatmap sample: its points mirrored, cropped, resized and
         augmented with the image (:func:`.heatmaps.point_targets`)."""
         import cv2
 
