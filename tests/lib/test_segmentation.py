@@ -228,3 +228,14 @@ def test_class_mask_is_argmax_ties_to_the_first_class():
     rng = np.random.default_rng(1)
     q = np.round(rng.random((3, 40, 50)), 1).astype(np.float32)     # many ties
     np.testing.assert_array_equal(class_mask(q), q.argmax(0))
+
+
+def test_epochs_for_steps_by_hand():
+    """10 samples in batches of 4: 3 steps an epoch (the short last batch is one)."""
+    from kneenav_pipeline.lib.segmentation.train import epochs_for_steps
+
+    assert epochs_for_steps(4, 10, 4) == 4                        # no rule: as asked
+    assert epochs_for_steps(4, 10, 4, min_steps=30) == 10         # ceil(30 / 3)
+    assert epochs_for_steps(60, 10, 4, max_steps=30) == 10        # floor(30 / 3)
+    assert epochs_for_steps(60, 10, 4, max_steps=2) == 1          # at least one epoch
+    assert epochs_for_steps(5, 10, 4, max_steps=300) == 5

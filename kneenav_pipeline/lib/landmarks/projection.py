@@ -82,9 +82,10 @@ def nearest_depth_residual_mm(depth_mm, uv_px: np.ndarray, expected_mm: np.ndarr
     :func:`..depth_reads.depth_at`'s; NaN where none of the grid has a depth."""
     uv = np.asarray(uv_px, float).reshape(-1, 2)
     n = len(uv)
-    steps = np.linspace(-1.0, 1.0, SEARCH_STEPS)
-    grid = np.stack(np.meshgrid(steps, steps), -1).reshape(-1, 2)                     # (k,2) in [-1,1]
     r = np.broadcast_to(np.asarray(radius_px, float), (n,))
+    # without a radius (the simulator's pose, the truth reference: every frame) one read a pixel
+    steps = np.linspace(-1.0, 1.0, SEARCH_STEPS) if np.any(r > 0) else np.zeros(1)
+    grid = np.stack(np.meshgrid(steps, steps), -1).reshape(-1, 2)                     # (k,2) in [-1,1]
     probes = uv[:, None, :] + grid[None] * r[:, None, None]                           # (n,k,2)
     measured = depth_at(depth_mm, probes.reshape(-1, 2)).reshape(n, -1)
     residual = np.abs(measured - np.asarray(expected_mm, float)[:, None])

@@ -87,7 +87,7 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
     (:mod:`..segmentation.heatmaps`, ``line_channels``), else a channel per end. Written like
     :func:`train_landmark_models` (a hidden folder renamed when complete); returns the index, whose
     ``networks[name]["channels"]`` maps each landmark to its output channels."""
-    from ..segmentation.train import fingerprint, save_checkpoint, train_model
+    from ..segmentation.train import epochs_for_steps, fingerprint, save_checkpoint, train_model
 
     index = {"method": "heatmap", "models": {}, "networks": {}, "skipped": {}, "config": cfg.to_dict(),
              **(extra or {})}
@@ -110,11 +110,9 @@ def train_heatmap_models(samples: dict[str, list], channels: dict[str, dict[str,
                 continue
             train = [replace(x, points=tuple(x.points[c] for c in old),
                              unknown=tuple(k for k, c in enumerate(old) if c in x.unknown)) for x in train]
-            net_cfg = replace(cfg, head="heatmap", num_classes=outputs, line_channels=tuple(lines))
-            if max_steps is not None:
-                # a fixed budget: more training frames buy variety, not time
-                steps_per_epoch = -(-len(train) // cfg.batch_size)
-                net_cfg = replace(net_cfg, epochs=max(1, min(cfg.epochs, max_steps // steps_per_epoch)))
+            # a fixed step budget: more training frames buy variety, not time
+            net_cfg = replace(cfg, head="heatmap", num_classes=outputs, line_channels=tuple(lines),
+                              epochs=epochs_for_steps(cfg.epochs, len(train), cfg.batch_size, max_steps=max_steps))
             log(f"{name}: training one heatmap network on {len(train)} frames for {len(kept)} landmarks "
                 f"({outputs} channels, {len(lines)} of them lines, {net_cfg.epochs} epochs)")
             res = train_model(train, net_cfg, vgg11_weights=vgg11_weights, init_weights=init_weights, device=device,

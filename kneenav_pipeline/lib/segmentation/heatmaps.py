@@ -184,6 +184,7 @@ def segment_maps(a, b, shape: tuple[int, int], sigma_px: float):
     ab = b - a
     eu, ev = ab[..., 0, None, None], ab[..., 1, None, None]                          # (N,C,1,1)
     # the nearest point of the segment, a + t (b - a): t of the projection, clamped to the ends
+    # (nearest_on_segment's rule, written per axis so that no (N,C,H,W,2) grid is made)
     t = ((du[..., None, :] * eu + dv[..., :, None] * ev) / (eu * eu + ev * ev).clamp(min=1e-12)).clamp(0.0, 1.0)
     g = torch.exp(-((du[..., None, :] - t * eu) ** 2 + (dv[..., :, None] - t * ev) ** 2) / (2 * sigma_px ** 2))
     return g / g.flatten(2).sum(-1).clamp(min=1e-12)[..., None, None]

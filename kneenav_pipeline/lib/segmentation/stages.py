@@ -22,7 +22,7 @@ from .search import split_for_propagation
 from ..images import read_rgb
 from .config import Sample, TrainConfig
 from .predict import predict
-from .train import train_model
+from .train import epochs_for_steps, train_model
 
 
 LABEL_COLUMNS = {"frame_index": "int64", "color_frame_number": "int64", "label_path": "str", "source": "str",
@@ -75,8 +75,7 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     path_of = dict(zip(inpainted["frame_index"].astype(int), inpainted["path"]))
     train_idx, held = split_for_propagation(list(labelled), k, holdout_every)
     train = [Sample(img_dir / path_of[i], labelled[i], f"{session}/{i}") for i in train_idx]
-    steps_per_epoch = -(-len(train) // cfg.batch_size)
-    cfg = replace(cfg, epochs=max(cfg.epochs, -(-min_steps // steps_per_epoch)))
+    cfg = replace(cfg, epochs=epochs_for_steps(cfg.epochs, len(train), cfg.batch_size, min_steps=min_steps))
     log(f"{session}: {len(manual)} manual labels, {len(train)} used for training ({cfg.epochs} epochs), "
         f"{len(held)} held out")
     result = train_model(train, cfg, vgg11_weights=vgg11_weights, device=device, log=log)

@@ -263,6 +263,16 @@ def training_precision(precision: str, device_type: str, native_bf16: bool | Non
     return "bf16" if (cpu_has_native_bf16() if native_bf16 is None else native_bf16) else "fp32"
 
 
+def epochs_for_steps(epochs: int, samples: int, batch_size: int, *, min_steps: int = 1,
+                     max_steps: int | None = None) -> int:
+    """``epochs``, raised to give at least ``min_steps`` optimizer steps and cut to give at most
+    ``max_steps`` (None: no cap; at least one epoch), for ``samples`` training samples in batches
+    of ``batch_size`` (a short last batch is a step)."""
+    per_epoch = -(-samples // batch_size)
+    epochs = max(epochs, -(-min_steps // per_epoch))
+    return epochs if max_steps is None else max(1, min(epochs, max_steps // per_epoch))
+
+
 def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | None = None,
                 vgg11_weights: str | None = None, init_weights: str | None = None, device: str = "auto",
                 log=print) -> TrainResult:
