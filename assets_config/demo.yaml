@@ -37,4 +37,9 @@ landmarks:
   # four training subjects trained in 16.2 s a landmark instead of 33.7, but missed by more on the
   # full-size test subject (`bench landmarks --seconds 2 --train-subjects 2`, 2026-12-22: median over
   # landmarks 66.8 px, Whiteside's line 9.67 mm / 24.6 deg; the root's two subjects, 60 epochs: 31.2 px)
-  heatmap: {epochs: 60, input_size: [96, 128], decoder_filters: 16}
+  # batch 8 and conv1-conv3 frozen (the segmentation model's weights): an epoch took 2.00 s instead
+  # of 3.13 (medians of 9 epochs, the two interleaved, s01+s02 of a demo root, 2026-12-25); trained
+  # for 60 epochs on s01+s02, the unseen s03 at 640x360, DL median over landmarks 7.92 px / 7.72 mm
+  # against 10.11 / 9.94 (seed 1 of the same: 8.59 / 12.93; the spread of one training),
+  # Whiteside's line 7.92 px / 29 deg against 6.84 / 34; 30 epochs of it missed by more (14.40 px)
+  heatmap: {epochs: 60, input_size: [96, 128], decoder_filters: 16, batch_size: 8, frozen_blocks: 3}

@@ -30,6 +30,10 @@ heatmap:
   # centre 4.04 -> 6.27 px. The labels' visible segments are 3-10 px long in the 96x128 input, about the
   # band's width: the map holds no axis to fit
   line_fit: false
+  batch_size: null        # frames a step (null: the stage's batch_size below, shared with the binary networks)
+  # encoder blocks conv1 ... conv<k> kept at the starting weights (the segmentation model's; applied only
+  # when the network starts from trained weights): the demo preset's 3 cut an epoch by a third
+  frozen_blocks: 3
   # turn each frame knee-up (tibia-to-femur direction at the top) before the crop: on the same root
   # it helped the knee centre (5.1 -> 3.1 px) and hurt the A-P axis (3.8 -> 9.2 px); pooled 9.2 -> 10.4
   upright: false

@@ -241,6 +241,11 @@ class HeatmapParams(StageParams):
                                              "at the top; lib/segmentation/roi.py upright_affine)")
     presence_maps: bool = Field(True, description="read each landmark's presence from maps of its own, so that its "
                                                   "training does not flatten the location maps (heatmaps.py)")
+    batch_size: int | None = Field(None, ge=1, description="frames a step; None: the landmark stage's batch_size "
+                                                           "(shared with the binary networks)")
+    frozen_blocks: int = Field(0, ge=0, le=5, description="encoder blocks (conv1 ... conv5) kept at their starting "
+                                                       "weights: no gradient flows through them, which saves most "
+                                                       "of the backward pass of the high-resolution layers")
     line_fit: bool = Field(False, description="a line landmark is one channel whose target is its visible segment, "
                                               "read by a line fit weighted by the map; false: a channel per end "
                                               "read by its soft-argmax")

@@ -100,3 +100,34 @@ def test_cloud_only_evidence_and_the_bad_input_guards():
     T[2, 3] = -500.0
     ev = pose_evidence(T, pts, model)
     assert not ev.accepted and "fewer than" in ev.reason
+
+
+def test_the_box_rendering_reads_the_pixels_of_the_whole_image(femur):
+    """``render_model`` renders the model's projected box; its eroded pixels are the whole image's
+    (cv2.erode then np.nonzero), in the same order, the box inside the image and at its edges."""
+    import cv2
+
+    from kneenav_pipeline.lib.registration.model import model_depth, render_model
+
+    mesh, knee, model = femur
+    view = render_depth_view(mesh.vertices, mesh.faces, np.random.default_rng(14), target_mm=knee,
+                             view_dir=np.array([0.1, 1.0, -0.2]))
+    for knee_u, margin in ((None, 3), (None, 0), (10.0, 2), (838.0, 7)):   # as seen; at the left / right edge
+        T = view.T_cam_model.copy()
+        if knee_u is not None:          # moved sideways until the knee centre projects at column knee_u
+            p = T[:3, :3] @ knee + T[:3, 3]
+            T[0, 3] += (knee_u - INTR.project(p[None])[0, 0]) * p[2] / INTR.fx
+        rendered = render_model(model.raycaster, T, INTR, model.bbox, 70.0, with_normals=True)
+        zm, normals = model_depth(model.raycaster, T, INTR, model.bbox, 70.0, with_normals=True)
+        assert zm.shape == (480, 848) and (zm > 0).sum() > 1000
+        full = zm if not margin else np.where(
+            cv2.erode((zm > 0).astype(np.uint8), np.ones((2 * margin + 1,) * 2, np.uint8)) > 0, zm, 0)
+        v, u = np.nonzero(full > 0)
+        got_u, got_v = rendered.pixels(margin)
+        np.testing.assert_array_equal(got_u, u)
+        np.testing.assert_array_equal(got_v, v)
+        np.testing.assert_array_equal(rendered.depth_at(u, v), zm[v, u])
+        np.testing.assert_array_equal(rendered.normals_at(u, v), normals[v, u])
+        if knee_u is not None:
+            assert rendered.box[0] == 0 if knee_u < 424 else rendered.box[2] == 847     # the box at the edge
+    assert model.view(T, INTR, 70.0) is model.view(T, INTR, 70.0)     # a pose rendered once

@@ -106,6 +106,25 @@ def test_training_lowers_the_loss_and_is_deterministic(tmp_path):
     assert np.array_equal(predict(model, [img], cfg.input_size)[0], predict(a.model, [img], cfg.input_size)[0])
 
 
+def test_frozen_blocks_keep_their_weights_and_the_rest_trains(tmp_path):
+    """``frozen_blocks``: encoder blocks conv1 ... conv<k> leave training as they came (no
+    gradient, not in the optimizer); the later blocks and the decoder learn."""
+    samples = _toy_samples(tmp_path)
+    cfg = TrainConfig(epochs=2, learning_rate=1e-3, input_size=(64, 96), batch_size=4, seed=3, augment=False,
+                      frozen_blocks=3, precision="fp32")
+    torch.manual_seed(cfg.seed)
+    start = UNet11(num_classes=3, num_filters=cfg.decoder_filters)     # the weights train_model starts from
+    trained = train_model(samples, cfg, log=lambda m: None).model
+    for name in ("conv1", "conv2", "conv3"):
+        for a, b in zip(getattr(start, name).parameters(), getattr(trained, name).parameters()):
+            assert torch.equal(a, b) and not b.requires_grad
+    for name in ("conv4", "dec1", "final"):
+        assert any(not torch.equal(a, b) for a, b in zip(getattr(start, name).parameters(),
+                                                          getattr(trained, name).parameters()))
+    with pytest.raises(InputError, match="frozen_blocks"):
+        TrainConfig(frozen_blocks=6)
+
+
 def test_bf16_mixed_precision_training_learns_like_fp32(tmp_path):
     samples = _toy_samples(tmp_path)
     logs = {}

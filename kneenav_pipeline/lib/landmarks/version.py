@@ -13,7 +13,7 @@ shown as a right knee.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from ..errors import InputError
@@ -69,7 +69,8 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
         cfg = TrainConfig(epochs=h.epochs, learning_rate=h.learning_rate, dropout=h.dropout,
                           decoder_filters=h.decoder_filters, input_size=tuple(h.input_size), head="heatmap",
                           roi_share=h.roi_share, roi_margin=h.roi_margin, heatmap_sigma_px=h.sigma_px,
-                          upright=h.upright, presence_maps=h.presence_maps, **base)
+                          upright=h.upright, presence_maps=h.presence_maps,
+                          **{**base, "batch_size": h.batch_size or p.batch_size})
         from ..manifest import load_manifest
 
         # one network for the knee: every landmark of both bones a channel (or two), trained once
@@ -94,6 +95,11 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
             init = str(layout.model_dir("segmentation", seg) / "model.pt") if seg else None
             log(f"heatmap networks start from segmentation model {seg}" if seg else
                 "no segmentation model: heatmap networks start from scratch")
+        if init or vgg11_weights:
+            # blocks kept at trained weights; a random encoder's blocks would stay random
+            cfg = replace(cfg, frozen_blocks=h.frozen_blocks)
+        elif h.frozen_blocks:
+            log(f"no starting weights: heatmap.frozen_blocks ({h.frozen_blocks}) not applied, every block trains")
         index = train_heatmap_models(samples, channels, positives, cfg, folder, min_visible_frames=p.min_visible_frames,
                                      kinds=kinds, vgg11_weights=vgg11_weights, init_weights=init, device=device,
                                      log=log, extra={**extra, "canonical_side": "right", "init_weights": init,

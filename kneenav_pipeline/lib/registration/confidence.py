@@ -36,7 +36,7 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..depth_reads import depth_at
-from .model import PreparedModel, model_depth
+from .model import PreparedModel
 from .params import Registration, RegistrationParams
 from .uncertainty import pose_uncertainty
 
@@ -147,21 +147,18 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, model: P
         intr = virtual_camera(pts)
         depth_mm = rasterize_depth(pts, intr)
         limit = params.max_violation_ratio_cloud_only
-    zm, normals = model_depth(model.raycaster, T_cam_model, intr, model.bbox, params.max_incidence_deg, with_normals=True)
-    if params.silhouette_margin_mm > 0 and (zm > 0).any():
+    view = model.view(T_cam_model, intr, params.max_incidence_deg)
+    margin_px = 0
+    if params.silhouette_margin_mm > 0 and (view.depth_mm > 0).any():
         # the silhouette is where a sub-degree error or a flying pixel flips foreground to background;
         # the band is physical (a pose within the sensor's error shifts it by a millimetre or two),
         # so it is wider in pixels on a finer grid (7 px at 1920x1080 and 400 mm); at least the 2 px
         # that bench confidence calibrated the test with on 848x480 and 424x240 depth
-        import cv2
-
-        margin_px = max(2, int(round(params.silhouette_margin_mm * intr.fx / float(np.median(zm[zm > 0])))))
-        k = 2 * margin_px + 1
-        zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
+        margin_px = max(2, int(round(params.silhouette_margin_mm * intr.fx / float(np.median(view.depth_mm[view.depth_mm > 0])))))
     # the median of the valid depths in a 5x5 window: it fills the holes of a depth image aligned to
     # a larger color grid (and cuts independent noise about 3x; a real D435's correlated noise, not)
-    v, u = np.nonzero(zm > 0)
-    z, meas = zm[v, u].astype(float), depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
+    u, v = view.pixels(margin_px)
+    z, meas = view.depth_at(u, v).astype(float), depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
     tested = np.isfinite(meas)
     z, meas, u, v = z[tested], meas[tested], u[tested], v[tested]
     sigma = params.sensor_sigma_mm * (z / 400.0) ** 2
@@ -175,7 +172,7 @@ def pose_evidence(T_cam_model: np.ndarray, scene_points_mm: np.ndarray, model: P
     # the pixels of one correlation area share their error (uncertainty.py): at any depth, pi
     # (noise_correlation_mm fx / 400 mm)^2 pixels of this image
     unc = pose_uncertainty(np.stack([(u[ok] - intr.ppx) / intr.fx * z[ok], (v[ok] - intr.ppy) / intr.fy * z[ok], z[ok]],
-                                    axis=1), normals[v[ok], u[ok]], sigma[ok],
+                                    axis=1), view.normals_at(u[ok], v[ok]), sigma[ok],
                            np.pi * (params.noise_correlation_mm * intr.fx / 400.0) ** 2)
     ev = PoseEvidence(support, ratio, (n - viol - occl) / n if n else 0.0, occl / n if n else 0.0, n, False,
                       residual_mm=float(np.median(np.abs(meas - z)[near])) if near.any() else float("nan"),

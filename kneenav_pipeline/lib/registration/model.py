@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ class PreparedModel:
     raycaster: object
     bbox: np.ndarray
     _grid: object = None
+    _views: OrderedDict = field(default_factory=OrderedDict)
 
     @property
     def grid(self):
@@ -48,6 +49,19 @@ class PreparedModel:
 
             self._grid = NearestSampleGrid(self.points, self.normals, cKDTree(self.points))
         return self._grid
+
+    def view(self, T_cam_model: np.ndarray, intr: Intrinsics, max_incidence_deg: float) -> "ModelView":
+        """:func:`render_model` of the mesh with normals, the last few renderings kept: a candidate
+        pose is rendered by the depth refinement that starts from it and again by its judge. The
+        view is shared: read it, do not change it."""
+        key = (np.asarray(T_cam_model, float).tobytes(), intr, float(max_incidence_deg))
+        view = self._views.get(key)
+        if view is None:
+            view = render_model(self.raycaster, T_cam_model, intr, self.bbox, max_incidence_deg, with_normals=True)
+            self._views[key] = view
+            if len(self._views) > 4:
+                self._views.popitem(last=False)
+        return view
 
     def surface_distance_mm(self, T_scene_model: np.ndarray, scene_points_mm: np.ndarray) -> np.ndarray:
         """(N,) exact distance (mm) of each scene point (camera frame) to the posed mesh surface."""
@@ -138,43 +152,104 @@ def pixel_depths(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, uv: np.nd
     return np.where(np.isfinite(t), t, np.nan)
 
 
-def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model: np.ndarray,
-                max_incidence_deg: float = 90.0, with_normals: bool = False):
-    """(H,W) z-depth (mm; 0 = no model) of the posed model seen from the camera: rays through the
-    pixels of the model's projected bounding box cast on the mesh. ``bbox_model``: (8,3) corners.
-    Pixels where the surface is seen more obliquely than ``max_incidence_deg`` are left 0. With
-    ``with_normals``: (depth, (H,W,3) unit surface normals in the camera frame, 0 off the model)."""
+@dataclass
+class ModelView:
+    """The posed model rendered over its projected bounding box, in an image of ``shape`` (H, W):
+    ``box`` (u0, v0, u1, v1) px, inclusive (None: the model projects nowhere in the image);
+    ``depth_mm`` (h,w) float32 z-depth of the box's pixels (0: no model there, or seen too
+    obliquely); ``normals`` (h,w,3) float32 unit surface normals in the camera frame (0 off the
+    model) or None. The rest of the image holds no model."""
+
+    shape: tuple[int, int]
+    box: tuple[int, int, int, int] | None
+    depth_mm: np.ndarray
+    normals: np.ndarray | None = None
+
+    def full(self):
+        """(H,W) z-depth (mm; 0 = no model), and with normals the (H,W,3) normals too."""
+        H, W = self.shape
+        depth, normals = np.zeros((H, W), np.float32), np.zeros((H, W, 3), np.float32)
+        if self.box is not None:
+            u0, v0, u1, v1 = self.box
+            depth[v0:v1 + 1, u0:u1 + 1] = self.depth_mm
+            if self.normals is not None:
+                normals[v0:v1 + 1, u0:u1 + 1] = self.normals
+        return depth if self.normals is None else (depth, normals)
+
+    def pixels(self, margin_px: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(u, v) int arrays (px of the whole image, row-major order) of the model's pixels whose
+        (2 margin + 1)^2 neighbourhood is all model: ``np.nonzero`` of the whole depth image eroded
+        by that square (cv2's border rule at the image's edges), computed on the box alone."""
+        import cv2
+
+        if self.box is None:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        u0, v0, u1, v1 = self.box
+        on = self.depth_mm > 0
+        if margin_px > 0 and on.any():
+            H, W = self.shape
+            m = int(margin_px)
+            # the box grown by the margin within the image: the pixels outside the box hold no model
+            # there either, so each box pixel's window sees what it sees in the whole image
+            pu0, pv0 = max(u0 - m, 0), max(v0 - m, 0)
+            padded = np.zeros((min(v1 + m, H - 1) - pv0 + 1, min(u1 + m, W - 1) - pu0 + 1), np.uint8)
+            padded[v0 - pv0:v1 - pv0 + 1, u0 - pu0:u1 - pu0 + 1] = on
+            on = cv2.erode(padded, np.ones((2 * m + 1, 2 * m + 1), np.uint8))[
+                v0 - pv0:v1 - pv0 + 1, u0 - pu0:u1 - pu0 + 1] > 0
+        v, u = np.nonzero(on)
+        return u + u0, v + v0
+
+    def depth_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(n,) z-depth (mm) at pixels of the box (whole-image px)."""
+        u0, v0 = self.box[:2] if self.box else (0, 0)      # no box: no pixels to read
+        return self.depth_mm[v - v0, u - u0]
+
+    def normals_at(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(n,3) camera-frame normals at pixels of the box (rendered ``with_normals``)."""
+        u0, v0 = self.box[:2] if self.box else (0, 0)
+        return self.normals[v - v0, u - u0]
+
+
+def render_model(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model: np.ndarray,
+                 max_incidence_deg: float = 90.0, with_normals: bool = False) -> ModelView:
+    """The posed model seen from the camera (:class:`ModelView`): rays through the pixels of the
+    model's projected bounding box (``bbox_model``: (8,3) corners, model frame, mm) cast on the mesh;
+    pixels where the surface is seen more obliquely than ``max_incidence_deg`` are left 0."""
     H, W = intr.height, intr.width
-    out = np.zeros((H, W), np.float32)
-    normals_cam = np.zeros((H, W, 3), np.float32)
-
-    def result():
-        return (out, normals_cam) if with_normals else out
-
+    empty = ModelView((H, W), None, np.zeros((0, 0), np.float32), np.zeros((0, 0, 3), np.float32) if with_normals else None)
     c = bbox_model @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
     if (c[:, 2] <= 1.0).any():
         c = c[c[:, 2] > 1.0]
         if not len(c):
-            return result()
+            return empty
         u0, v0, u1, v1 = 0, 0, W - 1, H - 1
     else:
         uv = intr.project(c)
         u0, v0 = np.maximum(np.floor(uv.min(0)).astype(int), 0)
         u1, v1 = np.minimum(np.ceil(uv.max(0)).astype(int), [W - 1, H - 1])
     if u1 < u0 or v1 < v0:
-        return result()
+        return empty
     u, v = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
     hit, d = cast_pixels(raycaster, T_cam_model, intr, u, v)
     t = hit["t_hit"].numpy()
     ok = np.isfinite(t)
+    normals = None
     if max_incidence_deg < 90.0 or with_normals:
         n = hit["primitive_normals"].numpy()
         cos = np.abs(np.einsum("...i,...i->...", n, d)) / np.linalg.norm(d, axis=-1)
         ok &= cos >= np.cos(np.radians(max_incidence_deg))
         if with_normals:        # the mesh's normals are in the model frame
-            normals_cam[v0:v1 + 1, u0:u1 + 1] = np.where(ok[..., None], n @ T_cam_model[:3, :3].T, 0.0)
-    out[v0:v1 + 1, u0:u1 + 1] = np.where(ok, t, 0.0)    # rays have z = 1: t is the depth
-    return result()
+            normals = np.where(ok[..., None], n @ T_cam_model[:3, :3].T, 0.0).astype(np.float32)
+    depth = np.where(ok, t, 0.0).astype(np.float32)    # rays have z = 1: t is the depth
+    return ModelView((H, W), (int(u0), int(v0), int(u1), int(v1)), depth, normals)
+
+
+def model_depth(raycaster, T_cam_model: np.ndarray, intr: Intrinsics, bbox_model: np.ndarray,
+                max_incidence_deg: float = 90.0, with_normals: bool = False):
+    """(H,W) z-depth (mm; 0 = no model) of the posed model seen from the camera
+    (:func:`render_model`, whole image). With ``with_normals``: (depth, (H,W,3) unit surface
+    normals in the camera frame, 0 off the model)."""
+    return render_model(raycaster, T_cam_model, intr, bbox_model, max_incidence_deg, with_normals).full()
 
 
 def mesh_digest(mesh) -> str:

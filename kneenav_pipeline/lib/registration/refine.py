@@ -8,7 +8,7 @@ import numpy as np
 from ..camera import Intrinsics
 from ..depth_reads import depth_at
 from .icp import IcpSettings, point_to_plane_icp
-from .model import PreparedModel, model_depth
+from .model import PreparedModel
 from .params import RegistrationParams
 from .scene import prepare_scene
 
@@ -25,21 +25,16 @@ def icp(scene_pts: np.ndarray, model: PreparedModel, T0: np.ndarray, prm: Regist
                               np.random.default_rng(prm.seed))
 
 
-def depth_support_points(T_cam_model: np.ndarray, raycaster, bbox_model: np.ndarray, depth_mm: np.ndarray,
-                         intr: Intrinsics, *, delta_mm: float = 4.0, margin_px: int = 3,
-                         max_incidence_deg: float = 70.0) -> np.ndarray:
+def depth_support_points(T_cam_model: np.ndarray, model: PreparedModel, depth_mm: np.ndarray, intr: Intrinsics, *,
+                         delta_mm: float = 4.0, margin_px: int = 3, max_incidence_deg: float = 70.0) -> np.ndarray:
     """(N,3) camera-frame points of the depth image that lie on the posed model's visible surface
     (within ``delta_mm`` of it, away from its silhouette and grazing parts): the bone the sensor
     sees beyond the segmentation mask, for a refinement that the mask's extent does not limit."""
-    import cv2
-
-    zm = model_depth(raycaster, T_cam_model, intr, bbox_model, max_incidence_deg)
-    if margin_px:
-        k = 2 * margin_px + 1
-        zm = np.where(cv2.erode((zm > 0).astype(np.uint8), np.ones((k, k), np.uint8)) > 0, zm, 0)
-    v, u = np.nonzero(zm > 0)
+    view = model.view(T_cam_model, intr, max_incidence_deg)
+    u, v = view.pixels(margin_px)
+    zm = view.depth_at(u, v)
     z = depth_at(depth_mm, np.stack([u, v], axis=1).astype(float))
-    ok = np.isfinite(z) & (np.abs(z - zm[v, u]) <= delta_mm)
+    ok = np.isfinite(z) & (np.abs(z - zm) <= delta_mm)
     u, v, z = u[ok], v[ok], z[ok]
     return np.stack([(u - intr.ppx) / intr.fx * z, (v - intr.ppy) / intr.fy * z, z], axis=1)
 
@@ -50,7 +45,7 @@ def refine_with_depth(T: np.ndarray, scene_points: np.ndarray, model: PreparedMo
     model's visible surface (:func:`depth_support_points`): a small or leaky mask no longer limits
     how much of the exposed bone constrains the pose."""
     for _ in range(iterations):
-        extra = depth_support_points(T, model.raycaster, model.bbox, depth_mm, intr)
+        extra = depth_support_points(T, model, depth_mm, intr)
         if len(extra) < 50:
             break
         both, _ = prepare_scene(np.concatenate([scene_points, extra]), None, prm.voxel_mm, with_normals=False)

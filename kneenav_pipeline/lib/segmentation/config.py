@@ -16,6 +16,8 @@ class TrainConfig:
     learning_rate: float = 1e-4
     dropout: float = 0.0
     freeze_encoder: bool = False
+    frozen_blocks: int = 0                       # encoder blocks conv1 ... conv<k> kept at their starting weights
+                                                 # (5: the whole encoder, as freeze_encoder)
     decoder_filters: int = 16
     input_size: tuple[int, int] = (256, 320)     # (H, W) px, multiples of 32
     batch_size: int = 10
@@ -43,6 +45,8 @@ class TrainConfig:
             raise InputError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
+        if not 0 <= self.frozen_blocks <= 5:
+            raise InputError(f"frozen_blocks must be 0 to 5 (UNet11's encoder blocks), got {self.frozen_blocks}")
         if not 0.0 <= self.roi_share <= 1.0:
             raise InputError(f"roi_share must be in [0, 1], got {self.roi_share}")
         h, w = self.input_size

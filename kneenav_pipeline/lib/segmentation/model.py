@@ -92,6 +92,13 @@ class UNet11(nn.Module):
         for p in self.encoder.parameters():
             p.requires_grad = not frozen
 
+    def freeze_blocks(self, k: int) -> None:
+        """Keep encoder blocks conv1 ... conv``k`` at their weights (no gradient): with the input
+        not needing one either, autograd then skips their backward pass entirely."""
+        for block in (self.conv1, self.conv2, self.conv3, self.conv4, self.conv5)[:k]:
+            for p in block.parameters():
+                p.requires_grad = False
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] % 32 or x.shape[-2] % 32:
             raise ValueError(f"UNet11 input sides must be multiples of 32, got {tuple(x.shape[-2:])}")

@@ -246,6 +246,7 @@ def build_model(cfg: TrainConfig, vgg11_weights: str | None = None, init_weights
             load_vgg11_weights(model, vgg11_weights)
     except ValueError as e:
         raise InputError(str(e)) from None
+    model.freeze_blocks(cfg.frozen_blocks)
     return model
 
 
