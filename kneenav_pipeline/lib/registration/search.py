@@ -24,11 +24,13 @@ def hypothesis_scores(T: np.ndarray, scene_pts: np.ndarray, grid, threshold_mm: 
     (:class:`.icp.NearestSampleGrid`, samples ``spacing_mm`` apart; a score, not the reported ratio:
     the distance to the nearest sample itself would count points up to half a spacing off the
     surface out, and rank a flipped pose above the right one on a 20 %-leak D435 view)."""
-    inv_R = np.transpose(T[:, :3, :3], (0, 2, 1))
-    inv_t = -np.einsum("nij,nj->ni", inv_R, T[:, :3, 3])
+    R = T[:, :3, :3]
+    inv_t = -np.einsum("nji,nj->ni", R, T[:, :3, 3])
     out = np.empty(len(T))
     for s in range(0, len(T), chunk):
-        local = np.einsum("nij,mj->nmi", inv_R[s:s + chunk], scene_pts) + inv_t[s:s + chunk, None, :]
+        # R^T p for every pose and point as one batched matrix product, (m,3) @ (n,3,3): about 10x
+        # an einsum over the same indices (300 poses x 1000 points: 8 against 93 ms)
+        local = scene_pts @ R[s:s + chunk] + inv_t[s:s + chunk, None, :]
         d = grid.plane_distance_mm(local.reshape(-1, 3), threshold_mm + spacing_mm)
         out[s:s + chunk] = (d <= threshold_mm).reshape(len(local), -1).mean(axis=1)
     return out
