@@ -168,13 +168,14 @@ class ModelView:
     def full(self):
         """(H,W) z-depth (mm; 0 = no model), and with normals the (H,W,3) normals too."""
         H, W = self.shape
-        depth, normals = np.zeros((H, W), np.float32), np.zeros((H, W, 3), np.float32)
+        depth = np.zeros((H, W), np.float32)
+        normals = None if self.normals is None else np.zeros((H, W, 3), np.float32)
         if self.box is not None:
             u0, v0, u1, v1 = self.box
             depth[v0:v1 + 1, u0:u1 + 1] = self.depth_mm
-            if self.normals is not None:
+            if normals is not None:
                 normals[v0:v1 + 1, u0:u1 + 1] = self.normals
-        return depth if self.normals is None else (depth, normals)
+        return depth if normals is None else (depth, normals)
 
     def pixels(self, margin_px: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(u, v) int arrays (px of the whole image, row-major order) of the model's pixels whose
