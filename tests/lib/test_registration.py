@@ -67,6 +67,41 @@ def test_realistic_sensor_views_register_within_the_clinical_requirement(femur):
     assert np.median(trans) > 0.5           # above what an ideal sensor gives: the device's errors are in
 
 
+def test_the_depth_refinement_runs_on_the_coarse_step_s_best_pose_only(femur, monkeypatch):
+    """Coarse to fine: every start is refined by ICP and judged, and only the pose ranked first
+    gets the depth refinement (pipeline.coarse_to_fine). A start placed at the truth among wrong
+    ones wins, and the refinement runs once, from the truth's ICP pose."""
+    import kneenav_pipeline.lib.registration.pipeline as pipeline
+    from kneenav_pipeline.lib.camera import rotation_about
+    from kneenav_pipeline.lib.registration import prepare_model
+    from kneenav_pipeline.lib.registration.confidence import ConfidenceParams, stereo_sigma_mm
+    from kneenav_pipeline.lib.registration.scene import prepare_scene
+
+    b, mesh = femur
+    intr = Intrinsics.from_hfov(848, 480, 87)
+    knee = b.vertices[b.vertices[:, 2] < b.vertices[:, 2].min() + 80].mean(axis=0)
+    view = views.render_depth_view(b.vertices, b.faces, np.random.default_rng(7), intr=intr, leak_fraction=0.1,
+                                   target_mm=knee, distance_mm=350.0)
+    prm, conf = RegistrationParams(), ConfidenceParams(sensor_sigma_mm=stereo_sigma_mm(intr.fx))
+    model = prepare_model(mesh, prm)
+    pts = view.points_mm
+    scene_pts, _ = prepare_scene(pts, None, prm.voxel_mm, with_normals=False)
+    G = view.T_cam_model
+    wrong = [G @ make_T(rotation_about(axis, 150.0)) for axis in ([1, 0, 0], [0, 1, 0])]
+    starts = []
+    real_icp = pipeline.icp
+    monkeypatch.setattr(pipeline, "refine_with_depth", lambda T, *a, **k: starts.append(T) or T)
+    best = pipeline.coarse_to_fine([wrong[0], G, wrong[1]], pts, pts, scene_pts, model, prm, conf,
+                                   view.depth_mm, view.intr)
+    assert len(starts) == 1
+    assert np.allclose(starts[0], real_icp(scene_pts, model, G, prm))
+    assert best.success and _err(best.T_scene_model, G, b)[0] < 3.0
+    # without a depth image there is no fine step
+    starts.clear()
+    assert pipeline.coarse_to_fine([G], pts, pts, scene_pts, model, prm, conf) is not None and starts == []
+    assert pipeline.coarse_to_fine([], pts, pts, scene_pts, model, prm, conf) is None
+
+
 def test_whole_bone_model_with_only_the_knee_in_view():
     b = procedural_femur(np.random.default_rng(2), shaft_mm=380)          # a 400+ mm femur
     mesh = trimesh.Trimesh(b.vertices, b.faces)

@@ -81,18 +81,37 @@ def _exact_support(best: Registration, pts, model: PreparedModel, prm: Registrat
     return best
 
 
-def refined_candidates(T0: np.ndarray, pts: np.ndarray, scene_pts: np.ndarray, model: PreparedModel,
-                       prm: RegistrationParams, depth_mm=None, intr=None) -> list[np.ndarray]:
-    """The poses a start ``T0`` refines to: ICP on the voxelized scene; with a depth image also the
-    depth refinement and ICP again from it (the depth points pull the pose out of a patch's local
-    minimum; the segmented points alone then fit it again, the depth band also holding cartilage
-    and tissue a few mm from the bone). All are judged, the depth image deciding."""
-    T = icp(scene_pts, model, T0, prm)
-    poses = [T]
-    if depth_mm is not None and intr is not None:
-        T_depth = refine_with_depth(T, pts, model, depth_mm, intr, prm)
-        poses += [T_depth, icp(scene_pts, model, T_depth, prm)]
-    return poses
+def _rank(r: Registration) -> tuple:
+    """An accepted pose beats any refused one; among equals, the one the depth image confirms most,
+    then the better supported."""
+    return r.success, round(r.evidence.consistent_ratio, 2), r.inlier_ratio
+
+
+def coarse_to_fine(hypotheses, pts: np.ndarray, sub: np.ndarray, scene_pts: np.ndarray, model: PreparedModel,
+                   prm: RegistrationParams, conf: ConfidenceParams, depth_mm=None, intr=None) -> Registration | None:
+    """The best judged pose from the global search's starts (None: no start).
+
+    Coarse: every start is refined by ICP on the voxelized scene and judged. Fine, on the pose
+    ranked first only (:func:`_rank`) and with a depth image: the depth refinement, then ICP again
+    from it (the depth points pull a pose out of a patch's local minimum; the segmented points
+    alone then fit it again, the depth band also holding cartilage and tissue a few mm from the
+    bone), each judged. Why the first only: over the 150 frames of ``bench registration``'s speed
+    set, no start whose ICP pose the test refused was accepted after the depth refinement, and the
+    refinement of accepted ones did not lower their error (README, issue 24), while refining every
+    start cost half of the global registration's time."""
+    best = None
+    for T0 in hypotheses:
+        r = judge_pose(icp(scene_pts, model, T0, prm), "global", pts, sub, model, prm, conf, depth_mm=depth_mm, intr=intr)
+        if best is None or _rank(r) > _rank(best):
+            best = r
+    if best is None or depth_mm is None or intr is None:
+        return best
+    T_depth = refine_with_depth(best.T_scene_model, pts, model, depth_mm, intr, prm)
+    for T in (T_depth, icp(scene_pts, model, T_depth, prm)):
+        r = judge_pose(T, "global", pts, sub, model, prm, conf, depth_mm=depth_mm, intr=intr)
+        if _rank(r) > _rank(best):
+            best = r
+    return best
 
 
 def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
@@ -148,14 +167,10 @@ def register(scene_points_mm, model_mesh, *, scene_normals=None, init=None,
     # here the track is lost or there was none: the global search
     if scene_nrm is None:
         scene_pts, scene_nrm = prepare_scene(pts, None, prm.voxel_mm)
-    for T0 in global_hypotheses(scene_pts, scene_nrm, model, prm, rng):
-        for T in refined_candidates(T0, pts, scene_pts, model, prm, depth_mm, intrinsics):
-            r = judge_pose(T, "global", pts, sub, model, prm, conf, depth_mm=depth_mm, intr=intrinsics)
-            # an accepted pose beats any refused one; among equals, the one the depth image
-            # confirms most, then the better supported
-            rank = (r.success, round(r.evidence.consistent_ratio, 2), r.inlier_ratio)
-            if best is None or rank > (best.success, round(best.evidence.consistent_ratio, 2), best.inlier_ratio):
-                best = r
+    found = coarse_to_fine(global_hypotheses(scene_pts, scene_nrm, model, prm, rng), pts, sub, scene_pts, model,
+                           prm, conf, depth_mm, intrinsics)
+    if found is not None and (best is None or _rank(found) > _rank(best)):
+        best = found            # a lost track's own pose stays when the search finds nothing better
     if best is None:
         return failed("no pose hypothesis (no matching pair invariants)")
     best = _exact_support(best, pts, model, prm, conf, depth_mm, intrinsics)
