@@ -125,7 +125,7 @@ def test_training_moves_the_points_with_the_image(tmp_path):
     """The dataset's targets peak where the drawn dot is, after the mirror, the crop and the
     resize (the augmentation moves keypoints with albumentations' own code)."""
     from kneenav_pipeline.lib.segmentation.config import Sample, TrainConfig
-    from kneenav_pipeline.lib.segmentation.train import TrainingDataset
+    from kneenav_pipeline.lib.segmentation.dataset import TrainingDataset
 
     img = np.zeros((120, 160, 3), np.uint8)
     cv2.circle(img, (50, 40), 2, (255, 255, 255), -1)

@@ -150,7 +150,7 @@ def test_bf16_mixed_precision_training_learns_like_fp32(tmp_path):
 
 def test_augmentation_moves_image_and_label_together(tmp_path):
     from kneenav_pipeline.lib.segmentation.model import IMAGENET_MEAN, IMAGENET_STD
-    from kneenav_pipeline.lib.segmentation.train import TrainingDataset
+    from kneenav_pipeline.lib.segmentation.dataset import TrainingDataset
 
     samples = _toy_samples(tmp_path, n=2)
     cfg = TrainConfig(epochs=1, input_size=(64, 96), batch_size=2, augment=True, freeze_encoder=True, dropout=0.3)
@@ -168,6 +168,29 @@ def test_augmentation_moves_image_and_label_together(tmp_path):
     assert moved >= 4                     # augmentation draws differ from the plain sample
     res = train_model(samples, cfg, log=lambda m: None)
     assert np.isfinite(res.history[0]["loss"])
+
+
+def test_the_dataset_decodes_each_sample_once_and_gives_the_same_samples(tmp_path, monkeypatch):
+    """The decoded images are kept (read-only) across epochs: the same tensors as decoding every
+    time, one read per file; past the cache's budget, every call decodes again."""
+    import kneenav_pipeline.lib.segmentation.dataset as dataset
+
+    samples = _toy_samples(tmp_path, n=3)
+    cfg = TrainConfig(input_size=(64, 96), augment=True, roi_share=0.5)
+    reads = []
+    real = dataset.read_rgb
+    monkeypatch.setattr(dataset, "read_rgb", lambda path: reads.append(path) or real(path))
+    kept, fresh = dataset.TrainingDataset(samples, cfg, augment=True), \
+        dataset.TrainingDataset(samples, cfg, augment=True, cache_mb=0)
+    for _epoch in range(3):
+        for i in range(len(samples)):
+            (xa, ya), (xb, yb) = kept[i], fresh[i]
+            assert np.array_equal(xa.numpy(), xb.numpy()) and np.array_equal(ya.numpy(), yb.numpy())
+    assert len(reads) == 3 + 3 * 3                   # the kept dataset read each file once
+    assert len(kept.decoded) == 3 and not fresh.decoded and fresh.held_bytes == 0
+    rgb, label = kept.decode(0)
+    assert not rgb.flags.writeable and not label.flags.writeable
+    assert kept.held_bytes == sum(a.nbytes + b.nbytes for a, b in kept.decoded.values())
 
 
 def test_manual_labels_from_png_and_coco(tmp_path):

@@ -24,9 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..images import read_rgb
 from .config import Sample, TrainConfig
-from .labels import load_label
 from .predict import evaluate
 
 
@@ -63,122 +61,6 @@ def code_version() -> str:
     for p in sorted(Path(__file__).parent.glob("*.py")):
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
-
-
-def _augmenter(cfg: TrainConfig):
-    import albumentations as A
-
-    if not cfg.augment:
-        return None
-    # a mirrored knee is the other side's knee: it swaps medial and lateral, so landmark (sigmoid)
-    # models train without horizontal flips; bone classes do not care
-    flips = [A.HorizontalFlip(p=0.5)] if cfg.head == "softmax" else []
-    # heatmap targets are points: moved with the image as keypoints (kept when they leave it;
-    # heatmaps.point_targets then marks them not visible)
-    points = A.KeypointParams(format="xy", label_fields=["channels"], remove_invisible=False) \
-        if cfg.head == "heatmap" else None
-    return A.Compose([
-        *flips,
-        A.Affine(translate_percent=(-0.08, 0.08), scale=(0.85, 1.15), rotate=(-15, 15), p=0.7),
-        A.RandomBrightnessContrast(brightness_limit=0.2, contrast_limit=0.2, p=0.5),
-    ], keypoint_params=points, seed=cfg.seed)
-
-
-class TrainingDataset:
-    """The training samples as (image tensor, label tensor) pairs at the input size: ROI crops (a
-    ``roi_share`` of them), then augmentation when ``augment`` (image and label moved together)."""
-
-    def __init__(self, samples: list[Sample], cfg: TrainConfig, augment: bool):
-        self.samples, self.cfg = samples, cfg
-        self.aug = _augmenter(cfg) if augment else None
-        self.rng = np.random.default_rng(cfg.seed)     # ROI crops (one process: deterministic order)
-        self.roi = cfg.roi()
-
-    def _crop_box(self, place: np.ndarray) -> tuple[int, int, int, int] | None:
-        """A jittered knee-ROI box (around ``place``'s nonzero pixels) for ``roi_share`` of the
-        samples, else None (drawn for every sample, so the stream does not depend on which frames
-        have bone)."""
-        from .roi import jitter_box, mask_box
-
-        u = self.rng.random()
-        if self.roi is None or u >= self.cfg.roi_share:
-            return None
-        h, w = self.cfg.input_size
-        box = mask_box(place, w / h, self.roi)
-        return None if box is None else jitter_box(box, place.shape[:2], self.rng)
-
-    def _crop(self, rgb: np.ndarray, label: np.ndarray):
-        box = self._crop_box(label)
-        if box is None:
-            return rgb, label
-        x0, y0, x1, y1 = box
-        return rgb[y0:y1, x0:x1], label[y0:y1, x0:x1]
-
-    def __len__(self):
-        return len(self.samples)
-
-    def _heatmap_item(self, s: Sample):
-        """(image, (K,3) keypoint targets) of a heatmap sample: its points mirrored, cropped, resized and
-        augmented with the image (:func:`.heatmaps.point_targets`)."""
-        import cv2
-
-        from .heatmaps import point_targets
-
-        if s.points is None:
-            raise InputError(f"heatmap sample {s.key or s.image} has no target points")
-        rgb = read_rgb(s.image)
-        H, W = rgb.shape[:2]
-        place = load_label(s.roi_mask) if s.roi_mask is not None else np.ones((H, W), np.uint8)
-        if place.shape != (H, W):
-            place = cv2.resize(place, (W, H), interpolation=cv2.INTER_NEAREST)
-        pts = [(c, float(p[0]), float(p[1])) for c, p in enumerate(s.points) if p is not None and np.all(np.isfinite(p))]
-        if s.mirror:
-            rgb, place = np.ascontiguousarray(rgb[:, ::-1]), np.ascontiguousarray(place[:, ::-1])
-            pts = [(c, W - 1 - u, v) for c, u, v in pts]
-        if self.cfg.upright:
-            from .roi import apply_affine, warp_upright
-
-            rgb, place, A = warp_upright(rgb, place)
-            pts = [(c, *apply_affine(A, [(u, v)])[0]) for c, u, v in pts]
-        x0, y0, x1, y1 = self._crop_box(place) or (0, 0, W, H)
-        h, w = self.cfg.input_size
-        sx, sy = w / (x1 - x0), h / (y1 - y0)
-        rgb = cv2.resize(rgb[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_AREA)
-        # pixel centres map to pixel centres: (u + 0.5) * scale - 0.5
-        xy = [((u - x0 + 0.5) * sx - 0.5, (v - y0 + 0.5) * sy - 0.5) for _, u, v in pts]
-        chans = [c for c, _, _ in pts]
-        if self.aug is not None:
-            out = self.aug(image=rgb, keypoints=np.array(xy, np.float32).reshape(-1, 2), channels=chans)
-            rgb, xy, chans = out["image"], [tuple(k[:2]) for k in out["keypoints"]], [int(c) for c in out["channels"]]
-        target = point_targets(zip(chans, xy), len(s.points), (h, w))
-        target[list(s.unknown), 2] = -1.0           # heatmaps.heatmap_loss: no presence target
-        return rgb, target
-
-    def __getitem__(self, i):
-        import cv2
-        import torch
-
-        from .model import to_tensor
-
-        s = self.samples[i]
-        h, w = self.cfg.input_size
-        if self.cfg.head == "heatmap":
-            rgb, target = self._heatmap_item(s)
-            return to_tensor(rgb, (h, w)), torch.from_numpy(target)
-        rgb, label = read_rgb(s.image), load_label(s.label)
-        if label.shape != rgb.shape[:2]:
-            label = cv2.resize(label, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
-        rgb, label = self._crop(rgb, label)
-        rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        if self.cfg.head == "sigmoid":
-            # thin landmark bands and discs survive the downscale by area coverage, not nearest pixel
-            label = (cv2.resize(label.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) >= 0.25).astype(np.uint8)
-        else:
-            label = cv2.resize(label, (w, h), interpolation=cv2.INTER_NEAREST)
-        if self.aug is not None:
-            out = self.aug(image=rgb, mask=label)
-            rgb, label = out["image"], out["mask"]
-        return to_tensor(rgb, (h, w)), torch.from_numpy(label.astype(np.int64))
 
 
 def dice_ce_loss(logits, target, num_classes: int, class_weights: str = "none"):
@@ -300,6 +182,8 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
         model = model.to(memory_format=torch.channels_last)
     log(f"training in {precision}")
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate)
+    from .dataset import TrainingDataset
+
     ds = TrainingDataset(train, cfg, augment=cfg.augment)
     gen = torch.Generator().manual_seed(cfg.seed)
     loader = torch.utils.data.DataLoader(ds, batch_size=min(cfg.batch_size, len(ds)), shuffle=True,
