@@ -2,8 +2,9 @@
 
 check (units, degeneracy) -> model (:mod:`.model`, cached) -> scene (:mod:`.scene`: voxels,
 normals) -> with a previous pose, tracking (:mod:`.tracking`: ICP, depth refinement, the test;
-done when it passes) -> else the global search (:mod:`.search`) -> refinement (:mod:`.refine`:
-ICP, depth) -> evidence (:mod:`.confidence`) -> rivals (:mod:`.rivals`). Camera frame, mm.
+done when it passes) -> else the global search (:mod:`.search`) -> coarse to fine
+(:func:`coarse_to_fine`: ICP and the evidence of :mod:`.confidence` for every start, then the depth
+refinement of :mod:`.refine` for the best) -> rivals (:mod:`.rivals`). Camera frame, mm.
 """
 
 from __future__ import annotations
