@@ -32,8 +32,10 @@ heatmap:
   line_fit: false
   batch_size: null        # frames a step (null: the stage's batch_size below, shared with the binary networks)
   # encoder blocks conv1 ... conv<k> kept at the starting weights (the segmentation model's; applied only
-  # when the network starts from trained weights): the demo preset's 3 cut an epoch by a third
-  frozen_blocks: 3
+  # when the network starts from trained weights). On a demo root (2026-12-25, batch 8, train s01+s02,
+  # 60 epochs, unseen s03 at 640x360, DL median over landmarks, seeds 0 / 1): 3 blocks 7.92 / 11.34 px,
+  # 5 (the whole encoder) 7.54 / 8.28 px, and an epoch 1.48x faster (2.43 against 3.59 s, interleaved)
+  frozen_blocks: 5
   # turn each frame knee-up (tibia-to-femur direction at the top) before the crop: on the same root
   # it helped the knee centre (5.1 -> 3.1 px) and hurt the A-P axis (3.8 -> 9.2 px); pooled 9.2 -> 10.4
   upright: false

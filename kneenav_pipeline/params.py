@@ -243,7 +243,7 @@ class HeatmapParams(StageParams):
                                                   "training does not flatten the location maps (heatmaps.py)")
     batch_size: int | None = Field(None, ge=1, description="frames a step; None: the landmark stage's batch_size "
                                                            "(shared with the binary networks)")
-    frozen_blocks: int = Field(3, ge=0, le=5, description="encoder blocks (conv1 ... conv5) kept at their starting "
+    frozen_blocks: int = Field(5, ge=0, le=5, description="encoder blocks (conv1 ... conv5) kept at their starting "
                                                        "weights (applied only when the network starts from trained "
                                                        "weights): their backward pass is skipped")
     line_fit: bool = Field(False, description="a line landmark is one channel whose target is its visible segment, "
