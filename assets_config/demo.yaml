@@ -42,4 +42,6 @@ landmarks:
   # for 60 epochs on s01+s02, the unseen s03 at 640x360, DL median over landmarks 7.92 px / 7.72 mm
   # against 10.11 / 9.94 (seed 1 of the same: 8.59 / 12.93; the spread of one training),
   # Whiteside's line 7.92 px / 29 deg against 6.84 / 34; 30 epochs of it missed by more (14.40 px)
+  # then the whole encoder frozen (landmarks.yaml frozen_blocks: 5): 7.54 / 8.28 px on seeds 0 / 1 against
+  # 7.92 / 11.34 with three blocks, an epoch 2.43 s against 3.59 (interleaved, 2026-12-25)
   heatmap: {epochs: 60, input_size: [96, 128], decoder_filters: 16, batch_size: 8, frozen_blocks: 5}
