@@ -46,6 +46,7 @@ class TrainingDataset:
         self.cache_bytes = int(cache_mb * 2**20)
         self.decoded: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.held_bytes = 0
+        self.knee_boxes: dict[int, tuple[int, int, int, int] | None] = {}    # mask_box of each sample's place
 
     def decode(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Sample ``i``'s (H,W,3) uint8 RGB and its (H,W) uint8 label at the image's size (heatmap
@@ -72,21 +73,24 @@ class TrainingDataset:
             self.held_bytes += rgb.nbytes + label.nbytes
         return rgb, label
 
-    def _crop_box(self, place: np.ndarray) -> tuple[int, int, int, int] | None:
-        """A jittered knee-ROI box (around ``place``'s nonzero pixels) for ``roi_share`` of the
-        samples, else None (drawn for every sample, so the stream does not depend on which frames
-        have bone)."""
+    def _crop_box(self, i: int, place: np.ndarray) -> tuple[int, int, int, int] | None:
+        """A jittered knee-ROI box (around sample ``i``'s ``place``: its nonzero pixels) for
+        ``roi_share`` of the samples, else None (drawn for every sample, so the stream does not
+        depend on which frames have bone). The box before the jitter is the same every epoch: found
+        once a sample."""
         from .roi import jitter_box, mask_box
 
         u = self.rng.random()
         if self.roi is None or u >= self.cfg.roi_share:
             return None
-        h, w = self.cfg.input_size
-        box = mask_box(place, w / h, self.roi)
+        if i not in self.knee_boxes:
+            h, w = self.cfg.input_size
+            self.knee_boxes[i] = mask_box(place, w / h, self.roi)
+        box = self.knee_boxes[i]
         return None if box is None else jitter_box(box, place.shape[:2], self.rng)
 
-    def _crop(self, rgb: np.ndarray, label: np.ndarray):
-        box = self._crop_box(label)
+    def _crop(self, i: int, rgb: np.ndarray, label: np.ndarray):
+        box = self._crop_box(i, label)
         if box is None:
             return rgb, label
         x0, y0, x1, y1 = box
@@ -116,7 +120,7 @@ class TrainingDataset:
 
             rgb, place, A = warp_upright(rgb, place)
             pts = [(c, *apply_affine(A, [(u, v)])[0]) for c, u, v in pts]
-        x0, y0, x1, y1 = self._crop_box(place) or (0, 0, W, H)
+        x0, y0, x1, y1 = self._crop_box(i, place) or (0, 0, W, H)
         h, w = self.cfg.input_size
         sx, sy = w / (x1 - x0), h / (y1 - y0)
         rgb = cv2.resize(rgb[y0:y1, x0:x1], (w, h), interpolation=cv2.INTER_AREA)
@@ -140,7 +144,7 @@ class TrainingDataset:
         if self.cfg.head == "heatmap":
             rgb, target = self._heatmap_item(i)
             return to_tensor(rgb, (h, w)), torch.from_numpy(target)
-        rgb, label = self._crop(*self.decode(i))
+        rgb, label = self._crop(i, *self.decode(i))
         rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
         if self.cfg.head == "sigmoid":
             # thin landmark bands and discs survive the downscale by area coverage, not nearest pixel
