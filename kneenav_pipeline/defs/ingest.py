@@ -197,19 +197,13 @@ def inpainted_frames(context: AssetExecutionContext, data_layout: DataLayoutReso
              description="cv2.aruco finds no marker in any inpainted frame.")
 def inpainted_frames_have_no_markers(context, inpainted_frames: pd.DataFrame, data_layout: DataLayoutResource,
                                      params: ParamsResource) -> AssetCheckResult:
-    import cv2
-
-    from ..lib.markers import detect_marker_ids, make_detector
+    from ..lib.markers import marker_ids_in_frames
 
     layout, manifest = _manifest(data_layout, context.partition_key)
     dictionary = params.stage("ingest").marker_poses.dictionary or manifest.markers.dictionary
-    detector = make_detector(dictionary)
     out_dir = layout.asset_dir("inpainted_frames", context.partition_key)
-    found = {}
-    for r in inpainted_frames.itertuples(index=False):
-        ids = detect_marker_ids(cv2.imread(str(out_dir / r.path))[..., ::-1], detector)
-        if ids:
-            found[int(r.frame_index)] = ids
+    ids = marker_ids_in_frames([out_dir / r.path for r in inpainted_frames.itertuples(index=False)], dictionary)
+    found = {int(i): v for i, v in zip(inpainted_frames["frame_index"], ids) if v}
     return AssetCheckResult(passed=bool(not found), severity=AssetCheckSeverity.ERROR,
                             metadata={"frames_checked": len(inpainted_frames), "frames_with_markers": len(found),
                                       "first": MetadataValue.json(dict(list(found.items())[:10]))})

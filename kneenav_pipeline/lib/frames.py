@@ -1,7 +1,8 @@
 """Recording -> frames at a fixed rate (FFmpeg's fps filter) with the depth frame nearest in time.
 
 Color frames are decoded from the recording and piped as raw RGB into FFmpeg (ffmpeg-python with
-imageio-ffmpeg's binary; FFmpeg cannot demux ROS bags). The pipe runs at the source rate on the
+imageio-ffmpeg's binary; FFmpeg cannot demux ROS bags); the frames its fps filter keeps come back
+raw and are encoded by OpenCV (PNG or JPEG). The pipe runs at the source rate on the
 recording's own clock: a dropped source frame repeats the previous one, so the fps filter picks
 frames by recording time. Depth is matched per kept frame by timestamp (within half a depth frame
 period, else marked missing) and saved as 16-bit PNG. Everything streams: memory stays bounded
@@ -94,11 +95,13 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
 
     Columns: frame_index, color_frame_number, color_t_ns, depth_frame_number, depth_t_ns,
     color_depth_offset_ms, depth_missing, color_path, depth_path (relative to ``out_dir``).
-    Depth is matched in a worker thread (its own reader of the file) while FFmpeg encodes.
+    Depth is matched in a worker thread (its own reader of the file), and the kept frames are
+    encoded in another, while the recording is decoded.
     """
     import queue
     import threading
 
+    import cv2
     import ffmpeg
     import pandas as pd
 
@@ -114,28 +117,54 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
         (work / "color").mkdir()
         (work / "depth").mkdir()
         ext = "jpg" if image_format == "jpg" else "png"
-        # PNG at zlib level 1: lossless either way; re-encoding 10 simulated 1920x1080 frames took
-        # FFmpeg 2.4 s at its default level and 1.0 s at level 1 (decoding included), for files
-        # 4 % larger
-        out_args = {"start_number": 0}
-        if ext == "jpg":
-            out_args["q:v"] = max(1, int(round((100 - jpeg_quality) / 3)) + 1)
-        else:
-            out_args["compression_level"] = 1
+        # FFmpeg keeps the frames (its fps filter) and hands them back raw; OpenCV encodes them. Its
+        # PNG (zlib level 1, RLE) decodes about 2x faster than FFmpeg's (paeth prediction) and is
+        # smaller: on a simulated 1920x1080 frame 35-46 against 80-89 ms a decode, 3.2 against 3.7 MB
+        # (2026-12-25), and the later steps decode every frame
+        encode = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if ext == "jpg" else []
         proc = (ffmpeg.input("pipe:", format="rawvideo", pix_fmt="rgb24", s=f"{color.width}x{color.height}",
                              r=src_fps)
                 .filter("fps", fps=fps)
-                .output(str(work / "color" / f"%06d.{ext}"), **out_args)
+                .output("pipe:", format="rawvideo", pix_fmt="bgr24")
                 .global_args("-loglevel", "error", "-nostdin")
-                .run_async(pipe_stdin=True, pipe_stderr=True, cmd=ffmpeg_exe))
-        _widen_pipe(proc.stdin, 3 * color.width * color.height)
+                .run_async(pipe_stdin=True, pipe_stdout=True, pipe_stderr=True, cmd=ffmpeg_exe))
+        frame_bytes = 3 * color.width * color.height
+        _widen_pipe(proc.stdin, frame_bytes)
+        _widen_pipe(proc.stdout, frame_bytes)
         # stderr is drained in a thread so a chatty FFmpeg can never block on a full pipe
         err_chunks: list[bytes] = []
         drain = threading.Thread(target=lambda: err_chunks.append(proc.stderr.read()), daemon=True)
         drain.start()
+        failure: list[BaseException] = []
+
+        def write_kept():
+            """Encode each frame FFmpeg keeps as color/NNNNNN.<ext>, two at a time (cv2 releases the GIL)."""
+            from concurrent.futures import ThreadPoolExecutor
+
+            def encode_one(k, buf):
+                bgr = np.frombuffer(buf, np.uint8).reshape(color.height, color.width, 3)
+                if not cv2.imwrite(str(work / "color" / f"{k:06d}.{ext}"), bgr, encode):
+                    raise OSError(f"cannot write {work / 'color'} frame {k}")
+
+            k, pending = 0, []
+            try:
+                with ThreadPoolExecutor(2) as pool:
+                    while len(buf := proc.stdout.read(frame_bytes)) == frame_bytes:
+                        pending.append(pool.submit(encode_one, k, buf))
+                        k += 1
+                        if len(pending) > 2:
+                            pending.pop(0).result()
+                    for f in pending:
+                        f.result()
+            except BaseException as e:  # reported in the caller's thread
+                failure.append(e)
+                while proc.stdout.read(1 << 20):     # keep FFmpeg's pipe flowing so it can finish
+                    pass
+
+        writer = threading.Thread(target=write_kept, daemon=True)
+        writer.start()
         todo: queue.Queue = queue.Queue()
         depth_rows: dict[int, dict] = {}
-        failure: list[BaseException] = []
 
         def depth_worker():
             try:
@@ -163,6 +192,7 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
             pass
         finally:
             proc.stdin.close()
+            writer.join()
             proc.wait()
             drain.join()
         written = sorted((work / "color").glob(f"*.{ext}"))

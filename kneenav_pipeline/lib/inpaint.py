@@ -90,7 +90,8 @@ def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out
 
     Every detected marker (accepted or not: a poor pose still marks where a marker is) is masked
     and filled; frames without markers are copied unchanged. Files are written atomically, and
-    stale frames of an earlier, longer run are removed. Returns one row per frame: frame_index,
+    stale frames of an earlier, longer run are removed. Frames run side by side on
+    :func:`.frame_pool.frame_workers` threads. Returns one row per frame: frame_index,
     path (relative to ``out_dir``), markers, masked_px, passthrough.
     """
     import shutil
@@ -101,13 +102,14 @@ def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out
 
     from .atomic import atomic_path
     from .errors import InputError
+    from .frame_pool import map_frames
     from .markers import detections_from_table
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     by_frame = {k: g for k, g in marker_poses.groupby("frame_index")} if len(marker_poses) else {}
-    rows = []
-    for r in frames_index.itertuples(index=False):
+
+    def one_frame(r) -> dict:
         src = Path(frames_dir) / r.color_path
         name = f"{int(r.frame_index):06d}.png"
         group = by_frame.get(int(r.frame_index))
@@ -119,23 +121,22 @@ def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out
                     bgr = cv2.imread(str(src), cv2.IMREAD_COLOR)
                     if bgr is None or not cv2.imwrite(str(tmp), bgr):
                         raise InputError(f"frame {src} cannot be read as an image")
-            rows.append({"frame_index": int(r.frame_index), "path": name, "markers": 0, "masked_px": 0,
-                         "passthrough": True})
-        else:
-            bgr = cv2.imread(str(src), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise InputError(f"frame {src} cannot be read as an image")
-            rgb = bgr[..., ::-1]
-            dets = detections_from_table(group)
-            size_mm = float(group["size_mm"].iloc[0])
-            mask = marker_mask(rgb, dets, intr, size_mm, plate_scale=plate_scale, margin_px=margin_px,
-                               pin_search_scale=pin_search_scale, pin_max_saturation=pin_max_saturation)
-            filled = inpaint(rgb, mask, method=method, radius_px=radius_px)
-            with atomic_path(out_dir / name) as tmp:
-                if not cv2.imwrite(str(tmp), np.ascontiguousarray(filled[..., ::-1])):
-                    raise OSError(f"cannot write {out_dir / name}")
-            rows.append({"frame_index": int(r.frame_index), "path": name, "markers": len(dets),
-                         "masked_px": int(mask.sum()), "passthrough": False})
-        if progress:
-            progress(1)
+            return {"frame_index": int(r.frame_index), "path": name, "markers": 0, "masked_px": 0,
+                    "passthrough": True}
+        bgr = cv2.imread(str(src), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"frame {src} cannot be read as an image")
+        rgb = bgr[..., ::-1]
+        dets = detections_from_table(group)
+        size_mm = float(group["size_mm"].iloc[0])
+        mask = marker_mask(rgb, dets, intr, size_mm, plate_scale=plate_scale, margin_px=margin_px,
+                           pin_search_scale=pin_search_scale, pin_max_saturation=pin_max_saturation)
+        filled = inpaint(rgb, mask, method=method, radius_px=radius_px)
+        with atomic_path(out_dir / name) as tmp:
+            if not cv2.imwrite(str(tmp), np.ascontiguousarray(filled[..., ::-1])):
+                raise OSError(f"cannot write {out_dir / name}")
+        return {"frame_index": int(r.frame_index), "path": name, "markers": len(dets),
+                "masked_px": int(mask.sum()), "passthrough": False}
+
+    rows = map_frames(one_frame, frames_index.itertuples(index=False), progress=progress)
     return pd.DataFrame(rows, columns=["frame_index", "path", "markers", "masked_px", "passthrough"])

@@ -112,6 +112,28 @@ def detect_marker_ids(rgb: np.ndarray, detector) -> list[int]:
     return sorted(i for _, i in detector.detect(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)))
 
 
+def marker_ids_in_frames(paths, dictionary: str) -> list[list[int]]:
+    """For each image file of ``paths``: the ids of every marker of ``dictionary`` found in it
+    (:func:`detect_marker_ids`), frames side by side on :func:`.frame_pool.frame_workers` threads."""
+    import threading
+
+    import cv2
+
+    from .frame_pool import map_frames
+
+    local = threading.local()      # a detector per thread: OpenCV does not promise one is thread-safe
+
+    def one_frame(path) -> list[int]:
+        if not hasattr(local, "detector"):
+            local.detector = make_detector(dictionary)
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputError(f"frame {path} cannot be read as an image")
+        return detect_marker_ids(bgr[..., ::-1], local.detector)
+
+    return map_frames(one_frame, paths)
+
+
 def detect_markers(rgb: np.ndarray, intr: Intrinsics, size_mm: float, detector) -> list[MarkerDetection]:
     """Detect markers in an (H,W,3) uint8 RGB color frame and estimate each pose.
 
@@ -162,29 +184,36 @@ def marker_pose_table(frames_dir, frames_index, intr: Intrinsics, *, dictionary:
     ``frames_dir``). Returns one row per frame and marker (columns ``POSE_COLUMNS``): corners as 8
     floats (px), ``T_cam_marker`` as 16 floats row-major (mm), ``bone`` "femur" | "tibia" |
     "unknown" (an id the manifest does not assign), ``accepted`` when the RMS reprojection error is
-    at most ``max_reprojection_px``; ``ambiguity`` as in :class:`MarkerDetection`.
+    at most ``max_reprojection_px``; ``ambiguity`` as in :class:`MarkerDetection`. Frames run side
+    by side on :func:`.frame_pool.frame_workers` threads.
     """
+    import threading
     from pathlib import Path
 
     import cv2
     import pandas as pd
 
-    detector = make_detector(dictionary, corner_refinement)
-    rows = []
-    for r in frames_index.itertuples(index=False):
+    from .frame_pool import map_frames
+
+    local = threading.local()      # a detector per thread: OpenCV does not promise one is thread-safe
+
+    def one_frame(r) -> list[dict]:
+        if not hasattr(local, "detector"):
+            local.detector = make_detector(dictionary, corner_refinement)
         path = Path(frames_dir) / r.color_path
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise InputError(f"frame {path} cannot be read as an image")
-        for det in detect_markers(bgr[..., ::-1], intr, size_mm, detector):
-            rows.append({"frame_index": int(r.frame_index), "color_frame_number": int(r.color_frame_number),
-                         "marker_id": det.marker_id, "bone": bone_of_id.get(det.marker_id, "unknown"),
-                         "size_mm": float(size_mm), "corners_px": det.corners_px.ravel().tolist(),
-                         "T_cam_marker": det.T_cam_marker.ravel().tolist(),
-                         "reprojection_px": det.reprojection_px, "ambiguity": det.ambiguity,
-                         "accepted": bool(det.reprojection_px <= max_reprojection_px)})
-        if progress:
-            progress(1)
+        return [{"frame_index": int(r.frame_index), "color_frame_number": int(r.color_frame_number),
+                 "marker_id": det.marker_id, "bone": bone_of_id.get(det.marker_id, "unknown"),
+                 "size_mm": float(size_mm), "corners_px": det.corners_px.ravel().tolist(),
+                 "T_cam_marker": det.T_cam_marker.ravel().tolist(),
+                 "reprojection_px": det.reprojection_px, "ambiguity": det.ambiguity,
+                 "accepted": bool(det.reprojection_px <= max_reprojection_px)}
+                for det in detect_markers(bgr[..., ::-1], intr, size_mm, local.detector)]
+
+    rows = [row for frame in map_frames(one_frame, frames_index.itertuples(index=False), progress=progress)
+            for row in frame]
     return pd.DataFrame(rows, columns=POSE_COLUMNS)
 
 

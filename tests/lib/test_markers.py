@@ -148,3 +148,38 @@ def test_plate_polygon_is_the_scaled_marker_square():
     side = np.linalg.norm(plate[1] - plate[0])
     assert side == pytest.approx(45.0 * intr.fx / 300, rel=0.02)
 
+
+
+def test_per_frame_steps_give_the_serial_result_on_threads(sim_markers, tmp_path, monkeypatch):
+    """marker_pose_table, inpaint_frames and marker_ids_in_frames on 3 threads: the same tables and
+    byte-identical images as on 1 (each frame's work depends only on that frame)."""
+    from kneenav_pipeline.lib.frames import extract_frames
+    from kneenav_pipeline.lib.inpaint import inpaint_frames
+    from kneenav_pipeline.lib.markers import marker_ids_in_frames, marker_pose_table
+
+    root, row = sim_markers
+    cam, _, _ = _gt(root, row["session"])
+    size = cam["scene_params"]["marker_size_mm"]
+    with open_recording(row["recording"]) as rec:
+        frames = extract_frames(rec, tmp_path / "frames", fps=10)
+        intr = rec.color
+    runs = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("OMP_NUM_THREADS", threads)
+        poses = marker_pose_table(tmp_path / "frames", frames, intr, dictionary="DICT_4X4_50", size_mm=size,
+                                  bone_of_id={0: "femur", 1: "tibia"}, max_reprojection_px=2.0)
+        out = tmp_path / f"inpainted_{threads}"
+        table = inpaint_frames(tmp_path / "frames", frames, poses, intr, out)
+        runs[threads] = (poses, table, out)
+    (p1, t1, o1), (p3, t3, o3) = runs["1"], runs["3"]
+    assert len(p1) >= len(frames) and p1["accepted"].any()       # markers in most frames
+    pd.testing.assert_frame_equal(p1, p3)
+    pd.testing.assert_frame_equal(t1, t3)
+    for name in t1["path"]:
+        assert (o1 / name).read_bytes() == (o3 / name).read_bytes()
+    found = marker_ids_in_frames([tmp_path / "frames" / p for p in frames["color_path"]], "DICT_4X4_50")
+    assert sum(bool(ids) for ids in found) >= len(frames) // 2
+    assert marker_ids_in_frames([o3 / name for name in t3["path"]], "DICT_4X4_50") == [[]] * len(t3)
+    (o3 / t3["path"].iloc[0]).write_bytes(b"not a png")
+    with pytest.raises(InputError, match="cannot be read as an image"):
+        marker_ids_in_frames([o3 / name for name in t3["path"]], "DICT_4X4_50")

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..atomic import Generation, atomic_path
 from ..errors import InputError
+from ..frame_pool import map_frames
 from ..layout import DataLayout
 from .labels import load_label, read_manual_labels, read_mask_png
 from .metrics import bone_scores
@@ -88,7 +89,7 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     near_box = _nearest_label_boxes(order, {i: labelled[i] for i in train_idx}, cfg)
     for start in range(0, len(order), 16):
         chunk = order[start: start + 16]
-        imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
+        imgs = map_frames(read_rgb, [img_dir / path_of[i] for i in chunk])     # decoded side by side
         preds = predict(result.model, imgs, cfg.input_size, roi=cfg.roi(), boxes=[near_box.get(i) for i in chunk])
         for i, pred in zip(chunk, preds):
             manual_mask = load_label(labelled[i]) if i in labelled else None
@@ -162,7 +163,7 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
     rows = []
     for start in range(0, len(order), 16):
         chunk = order[start: start + 16]
-        imgs = [read_rgb(img_dir / path_of[i]) for i in chunk]
+        imgs = map_frames(read_rgb, [img_dir / path_of[i] for i in chunk])     # decoded side by side
         for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size, roi=cfg.roi(),
                                                                                runtime=runtime))):
             name = f"{i:06d}.png"

@@ -1,0 +1,41 @@
+"""lib/frame_pool.py: the threaded per-frame map keeps the serial loop's order and errors."""
+
+import threading
+import time
+
+import pytest
+
+from kneenav_pipeline.lib.frame_pool import frame_workers, map_frames
+
+
+def test_map_frames_keeps_order_and_counts_progress_on_threads():
+    names = set()
+
+    def slow_square(k):
+        names.add(threading.current_thread().name)
+        time.sleep(0.02 * (5 - k % 5))        # later items finish first
+        return k * k
+
+    done = []
+    assert map_frames(slow_square, range(10), workers=3, progress=done.append) == [k * k for k in range(10)]
+    assert done == [1] * 10
+    assert len(names) > 1 and all(n.startswith("frames") for n in names)
+    assert map_frames(slow_square, range(4), workers=1) == [0, 1, 4, 9]
+    assert map_frames(slow_square, [], workers=3) == []
+
+
+def test_map_frames_raises_the_first_error_of_the_frames():
+    def fails_on_3(k):
+        if k == 3:
+            raise ValueError(f"frame {k} is bad")
+        return k
+
+    with pytest.raises(ValueError, match="frame 3 is bad"):
+        map_frames(fails_on_3, range(8), workers=2)
+
+
+def test_frame_workers_follow_the_step_budget(monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert frame_workers() == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "")
+    assert frame_workers() >= 1
