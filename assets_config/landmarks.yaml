@@ -71,3 +71,9 @@ augment: true
 min_visible_frames: 5
 threshold: 0.5
 overlays: 4
+# the heatmap network's inference runtime in landmark_predictions and kneenav predict (as segmentation's): auto =
+# bfloat16 on a CPU with native bfloat16, else ONNX Runtime; eager on a GPU. The heatmap network on 30
+# 1920x1080 frames of a demo root (2026-12-25): eager 59 ms a frame, bf16 27; the located points moved by
+# 0.16 px median (95th percentile 0.61, max 1.6) and no landmark changed between answered and missing.
+# The binary networks run eager: bf16 moves their thresholded maps' line fits by pixels
+inference_runtime: auto

@@ -290,7 +290,8 @@ def _trained_tables(layout, train, p, method: str, sessions, inputs, folder: Pat
 
     trained = train_landmark_version(layout, train, p, method=method, models_dir=folder, log=lambda m: None)
     models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence,
-                                  test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading)
+                                  test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading,
+                                  runtime=p.inference_runtime)
     tables = []
     for s in sessions:
         table, _, _ = predict_landmarks(layout, s, models, **inputs[s], fusion=p.fusion, log=lambda m: None)

@@ -290,6 +290,10 @@ class LandmarkParams(StageParams):
     min_visible_frames: int = Field(5, ge=1, description="a landmark seen in fewer training frames gets no model")
     threshold: float = Field(0.5, gt=0, lt=1, description="probability threshold of the post-processing")
     overlays: int = Field(4, ge=0, description="overlay PNGs per session")
+    inference_runtime: Literal["auto", "eager", "onnxruntime", "bf16"] = Field(
+        "auto", description="landmark_predictions and kneenav predict: the heatmap networks' runtime, as "
+                            "segmentation.inference_runtime (auto = bfloat16 on a CPU with native bfloat16, else "
+                            "ONNX Runtime on the CPU; eager PyTorch on a GPU)")
 
 
 class ReportParams(StageParams):

@@ -57,7 +57,8 @@ def cmd_predict(args) -> int:
     layout = DataLayout(resolve_data_root(getattr(args, "data", None)))
     models = load_model_set(layout, segmentation=wanted.get("segmentation"), landmarks=wanted.get("landmarks"),
                             device=args.device, landmark_threshold=lp.threshold, min_presence=lp.heatmap.min_presence,
-                            test_time_crops=lp.heatmap.test_time_crops, reading=lp.heatmap.reading)
+                            test_time_crops=lp.heatmap.test_time_crops, reading=lp.heatmap.reading,
+                            landmark_runtime=lp.inference_runtime)
     print(f"kneenav predict: {footage.kind} {footage.path} at {footage.fps:g} fps"
           + (f", every {footage.every}" if footage.every > 1 else "")
           + f"; segmentation {models.segmentation_version}, landmarks {models.landmarks_version or 'none'}"

@@ -100,7 +100,8 @@ def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayout
         raise InputError(f"no landmark model under {layout.model_dir('landmarks')}: materialize landmark_model first")
     models = load_landmark_models(layout.model_dir("landmarks", version), compute.torch_device(),
                                   threshold=p.threshold, min_presence=p.heatmap.min_presence,
-                                  test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading)
+                                  test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading,
+                                  runtime=p.inference_runtime)
     table, drawn, images = predict_landmarks(
         layout, s, models, recording=recording, frames=frames, inpainted_frames=inpainted_frames,
         landmark_labels=landmark_labels, bone_registrations=bone_registrations, bone_masks=bone_masks,

@@ -42,6 +42,18 @@ def test_both_methods_train_and_locate(ci_cohort_materialized, tmp_path):
                     assert 0.0 <= guess.confidence <= 1.0
                 else:
                     assert np.isnan(guess.confidence)
+        # the heatmap networks' inference runtimes answer as eager does: ONNX Runtime to float32
+        # rounding, bfloat16 (weights and activations rounded to 8 bits of mantissa) within half a
+        # pixel; the binary networks run eager whatever the runtime (their maps are thresholded)
+        for runtime, tol_px in (("onnxruntime", 0.05), ("bf16", 0.5 if method == "heatmap" else 0.0)):
+            other = load_landmark_models(trained.folder, "cpu", threshold=p.threshold,
+                                         min_presence=p.heatmap.min_presence, runtime=runtime).locate(images, bone)
+            shifts = [np.abs(g[k].points_px - h[k].points_px).max() for g, h in zip(guesses, other) for k in g
+                      if g[k].points_px is not None and h[k].points_px is not None]
+            answered = [(g[k].points_px is None) == (h[k].points_px is None) for g, h in zip(guesses, other) for k in g]
+            print(f"{method} {runtime}: {len(shifts)} located, max shift {max(shifts, default=0):.3f} px, "
+                  f"{answered.count(False)} answered differently")
+            assert shifts and max(shifts) <= tol_px and np.mean(answered) >= 0.9
         found[method] = trained
     # one network per bone against one per landmark
     assert len(found["heatmap"].index["networks"]) <= 2

@@ -70,10 +70,11 @@ def version_folder(layout: DataLayout, name: str, wanted: str | None) -> tuple[s
 
 def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landmarks: str | None = None,
                    device: str = "auto", landmark_threshold: float = 0.5, min_presence: float = 0.25,
-                   test_time_crops: int = 1, reading: str = "mean") -> ModelSet:
+                   test_time_crops: int = 1, reading: str = "mean", landmark_runtime: str = "auto") -> ModelSet:
     """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks);
     ``landmark_threshold`` / ``min_presence``, ``test_time_crops``, ``reading``: the landmark
-    stage's reading of binary maps / heatmaps.
+    stage's reading of binary maps / heatmaps; ``landmark_runtime``: the landmark networks'
+    inference runtime (the segmentation network runs on ``auto``'s).
     InputError when there is no segmentation model, or a named version is missing."""
     from ..landmarks.models import load_landmark_models
     from ..segmentation.train import load_checkpoint, resolve_device
@@ -95,7 +96,7 @@ def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landm
             out.landmarks_version, lm_folder = found
             out.landmarks = load_landmark_models(lm_folder, dev, threshold=landmark_threshold,
                                                  min_presence=min_presence, test_time_crops=test_time_crops,
-                                                 reading=reading)
+                                                 reading=reading, runtime=landmark_runtime)
     return out
 
 

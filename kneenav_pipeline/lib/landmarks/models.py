@@ -119,9 +119,15 @@ class LandmarkModels:
 
 def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
                          min_presence: float = 0.25, test_time_crops: int = 1,
-                         reading: str = "mean") -> LandmarkModels:
+                         reading: str = "mean", runtime: str = "eager") -> LandmarkModels:
     """The models of a version folder (``index.json`` and a checkpoint per network); heatmap
-    networks read ``test_time_crops`` crops of a frame by ``reading`` (:func:`.heatmap.locate_points`)."""
+    networks read ``test_time_crops`` crops of a frame by ``reading`` (:func:`.heatmap.locate_points`).
+    ``runtime``: the heatmap networks' inference runtime (:func:`..segmentation.runtime.inference_model`;
+    ``auto``: bfloat16 on a CPU with native bfloat16, else ONNX Runtime; eager on a GPU). The binary
+    networks run eager: their maps are thresholded, and bfloat16's rounding moves pixels near the
+    threshold across it (a line fit moved by up to 5.8 px on the CI cohort, the heatmaps' soft-argmax
+    by 0.11)."""
+    from ..segmentation.runtime import inference_model
     from ..segmentation.train import load_checkpoint
     from .training import landmark_kind
 
@@ -139,7 +145,7 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
             channels = {k: list(c) for k, c in entry["channels"].items()}
             if cfg.head != "heatmap" or cfg.num_classes != sum(len(c) for c in channels.values()):
                 raise InputError(f"{folder / entry['folder']} is not the {name!r} heatmap network of its index")
-            networks[name] = (model, cfg, channels)
+            networks[name] = (inference_model(model, cfg.input_size, runtime), cfg, channels)
     else:
         for key, entry in index["models"].items():
             model, cfg, _ = load_checkpoint(folder / entry["folder"], device)
