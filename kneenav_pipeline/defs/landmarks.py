@@ -11,14 +11,6 @@ from .resources import ComputeDeviceResource, DataLayoutResource, ParamsResource
 GROUP = "landmarks"
 
 
-def _label_params(p):
-    from ..lib.landmarks.labels import LabelParams
-
-    return LabelParams(band_width_px=p.band_width_px, disc_radius_px=p.disc_radius_px,
-                       depth_tol_mm=p.depth_tolerance_mm, line_step_mm=p.line_step_mm, pose=p.pose,
-                       max_pose_offset_mm=p.max_pose_offset_mm, depth_search_mm=p.depth_search_mm)
-
-
 @asset(**asset_kwargs("landmark_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="3",
        description="Model-frame landmarks (the manifest's landmark file) projected into every frame with the "
                    "tracked bone marker and the model-to-anatomy registration (median registration in the marker "
@@ -30,13 +22,14 @@ def _label_params(p):
 def landmark_labels(context: AssetExecutionContext, data_layout: DataLayoutResource, params: ParamsResource,
                     recording: pd.DataFrame, frames: pd.DataFrame, marker_poses: pd.DataFrame,
                     propagated_labels: pd.DataFrame, bone_registrations: pd.DataFrame) -> pd.DataFrame:
+    from ..lib.landmarks.labels import LabelParams
     from ..lib.landmarks.stages import label_session
 
     s = context.partition_key
     table, summary = label_session(data_layout.layout(), s, recording=recording, frames=frames,
                                    propagated_labels=propagated_labels, marker_poses=marker_poses,
                                    bone_registrations=bone_registrations,
-                                   params=_label_params(params.stage("landmarks")),
+                                   params=LabelParams.from_stage(params.stage("landmarks")),
                                    progress=progress_logger(context, "landmark_labels", len(frames), every=20))
     table.insert(0, "session", s)
     context.add_output_metadata({k: MetadataValue.json(v) if isinstance(v, dict) else v for k, v in summary.items()})

@@ -99,3 +99,25 @@ def test_the_heatmap_step_budget_cuts_the_epochs_and_line_channels_train_and_loc
     (guess,) = models.locate([image], [mask])
     for k in lines:
         assert guess[k].points_px.shape == (2, 2) and np.isfinite(guess[k].points_px).all()
+
+
+def test_landmark_labels_on_threads_are_the_serial_labels(ci_cohort_materialized, tmp_path, monkeypatch):
+    """label_session runs frames side by side (lib/frame_pool): on 3 threads the same table and
+    the same label PNGs, bit for bit, as on 1."""
+    from kneenav_pipeline.lib.landmarks.labels import LabelParams
+    from kneenav_pipeline.lib.landmarks.stages import label_session
+    from tests.conftest import copy_root
+
+    layout = DataLayout(copy_root(ci_cohort_materialized, tmp_path / "root"))
+    inputs = {a: pd.read_parquet(layout.table_path(a, "s03"))
+              for a in ("recording", "frames", "propagated_labels", "marker_poses", "bone_registrations")}
+    out = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("OMP_NUM_THREADS", threads)
+        table, summary = label_session(layout, "s03", **inputs,
+                                       params=LabelParams.from_stage(stage_params("landmarks", "ci")))
+        pngs = {name: (layout.asset_dir("landmark_labels", "s03") / name).read_bytes() for name in table["mask_path"].unique()}
+        out[threads] = (table.drop(columns=["mask_path"]), summary, sorted(pngs.values()))
+    assert out["1"][0]["visible"].any()
+    pd.testing.assert_frame_equal(out["1"][0], out["3"][0])
+    assert out["1"][1] == out["3"][1] and out["1"][2] == out["3"][2]

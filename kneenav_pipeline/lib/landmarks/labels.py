@@ -38,6 +38,13 @@ class LabelParams:
     max_pose_offset_mm: float = 10.0   # a marker pose farther than this from the measured depth labels nothing
     depth_search_mm: float = 6.0       # a marker-posed landmark's depth test looks this far around its projection
 
+    @classmethod
+    def from_stage(cls, p) -> "LabelParams":
+        """The labelling settings of the landmarks stage's parameters (``params.LandmarksParams``)."""
+        return cls(band_width_px=p.band_width_px, disc_radius_px=p.disc_radius_px,
+                   depth_tol_mm=p.depth_tolerance_mm, line_step_mm=p.line_step_mm, pose=p.pose,
+                   max_pose_offset_mm=p.max_pose_offset_mm, depth_search_mm=p.depth_search_mm)
+
 
 def geometry_columns(view: LandmarkView, prefix: str = "") -> dict:
     """u0, v0, u1, v1 (px), z0_mm, z1_mm and the 3D point (camera frame, mm) of a view."""

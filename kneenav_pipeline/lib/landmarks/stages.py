@@ -46,10 +46,14 @@ def simulator_truth(layout: DataLayout, session: str) -> dict | None:
 
 def label_session(layout: DataLayout, session: str, *, recording, frames, propagated_labels, marker_poses,
                   bone_registrations, params: LabelParams, progress=None):
-    """Landmark labels of every frame; returns (table, summary). See :mod:`.labels`."""
+    """Landmark labels of every frame, frames side by side on :func:`..frame_pool.frame_workers`
+    threads (the mesh ray casters are read-only once built); returns (table, summary). See
+    :mod:`.labels`."""
     import cv2
+    import open3d as o3d
     import pandas as pd
 
+    from ..frame_pool import map_frames
     from ..recording import stream_intrinsics
     from ..registration.evaluation import bone_marker_poses, marker_model_transforms
     from ..results import read_asset_table
@@ -69,8 +73,8 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
     frames_dir, lab_dir = layout.asset_dir("frames", session), layout.asset_dir("propagated_labels", session)
     out_dir = layout.asset_dir("landmark_labels", session)
     gen = Generation.for_table(out_dir, read_asset_table(layout, "landmark_labels", session), "mask_path")
-    rows = []
-    for r in frames.itertuples(index=False):
+    def one_frame(r) -> list[dict]:
+        rows = []
         i, n = int(r.frame_index), int(r.color_frame_number)
         depth_mm = aligned_depth(frames_dir, r.depth_path, recording, on_demand=True)   # read at a few pixels
         labels = read_mask_png(lab_dir / label_of[i]) if i in label_of else None
@@ -125,8 +129,12 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
                 if row["visible"] and tv.visible:
                     row["label_err_px"], _ = geometry_error_px(lm.kind, tv.endpoints_px, view.endpoints_px)
             rows.append(row)
-        if progress:
-            progress(1)
+        return rows
+
+    for raycaster in raycasters.values():       # built on the first cast: once, before the threads
+        raycaster.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
+    rows = [row for frame in map_frames(one_frame, frames.itertuples(index=False), progress=progress)
+            for row in frame]
     table = gen.commit(pd.DataFrame(rows), "mask_path", legacy=tuple(f.name for f in out_dir.glob("[0-9]*.png")))
     summary = {"frames": len(frames), "landmarks": len(landmarks),
                "poses": {f"{b}/{src}": int(c) for (b, src), c in
