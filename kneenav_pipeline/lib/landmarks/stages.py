@@ -73,6 +73,7 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
     frames_dir, lab_dir = layout.asset_dir("frames", session), layout.asset_dir("propagated_labels", session)
     out_dir = layout.asset_dir("landmark_labels", session)
     gen = Generation.for_table(out_dir, read_asset_table(layout, "landmark_labels", session), "mask_path")
+
     def one_frame(r) -> list[dict]:
         rows = []
         i, n = int(r.frame_index), int(r.color_frame_number)
