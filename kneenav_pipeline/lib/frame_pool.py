@@ -9,6 +9,7 @@ the one the serial loop gives: the work of a frame depends only on that frame.
 from __future__ import annotations
 
 import os
+import threading
 from typing import Callable, Iterable, TypeVar
 
 T = TypeVar("T")
@@ -23,6 +24,20 @@ def frame_workers() -> int:
     if value.isdigit() and int(value) > 0:
         return int(value)
     return os.cpu_count() or 1
+
+
+def per_thread(factory: Callable[[], T]) -> Callable[[], T]:
+    """A getter of one ``factory()`` object per thread, built on the thread's first call: for
+    the objects a frame's work keeps (an ArUco detector), which OpenCV does not promise are
+    thread-safe."""
+    local = threading.local()
+
+    def get() -> T:
+        if not hasattr(local, "obj"):
+            local.obj = factory()
+        return local.obj
+
+    return get
 
 
 def map_frames(fn: Callable[[T], R], items: Iterable[T], *, workers: int | None = None,

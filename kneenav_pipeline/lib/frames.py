@@ -138,8 +138,13 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
         failure: list[BaseException] = []
 
         def write_kept():
-            """Encode each frame FFmpeg keeps as color/NNNNNN.<ext>, two at a time (cv2 releases the GIL)."""
+            """Encode each frame FFmpeg keeps as color/NNNNNN.<ext>, :func:`.frame_pool.frame_workers`
+            at a time (cv2 releases the GIL)."""
             from concurrent.futures import ThreadPoolExecutor
+
+            from .frame_pool import frame_workers
+
+            workers = frame_workers()
 
             def encode_one(k, buf):
                 bgr = np.frombuffer(buf, np.uint8).reshape(color.height, color.width, 3)
@@ -148,11 +153,11 @@ def extract_frames(rec: Recording, out_dir: Path, *, fps: float = 10.0, image_fo
 
             k, pending = 0, []
             try:
-                with ThreadPoolExecutor(2) as pool:
+                with ThreadPoolExecutor(workers) as pool:
                     while len(buf := proc.stdout.read(frame_bytes)) == frame_bytes:
                         pending.append(pool.submit(encode_one, k, buf))
                         k += 1
-                        if len(pending) > 2:
+                        if len(pending) > workers:       # a frame in flight per encoder, no more
                             pending.pop(0).result()
                     for f in pending:
                         f.result()

@@ -103,6 +103,7 @@ def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out
     from .atomic import atomic_path
     from .errors import InputError
     from .frame_pool import map_frames
+    from .images import read_rgb
     from .markers import detections_from_table
 
     out_dir = Path(out_dir)
@@ -123,10 +124,7 @@ def inpaint_frames(frames_dir, frames_index, marker_poses, intr: Intrinsics, out
                         raise InputError(f"frame {src} cannot be read as an image")
             return {"frame_index": int(r.frame_index), "path": name, "markers": 0, "masked_px": 0,
                     "passthrough": True}
-        bgr = cv2.imread(str(src), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(f"frame {src} cannot be read as an image")
-        rgb = bgr[..., ::-1]
+        rgb = read_rgb(src)
         dets = detections_from_table(group)
         size_mm = float(group["size_mm"].iloc[0])
         mask = marker_mask(rgb, dets, intr, size_mm, plate_scale=plate_scale, margin_px=margin_px,

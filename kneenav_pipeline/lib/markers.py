@@ -115,23 +115,11 @@ def detect_marker_ids(rgb: np.ndarray, detector) -> list[int]:
 def marker_ids_in_frames(paths, dictionary: str) -> list[list[int]]:
     """For each image file of ``paths``: the ids of every marker of ``dictionary`` found in it
     (:func:`detect_marker_ids`), frames side by side on :func:`.frame_pool.frame_workers` threads."""
-    import threading
+    from .frame_pool import map_frames, per_thread
+    from .images import read_rgb
 
-    import cv2
-
-    from .frame_pool import map_frames
-
-    local = threading.local()      # a detector per thread: OpenCV does not promise one is thread-safe
-
-    def one_frame(path) -> list[int]:
-        if not hasattr(local, "detector"):
-            local.detector = make_detector(dictionary)
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(f"frame {path} cannot be read as an image")
-        return detect_marker_ids(bgr[..., ::-1], local.detector)
-
-    return map_frames(one_frame, paths)
+    detector = per_thread(lambda: make_detector(dictionary))
+    return map_frames(lambda path: detect_marker_ids(read_rgb(path), detector()), paths)
 
 
 def detect_markers(rgb: np.ndarray, intr: Intrinsics, size_mm: float, detector) -> list[MarkerDetection]:
@@ -187,30 +175,24 @@ def marker_pose_table(frames_dir, frames_index, intr: Intrinsics, *, dictionary:
     at most ``max_reprojection_px``; ``ambiguity`` as in :class:`MarkerDetection`. Frames run side
     by side on :func:`.frame_pool.frame_workers` threads.
     """
-    import threading
     from pathlib import Path
 
-    import cv2
     import pandas as pd
 
-    from .frame_pool import map_frames
+    from .frame_pool import map_frames, per_thread
+    from .images import read_rgb
 
-    local = threading.local()      # a detector per thread: OpenCV does not promise one is thread-safe
+    detector = per_thread(lambda: make_detector(dictionary, corner_refinement))
 
     def one_frame(r) -> list[dict]:
-        if not hasattr(local, "detector"):
-            local.detector = make_detector(dictionary, corner_refinement)
-        path = Path(frames_dir) / r.color_path
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputError(f"frame {path} cannot be read as an image")
+        rgb = read_rgb(Path(frames_dir) / r.color_path)
         return [{"frame_index": int(r.frame_index), "color_frame_number": int(r.color_frame_number),
                  "marker_id": det.marker_id, "bone": bone_of_id.get(det.marker_id, "unknown"),
                  "size_mm": float(size_mm), "corners_px": det.corners_px.ravel().tolist(),
                  "T_cam_marker": det.T_cam_marker.ravel().tolist(),
                  "reprojection_px": det.reprojection_px, "ambiguity": det.ambiguity,
                  "accepted": bool(det.reprojection_px <= max_reprojection_px)}
-                for det in detect_markers(bgr[..., ::-1], intr, size_mm, local.detector)]
+                for det in detect_markers(rgb, intr, size_mm, detector())]
 
     rows = [row for frame in map_frames(one_frame, frames_index.itertuples(index=False), progress=progress)
             for row in frame]

@@ -39,3 +39,14 @@ def test_frame_workers_follow_the_step_budget(monkeypatch):
     assert frame_workers() == 1
     monkeypatch.setenv("OMP_NUM_THREADS", "")
     assert frame_workers() >= 1
+
+
+def test_per_thread_builds_one_object_a_thread():
+    from kneenav_pipeline.lib.frame_pool import per_thread
+
+    built = []
+    get = per_thread(lambda: built.append(threading.current_thread().name) or object())
+    first = get()
+    assert get() is first and len(built) == 1
+    seen = map_frames(lambda _: id(get()), range(6), workers=2)
+    assert 2 <= len(built) <= 3 and len(set(seen)) == len(built) - 1      # one each for the pool's threads

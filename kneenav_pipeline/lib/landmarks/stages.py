@@ -50,7 +50,6 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
     threads (the mesh ray casters are read-only once built); returns (table, summary). See
     :mod:`.labels`."""
     import cv2
-    import open3d as o3d
     import pandas as pd
 
     from ..frame_pool import map_frames
@@ -132,8 +131,6 @@ def label_session(layout: DataLayout, session: str, *, recording, frames, propag
             rows.append(row)
         return rows
 
-    for raycaster in raycasters.values():       # built on the first cast: once, before the threads
-        raycaster.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
     rows = [row for frame in map_frames(one_frame, frames.itertuples(index=False), progress=progress)
             for row in frame]
     table = gen.commit(pd.DataFrame(rows), "mask_path", legacy=tuple(f.name for f in out_dir.glob("[0-9]*.png")))

@@ -116,11 +116,14 @@ def surface_distance_mm(raycaster, T_scene_model: np.ndarray, scene_points_mm: n
 
 
 def mesh_raycaster(vertices: np.ndarray, faces: np.ndarray):
-    """An Open3D RaycastingScene of a mesh (model frame, mm); build once per mesh."""
+    """An Open3D RaycastingScene of a mesh (model frame, mm); build once per mesh. Open3D builds
+    the scene on its first cast; that cast is done here, so that threads sharing the scene only
+    read it."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    scene.cast_rays(o3d.core.Tensor(np.array([[0, 0, 0, 0, 0, 1]], np.float32)))
     return scene
 
 
