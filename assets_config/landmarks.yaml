@@ -44,6 +44,10 @@ fusion:
   geometric_floor_mm: 3.0   # added to the registration's predicted SD (bench floor: 2.83 mm true translation median)
   gate_sigma: 3.0           # farther apart than this many combined SDs: the route with the smaller SD, not the mean
 band_width_px: 9          # label band of a line landmark, px at the frame's resolution
+# a predicted line whose ends lie closer than this (px at the frame's resolution) has no direction and is
+# reported missing: on the demo root of 2026-12-25 the heatmap's two A-P axis ends lay 0.3 px apart in one
+# frame of s03 and that line's direction moved 21 -> 83 deg between two runs (error 1.5 -> 19.7 px)
+min_line_length_px: 9.0
 disc_radius_px: 8         # label disc of a point landmark, px
 depth_tolerance_mm: 5.0   # a landmark is visible where the measured depth agrees within this (the pose's offset out)
 # a marker pose farther from the measured depth (median over its bone's pixels) labels nothing in that

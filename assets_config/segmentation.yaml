@@ -22,7 +22,7 @@ propagation:            # the thesis's semi-supervised labels, one model per bon
   decoder_filters: 16
   input_size: [256, 320]
 overlays: 6             # bone_masks: prediction-vs-label overlay PNGs per session
-inference_runtime: auto  # bone_masks, kneenav predict: bf16 on a CPU with native bfloat16, else ONNX Runtime; eager on a GPU (bench segmentation-speed)
+inference_runtime: auto  # bone_masks, propagated_labels, kneenav predict: bf16 on a CPU with native bfloat16, else ONNX Runtime; eager on a GPU (bench segmentation-speed)
 # The knee region of interest (lib/segmentation/roi.py): this share of the training images are crops
 # around the bones; prediction segments the whole frame, then the crop around the bones it found
 # (grown roi_margin of their extent each side) at the input size. bench segmentation measures it

@@ -284,14 +284,12 @@ def full_size_test_root(root: Path, seconds: float, preset: str, progress):
 
 def _trained_tables(layout, train, p, method: str, sessions, inputs, folder: Path):
     """(the trained version, its prediction tables on ``sessions``, routes renamed by ``method``)."""
-    from kneenav_pipeline.lib.landmarks.models import load_landmark_models
+    from kneenav_pipeline.lib.landmarks.models import load_landmark_models, reading_options
     from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
     from kneenav_pipeline.lib.landmarks.version import train_landmark_version
 
     trained = train_landmark_version(layout, train, p, method=method, models_dir=folder, log=lambda m: None)
-    models = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence,
-                                  test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading,
-                                  runtime=p.inference_runtime)
+    models = load_landmark_models(trained.folder, "cpu", **reading_options(p))
     tables = []
     for s in sessions:
         table, _, _ = predict_landmarks(layout, s, models, **inputs[s], fusion=p.fusion, log=lambda m: None)
@@ -357,7 +355,9 @@ def _report(layout, sessions, train, preset, command: str, test_note: str, t0: f
               f"{test_note}Trained on {sorted(train)}, tested on {sessions}; reference: {ref} (the simulator's projection of "
               "the true landmark on visible bone). Scored: frames where the reference sees the landmark; a failure is "
               "a frame where the route gives nothing (learned: presence below `min_presence` / no pixel above the "
-              "threshold; geometric: no registration passed the success test in that frame). The error columns are "
+              "threshold / a line shorter than `min_line_length_px`; geometric: no registration passed the success "
+              "test in that frame). A line's angle is scored where the reference segment is at least "
+              "`min_line_length_px` long. The error columns are "
               "over the frames a route answers; `px median, a miss failed` counts each failure as an infinite error, "
               "so routes that answer in different frames compare on the same frames (`miss`: half or more failed).",
               "",

@@ -93,6 +93,7 @@ def _agreement(out: Path, pipeline_masks: list) -> np.ndarray:
 def run(repeats: int = 3, results: Path = RESULTS, data: str | None = None, progress=print) -> str:
     from kneenav_pipeline.lib.errors import InputError
     from kneenav_pipeline.lib.footage.inference import load_model_set
+    from kneenav_pipeline.lib.landmarks.models import reading_options
     from kneenav_pipeline.lib.footage.reader import open_footage
     from kneenav_pipeline.lib.footage.run import predict_footage
     from kneenav_pipeline.lib.layout import DataLayout, resolve_data_root
@@ -106,7 +107,7 @@ def run(repeats: int = 3, results: Path = RESULTS, data: str | None = None, prog
     from kneenav_pipeline.config import stage_params
 
     lp = stage_params("landmarks")
-    full = load_model_set(layout, landmark_threshold=lp.threshold, min_presence=lp.heatmap.min_presence)
+    full = load_model_set(layout, landmark_options=reading_options(lp))
     seg_only = load_model_set(layout, landmarks="none")
     lines, best = [], None
     for s in sessions:

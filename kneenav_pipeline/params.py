@@ -267,6 +267,8 @@ class LandmarkParams(StageParams):
     heatmap: HeatmapParams = HeatmapParams()
     fusion: FusionParams = FusionParams()
     band_width_px: int = Field(9, ge=1, description="label band width of a line landmark (px, full frame)")
+    min_line_length_px: float = Field(9.0, ge=0, description="a predicted line whose ends lie closer (px, full "
+                                                              "frame) has no direction: reported missing (0: none)")
     disc_radius_px: int = Field(8, ge=1, description="label disc radius of a point landmark (px, full frame)")
     depth_tolerance_mm: float = Field(5.0, gt=0, description="visibility: |measured - landmark depth| at most this")
     max_pose_offset_mm: float = Field(10.0, gt=0, description="a marker pose whose depth is farther than this from "

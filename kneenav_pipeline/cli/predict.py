@@ -44,6 +44,7 @@ def cmd_predict(args) -> int:
 
     from ..config import stage_params
     from ..lib.footage.inference import load_model_set
+    from ..lib.landmarks.models import reading_options
     from ..lib.footage.reader import open_footage
     from ..lib.footage.run import check_out_dir, predict_footage
     from ..lib.layout import DataLayout, resolve_data_root
@@ -56,9 +57,7 @@ def cmd_predict(args) -> int:
     footage = open_footage(args.input, fps=args.fps, every=args.every)
     layout = DataLayout(resolve_data_root(getattr(args, "data", None)))
     models = load_model_set(layout, segmentation=wanted.get("segmentation"), landmarks=wanted.get("landmarks"),
-                            device=args.device, landmark_threshold=lp.threshold, min_presence=lp.heatmap.min_presence,
-                            test_time_crops=lp.heatmap.test_time_crops, reading=lp.heatmap.reading,
-                            landmark_runtime=lp.inference_runtime)
+                            device=args.device, landmark_options=reading_options(lp))
     print(f"kneenav predict: {footage.kind} {footage.path} at {footage.fps:g} fps"
           + (f", every {footage.every}" if footage.every > 1 else "")
           + f"; segmentation {models.segmentation_version}, landmarks {models.landmarks_version or 'none'}"

@@ -65,7 +65,7 @@ def landmark_model(context: AssetExecutionContext, data_layout: DataLayoutResour
     return pd.DataFrame(trained.rows)
 
 
-@asset(**asset_kwargs("landmark_predictions"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1", deps=[landmark_model],
+@asset(**asset_kwargs("landmark_predictions"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2", deps=[landmark_model],
        description="Landmarks predicted per frame by the landmark networks (heatmap: peak and heat-weighted "
                    "line on the knee crop; binary: weighted TLS line on the largest component, centroid for points) and by the geometric alternative (model-frame landmark projected with the "
                    "frame's registration), plus each observer where the landmark file has several; errors against "
@@ -82,7 +82,7 @@ def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayout
     from ..lib.errors import InputError
     from ..lib.images import read_rgb
     from ..lib.landmarks.evaluation import error_boxplot_png, overlay_png, summarize_predictions
-    from ..lib.landmarks.models import load_landmark_models
+    from ..lib.landmarks.models import load_landmark_models, reading_options
     from ..lib.landmarks.stages import predict_landmarks
 
     layout = data_layout.layout()
@@ -91,10 +91,7 @@ def landmark_predictions(context: AssetExecutionContext, data_layout: DataLayout
     version = latest_model_version(layout, "landmarks")
     if version is None:
         raise InputError(f"no landmark model under {layout.model_dir('landmarks')}: materialize landmark_model first")
-    models = load_landmark_models(layout.model_dir("landmarks", version), compute.torch_device(),
-                                  threshold=p.threshold, min_presence=p.heatmap.min_presence,
-                                  test_time_crops=p.heatmap.test_time_crops, reading=p.heatmap.reading,
-                                  runtime=p.inference_runtime)
+    models = load_landmark_models(layout.model_dir("landmarks", version), compute.torch_device(), **reading_options(p))
     table, drawn, images = predict_landmarks(
         layout, s, models, recording=recording, frames=frames, inpainted_frames=inpainted_frames,
         landmark_labels=landmark_labels, bone_registrations=bone_registrations, bone_masks=bone_masks,

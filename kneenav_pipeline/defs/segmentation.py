@@ -33,7 +33,7 @@ def _fmt(v):
     return None if v is None or v != v else round(float(v), 4)
 
 
-@asset(**asset_kwargs("propagated_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="1",
+@asset(**asset_kwargs("propagated_labels"), partitions_def=sessions_partitions, group_name=GROUP, code_version="2",
        description="Bone labels for every frame, the thesis's semi-supervised way: a model fitted to up to K "
                    "manual labels of this session (spread over time; every n-th held out), predicting the "
                    "others. PNG masks under out/propagated_labels/{session}; manual frames keep their label.")
@@ -50,7 +50,7 @@ def propagated_labels(context: AssetExecutionContext, data_layout: DataLayoutRes
     table, summary = propagate_labels(data_layout.layout(), context.partition_key, frames, inpainted_frames, cfg,
                                       k=q.frames_per_instance, holdout_every=q.holdout_every, min_steps=q.min_steps,
                                       vgg11_weights=p.vgg11_weights, device=compute.torch_device(),
-                                      log=context.log.info)
+                                      log=context.log.info, runtime=p.inference_runtime)
     if "skipped" in summary:
         context.log.warning(f"{summary['skipped']}: no labels, the session is left out of training")
     table.insert(0, "session", context.partition_key)

@@ -41,7 +41,18 @@ def test_both_methods_train_and_locate(ci_cohort_materialized, tmp_path):
                     assert guess.points_px.shape == ((2, 2) if guess.kind == "line" else (1, 2))
                     assert 0.0 <= guess.confidence <= 1.0
                 else:
-                    assert np.isnan(guess.confidence)
+                    assert np.isnan(guess.confidence) and guess.reason
+        # a line shorter than min_line_px is missing, with its length in the reason; points are untouched
+        strict = load_landmark_models(trained.folder, "cpu", threshold=p.threshold, min_presence=p.heatmap.min_presence,
+                                      min_line_px=1e9).locate(images, bone)
+        for g, s in zip(guesses, strict):
+            for key, guess in g.items():
+                if guess.kind == "point" or guess.points_px is None:
+                    assert (s[key].points_px is None) == (guess.points_px is None)
+                    if guess.points_px is not None:
+                        np.testing.assert_array_equal(s[key].points_px, guess.points_px)
+                else:
+                    assert s[key].points_px is None and "below min_line_length_px" in s[key].reason
         # the heatmap networks' inference runtimes answer as eager does: ONNX Runtime to float32
         # rounding, bfloat16 (weights and activations rounded to 8 bits of mantissa) within half a
         # pixel; the binary networks run eager whatever the runtime (their maps are thresholded)
@@ -91,7 +102,7 @@ def test_the_heatmap_step_budget_cuts_the_epochs_and_line_channels_train_and_loc
     lines = [k for k, m in trained.index["models"].items() if m["kind"] == "line"]
     assert lines and all(len(trained.index["models"][k]["channels"]) == 1 for k in trained.index["models"])
     assert sorted(checkpoint["config"]["line_channels"]) == sorted(trained.index["models"][k]["channels"][0] for k in lines)
-    models = load_landmark_models(trained.folder, "cpu", min_presence=1e-6)
+    models = load_landmark_models(trained.folder, "cpu", min_presence=1e-6, min_line_px=0.0)
     inpainted = pd.read_parquet(layout.table_path("inpainted_frames", "s03"))
     masks = pd.read_parquet(layout.table_path("bone_masks", "s03"))
     image = read_rgb(layout.asset_dir("inpainted_frames", "s03") / inpainted["path"].iloc[0])

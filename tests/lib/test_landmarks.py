@@ -49,6 +49,22 @@ def test_line_errors_known_answers():
     assert angle == pytest.approx(10.0)
 
 
+def test_a_line_shorter_than_the_minimum_has_no_direction():
+    from kneenav_pipeline.lib.landmarks.models import short_line_reason
+
+    ends = np.array([[10.0, 10.0], [13.0, 14.0]])                               # 5 px long
+    assert short_line_reason(ends, 5.0) == "" and short_line_reason(ends, 4.9) == ""
+    assert short_line_reason(ends, 5.1) == "line 5.0 px long, below min_line_length_px 5.1"
+    assert short_line_reason(ends[:1], 100.0) == ""                             # a point is no line
+    assert short_line_reason(ends, 0.0) == ""
+    # a reference shorter than the minimum keeps its ends' distances but has no angle
+    fit = LineFit.through(np.array([0.0, 10.0]), np.array([100.0, 10.0]))      # y = 10
+    err, angle = line_errors(np.array([[0.0, 13.0], [3.0, 17.0]]), fit, min_line_px=9.0)   # 5 px long
+    assert err == pytest.approx(5.0) and np.isnan(angle)
+    assert line_errors(np.array([[0.0, 13.0], [3.0, 17.0]]), fit, min_line_px=5.0)[1] == pytest.approx(
+        np.degrees(np.arctan2(4, 3)))
+
+
 def test_point_centroid_is_probability_weighted_and_misses_are_none():
     prob = np.zeros((80, 80))
     prob[40, 30], prob[40, 32] = 0.6, 1.0                # weighted centroid: u = (0.6*30 + 32) / 1.6

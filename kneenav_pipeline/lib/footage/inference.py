@@ -69,12 +69,12 @@ def version_folder(layout: DataLayout, name: str, wanted: str | None) -> tuple[s
 
 
 def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landmarks: str | None = None,
-                   device: str = "auto", landmark_threshold: float = 0.5, min_presence: float = 0.25,
-                   test_time_crops: int = 1, reading: str = "mean", landmark_runtime: str = "auto") -> ModelSet:
+                   device: str = "auto", landmark_options: dict | None = None) -> ModelSet:
     """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks);
-    ``landmark_threshold`` / ``min_presence``, ``test_time_crops``, ``reading``: the landmark
-    stage's reading of binary maps / heatmaps; ``landmark_runtime``: the landmark networks'
-    inference runtime (the segmentation network runs on ``auto``'s).
+    ``landmark_options``: how the landmark networks' maps are read, the keywords of
+    :func:`..landmarks.models.load_landmark_models` (:func:`..landmarks.models.reading_options` of
+    the landmark stage's parameters; None: that function's defaults on the ``auto`` runtime, which
+    the segmentation network runs on too).
     InputError when there is no segmentation model, or a named version is missing."""
     from ..landmarks.models import load_landmark_models
     from ..segmentation.train import load_checkpoint, resolve_device
@@ -94,9 +94,8 @@ def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landm
         found = version_folder(layout, "landmarks", landmarks)
         if found is not None:
             out.landmarks_version, lm_folder = found
-            out.landmarks = load_landmark_models(lm_folder, dev, threshold=landmark_threshold,
-                                                 min_presence=min_presence, test_time_crops=test_time_crops,
-                                                 reading=reading, runtime=landmark_runtime)
+            options = {"runtime": "auto"} if landmark_options is None else landmark_options
+            out.landmarks = load_landmark_models(lm_folder, dev, **options)
     return out
 
 

@@ -11,7 +11,8 @@ prediction's 3D point is the surface its pixel sees in the depth image; the geom
 ones are posed landmarks); for lines the pixel error at the reference's depth. Only frames where the
 reference is visible are scored; a method that gives
 nothing there is a failure (``detected`` False, reason recorded); a ``dl`` detection where the
-reference is not visible is counted as a false positive.
+reference is not visible is counted as a false positive. A line's angle is scored only where the
+reference segment is at least as long as the models' ``min_line_px`` (:mod:`.postprocess`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 from ..camera import Intrinsics
 from .fusion import RouteEstimate, fuse, geometric_sd_mm
 from .labels import geometry_error_px, reference_endpoints
-from .postprocess import mm_per_px, surface_point_mm
+from .postprocess import MIN_LINE_PX, mm_per_px, surface_point_mm
 
 
 def _ref_prefix(labels_table) -> tuple[str, str]:
@@ -32,12 +33,13 @@ def _ref_prefix(labels_table) -> tuple[str, str]:
 
 
 def _errors(kind: str, ref_row, prefix: str, pred: np.ndarray, depth_mm, intr: Intrinsics,
-            pred_3d: np.ndarray | None = None) -> dict:
+            pred_3d: np.ndarray | None = None, min_line_px: float = MIN_LINE_PX) -> dict:
     """Pixel error (and angle) of a prediction, and its error in mm: lines by the pixel error at the
-    reference's depth; points by the 3D distance to the reference point, the prediction in 3D being
-    ``pred_3d`` (a posed landmark) or else the surface point its pixel sees in the depth image."""
+    reference's depth (no angle where the reference is shorter than ``min_line_px``); points by the
+    3D distance to the reference point, the prediction in 3D being ``pred_3d`` (a posed landmark)
+    or else the surface point its pixel sees in the depth image."""
     ref = reference_endpoints(ref_row, prefix)
-    err, angle = geometry_error_px(kind, ref, pred)
+    err, angle = geometry_error_px(kind, ref, pred, min_line_px)
     if kind == "line":
         z = np.nanmean([getattr(ref_row, f"{prefix}z0_mm"), getattr(ref_row, f"{prefix}z1_mm")])
         err_mm = float(err * mm_per_px(z, intr))
@@ -146,11 +148,12 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
                                 "pred_u1": pred[-1, 0] if kind == "line" else np.nan,
                                 "pred_v1": pred[-1, 1] if kind == "line" else np.nan})
                 if visible and pred is not None:
-                    row.update(_errors(kind, r, prefix, pred, depth_mm, intr, pred_3d.get(method)))
+                    row.update(_errors(kind, r, prefix, pred, depth_mm, intr, pred_3d.get(method),
+                                       models.min_line_px if models else MIN_LINE_PX))
                     drawn.setdefault(i, {}).setdefault(key, {})[method] = pred
                 elif visible:
-                    row["reason"] = {"dl": "the network finds nothing", "fused": "neither route finds it"}.get(
-                        method, "no successful registration in this frame")
+                    row["reason"] = {"dl": (guesses[key].reason if key in guesses else "") or "the network finds nothing",
+                                     "fused": "neither route finds it"}.get(method, "no successful registration in this frame")
                 elif pred is not None and method == "dl":
                     row["reason"] = "false positive: the reference is not visible"
                 rows.append(row)

@@ -66,10 +66,12 @@ def reference_endpoints(row, prefix: str = "") -> np.ndarray:
     return np.array([[g("u0"), g("v0")]])
 
 
-def geometry_error_px(kind: str, reference: np.ndarray, predicted: np.ndarray) -> tuple[float, float]:
-    """(error px, angle deg or NaN) of a predicted geometry (same layout as ``reference``)."""
+def geometry_error_px(kind: str, reference: np.ndarray, predicted: np.ndarray,
+                      min_line_px: float = 0.0) -> tuple[float, float]:
+    """(error px, angle deg or NaN) of a predicted geometry (same layout as ``reference``); a
+    reference line shorter than ``min_line_px`` has no angle (:func:`.postprocess.line_errors`)."""
     if kind == "line":
-        return line_errors(reference, LineFit.through(predicted[0], predicted[1]))
+        return line_errors(reference, LineFit.through(predicted[0], predicted[1]), min_line_px)
     return float(np.linalg.norm(reference[0] - predicted[0])), float("nan")
 
 

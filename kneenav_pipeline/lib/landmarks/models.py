@@ -11,6 +11,11 @@ Two methods (``index.json`` field ``method``):
   ``min_presence`` the landmark is reported missing; predicted error ``sd_px``: the softmax's
   spread (a line's: the larger of its ends').
 
+Either method reports a line missing when its two ends lie closer than ``min_line_px`` (px of the
+frame; the landmark stage's ``min_line_length_px``, by default its label band's width): such a
+segment has no direction, and its angle is noise (on a demo frame the heatmap's two A-P axis ends
+lay 0.3 px apart and the line's direction moved 21 -> 83 deg between two runs of the same network).
+
 :meth:`LandmarkModels.locate` is what the ``landmark_predictions`` asset and ``kneenav predict``
 both call.
 """
@@ -24,25 +29,43 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .postprocess import MIN_LINE_PX
 
 
 @dataclass
 class LandmarkGuess:
     """A landmark in one frame: ``points_px`` (2,2) line endpoints or (1,2) point (u, v), None when
     the method finds nothing; ``confidence`` in [0, 1] (NaN on a miss); ``sd_px`` the method's
-    predicted error, px of the frame (NaN: the method has no error model, the binary one)."""
+    predicted error, px of the frame (NaN: the method has no error model, the binary one);
+    ``reason`` why a miss is one ("" when found)."""
 
     kind: str
     points_px: np.ndarray | None
     confidence: float
     sd_px: float = float("nan")
+    reason: str = ""
+
+
+def missed(kind: str, reason: str) -> LandmarkGuess:
+    """A landmark the method finds nothing of, and why."""
+    return LandmarkGuess(kind, None, float("nan"), reason=reason)
+
+
+def short_line_reason(points_px: np.ndarray, min_line_px: float) -> str:
+    """Why a predicted line (2,2 ends, px) is no line: its ends closer than ``min_line_px``
+    (its direction is noise); "" when it is long enough (and for a point, (1,2))."""
+    if len(points_px) < 2:
+        return ""
+    length = float(np.linalg.norm(points_px[1] - points_px[0]))
+    return f"line {length:.1f} px long, below min_line_length_px {min_line_px:g}" if length < min_line_px else ""
 
 
 @dataclass
 class LandmarkModels:
     """``method``; ``networks``: binary {key: (model, cfg)}, heatmap {network name ("knee"): (model,
     cfg, {key: channels})};
-    ``kinds`` {key: "point" | "line"}; ``threshold`` (binary maps) or ``min_presence`` (heatmaps)."""
+    ``kinds`` {key: "point" | "line"}; ``threshold`` (binary maps) or ``min_presence`` (heatmaps);
+    ``min_line_px``: shorter lines are missing (module docstring)."""
 
     method: str
     networks: dict
@@ -52,6 +75,7 @@ class LandmarkModels:
     index: dict = field(default_factory=dict)
     test_time_crops: int = 1
     reading: str = "mean"
+    min_line_px: float = MIN_LINE_PX
 
     @property
     def keys(self) -> list[str]:
@@ -89,7 +113,8 @@ class LandmarkModels:
                     for key, chans in channels.items():
                         conf = float(presence[chans].min())
                         if conf < self.min_presence:
-                            out[k][key] = LandmarkGuess(self.kinds[key], None, float("nan"))
+                            out[k][key] = missed(self.kinds[key], f"presence {conf:.2f} below min_presence "
+                                                                  f"{self.min_presence:g}")
                             continue
                         # a point: its channel's point; a line: its channel's fit, or (the first
                         # design) the points of its two end channels
@@ -98,6 +123,9 @@ class LandmarkModels:
                         pts = apply_affine(back[k], uv)
                         if flip[k]:
                             pts[:, 0] = images[k].shape[1] - 1 - pts[:, 0]
+                        if why := short_line_reason(pts, self.min_line_px):
+                            out[k][key] = missed(self.kinds[key], why)
+                            continue
                         out[k][key] = LandmarkGuess(self.kinds[key], pts, conf, float(spread[chans].max()) * px_per[k])
             return out
         from ..segmentation.predict import predict_probabilities
@@ -112,21 +140,34 @@ class LandmarkModels:
                 else:
                     c = fit_point(heat, self.threshold)
                     pts = None if c is None else c[None]
-                conf = support_confidence(heat, self.threshold) if pts is not None else float("nan")
-                out[k][key] = LandmarkGuess(self.kinds[key], pts, conf)
+                if pts is None:
+                    out[k][key] = missed(self.kinds[key], f"too few pixels above threshold {self.threshold:g}")
+                elif why := short_line_reason(pts, self.min_line_px):
+                    out[k][key] = missed(self.kinds[key], why)
+                else:
+                    out[k][key] = LandmarkGuess(self.kinds[key], pts, support_confidence(heat, self.threshold))
         return out
+
+
+def reading_options(p) -> dict:
+    """The keywords of :func:`load_landmark_models` that the landmark stage's parameters set
+    (``p``: :class:`...params.LandmarkParams`): how its maps are read, for the
+    ``landmark_predictions`` asset, ``kneenav predict`` and the benches alike."""
+    return {"threshold": p.threshold, "min_presence": p.heatmap.min_presence,
+            "test_time_crops": p.heatmap.test_time_crops, "reading": p.heatmap.reading,
+            "runtime": p.inference_runtime, "min_line_px": p.min_line_length_px}
 
 
 def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
                          min_presence: float = 0.25, test_time_crops: int = 1,
-                         reading: str = "mean", runtime: str = "eager") -> LandmarkModels:
+                         reading: str = "mean", runtime: str = "eager", min_line_px: float = MIN_LINE_PX) -> LandmarkModels:
     """The models of a version folder (``index.json`` and a checkpoint per network); heatmap
     networks read ``test_time_crops`` crops of a frame by ``reading`` (:func:`.heatmap.locate_points`).
     ``runtime``: the heatmap networks' inference runtime (:func:`..segmentation.runtime.inference_model`;
     ``auto``: bfloat16 on a CPU with native bfloat16, else ONNX Runtime; eager on a GPU). The binary
     networks run eager: their maps are thresholded, and bfloat16's rounding moves pixels near the
     threshold across it (a line fit moved by up to 5.8 px on the CI cohort, the heatmaps' soft-argmax
-    by 0.11)."""
+    by 0.11). ``min_line_px``: a predicted line shorter than this (px of the frame) is missing."""
     from ..segmentation.runtime import inference_model
     from ..segmentation.train import load_checkpoint
     from .training import landmark_kind
@@ -152,4 +193,4 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
             if cfg.head != "sigmoid":
                 raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
             networks[key] = (model, cfg)
-    return LandmarkModels(method, networks, kinds, threshold, min_presence, index, test_time_crops, reading)
+    return LandmarkModels(method, networks, kinds, threshold, min_presence, index, test_time_crops, reading, min_line_px)

@@ -7,6 +7,12 @@ the largest component. Errors: for a line, the mean orthogonal distance of the r
 two endpoints to the fitted line (px) and the angle between them (deg, 0-90); for a point, the
 pixel distance, and in mm on the bone surface (the predicted pixel back-projected with the
 measured depth, against the reference 3D point).
+
+A segment shorter than :data:`MIN_LINE_PX` (the label band's width; the landmark stage's
+``min_line_length_px``) has no direction: predicted, it is reported missing
+(:mod:`.models`); as the reference, its angle is not scored (NaN), while the distances of its ends
+to the predicted line still are. On the demo's cohort (2026-12-25) the visible segment of the tibial
+A-P axis was 0.2-3.5 px long in half the frames at 640x360.
 """
 
 from __future__ import annotations
@@ -17,6 +23,9 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..depth_reads import depth_at
+
+
+MIN_LINE_PX = 9.0      # px at the frame's resolution: the label band's default width
 
 
 @dataclass
@@ -87,14 +96,17 @@ def fit_point(prob: np.ndarray, threshold: float = 0.5, min_pixels: int = 1) -> 
     return (w[:, None] * xy).sum(0) / w.sum()
 
 
-def line_errors(reference_endpoints: np.ndarray, fit: LineFit) -> tuple[float, float]:
+def line_errors(reference_endpoints: np.ndarray, fit: LineFit, min_line_px: float = 0.0) -> tuple[float, float]:
     """(mean orthogonal distance of the two reference endpoints to the fitted line (px), angle
-    between the reference segment and the line (deg, 0-90))."""
+    between the reference segment and the line (deg, 0-90); NaN when the reference is shorter than
+    ``min_line_px``, px: its direction is noise)."""
     e = np.asarray(reference_endpoints, float)
     normal = np.array([-fit.direction[1], fit.direction[0]])
     dist = np.abs((e - fit.centre) @ normal)
     ref = e[1] - e[0]
     n = np.linalg.norm(ref)
+    if n < min_line_px:
+        return float(dist.mean()), float("nan")
     cos = abs(ref @ fit.direction) / n if n > 0 else 1.0
     return float(dist.mean()), float(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0))))
 

@@ -47,12 +47,13 @@ def truth_masks(layout: DataLayout, session: str) -> dict[int, Path]:
 
 def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: TrainConfig, *, k: int,
                      holdout_every: int, min_steps: int = 1, vgg11_weights: str | None = None,
-                     device: str = "auto", log=print):
+                     device: str = "auto", log=print, runtime: str = "auto"):
     """The thesis's semi-supervised labels for one session (bone instance).
 
     Picks up to ``k`` manual frames spread over time (every ``holdout_every``-th manual frame held
-    out), trains a model on them that deliberately fits this instance, predicts every frame.
-    Manual frames keep their manual label. Returns (per-frame table, summary dict).
+    out), trains a model on them that deliberately fits this instance, predicts every frame on
+    ``runtime`` (:mod:`.runtime`, as the bone masks). Manual frames keep their manual label.
+    Returns (per-frame table, summary dict).
 
     A session without manual labels (a new recording not annotated yet) gets an empty table and a
     ``skipped`` reason: it is not used for training, and its inference does not need labels.
@@ -90,7 +91,8 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     for start in range(0, len(order), 16):
         chunk = order[start: start + 16]
         imgs = map_frames(read_rgb, [img_dir / path_of[i] for i in chunk])     # decoded side by side
-        preds = predict(result.model, imgs, cfg.input_size, roi=cfg.roi(), boxes=[near_box.get(i) for i in chunk])
+        preds = predict(result.model, imgs, cfg.input_size, roi=cfg.roi(), boxes=[near_box.get(i) for i in chunk],
+                        runtime=runtime)
         for i, pred in zip(chunk, preds):
             manual_mask = load_label(labelled[i]) if i in labelled else None
             final = manual_mask if manual_mask is not None else pred
