@@ -23,6 +23,9 @@ propagation:            # the thesis's semi-supervised labels, one model per bon
   input_size: [256, 320]
 overlays: 6             # bone_masks: prediction-vs-label overlay PNGs per session
 inference_runtime: auto  # bone_masks, propagated_labels, kneenav predict: bf16 on a CPU with native bfloat16, else ONNX Runtime; eager on a GPU (bench segmentation-speed)
+# propagated_labels on this runtime (2026-12-25, a demo root's 30-frame 1920x1080 session and s03 at 640x360,
+# one training, each chunk predicted both ways): 118 -> 60 and 62 -> 26 ms a frame, 99.997 % and 99.996 % of
+# the pixels of the same class as eager float32's
 # The knee region of interest (lib/segmentation/roi.py): this share of the training images are crops
 # around the bones; prediction segments the whole frame, then the crop around the bones it found
 # (grown roi_margin of their extent each side) at the input size. bench segmentation measures it
