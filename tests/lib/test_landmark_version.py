@@ -132,3 +132,30 @@ def test_landmark_labels_on_threads_are_the_serial_labels(ci_cohort_materialized
     assert out["1"][0]["visible"].any()
     pd.testing.assert_frame_equal(out["1"][0], out["3"][0])
     assert out["1"][1] == out["3"][1] and out["1"][2] == out["3"][2]
+
+
+def test_landmark_predictions_on_threads_are_the_serial_predictions(ci_cohort_materialized, monkeypatch):
+    """predict_session reads its frames side by side (lib/frame_pool): on 3 threads the same table
+    and the same drawn geometry as on 1."""
+    from kneenav_pipeline.lib.discovery import latest_model_version
+    from kneenav_pipeline.lib.landmarks.models import load_landmark_models, reading_options
+    from kneenav_pipeline.lib.landmarks.stages import predict_landmarks
+
+    layout = DataLayout(ci_cohort_materialized)
+    p = stage_params("landmarks", "ci")
+    models = load_landmark_models(layout.model_dir("landmarks", latest_model_version(layout, "landmarks")), "cpu",
+                                  **reading_options(p))
+    inputs = {a: pd.read_parquet(layout.table_path(a, "s03")) for a in
+              ("recording", "frames", "inpainted_frames", "landmark_labels", "bone_registrations", "bone_masks")}
+    out = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("OMP_NUM_THREADS", threads)
+        table, drawn, _ = predict_landmarks(layout, "s03", models, **inputs, fusion=p.fusion, log=lambda m: None)
+        out[threads] = (table, drawn)
+    assert out["1"][0]["detected"].any()
+    pd.testing.assert_frame_equal(out["1"][0], out["3"][0])
+    assert out["1"][1].keys() == out["3"][1].keys()
+    for i, per_key in out["1"][1].items():
+        for key, per_method in per_key.items():
+            for method, pts in per_method.items():
+                np.testing.assert_array_equal(pts, out["3"][1][i][key][method])

@@ -79,12 +79,14 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
     frame's bone mask or None (the heatmap networks' knee crop); ``side``: the knee's side
     ("left" | "right", for networks trained on one side's view); ``landmarks``:
     :class:`.definitions.Landmark` list (model-frame points and raters); ``geometric_floor_mm``
-    and ``gate_sigma``: the fusion's (:mod:`.fusion`).
+    and ``gate_sigma``: the fusion's (:mod:`.fusion`). Frames are read side by side on the
+    step's threads (:mod:`..frame_pool`), so ``depth_of`` and ``bone_mask_of`` must only read.
 
     Returns (table, {frame_index: {key: {method: predicted (k,2) px}}}) for the overlays.
     """
     import pandas as pd
 
+    from ..frame_pool import map_frames
     from ..images import read_rgb
 
     prefix, reference = _ref_prefix(labels_table)
@@ -94,12 +96,20 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
     centre_of = {lm.bone: lm.points_mm[0] for lm in landmarks if lm.name == "knee_centre"}
     rows, drawn = [], {}
     frames = sorted(set(labels_table["frame_index"].astype(int)) & set(images))
-    for n_done, i in enumerate(frames):
+
+    def load(i: int):
+        """A frame's RGB image, depth and bone mask (decoding is most of a full-size frame's time)."""
+        return read_rgb(images[i]), depth_of(i), bone_mask_of(i) if bone_mask_of else None
+
+    def loaded():
+        # chunks decoded side by side on the step's threads (lib/frame_pool), then used in order
+        for start in range(0, len(frames), 16):
+            chunk = frames[start:start + 16]
+            yield from zip(chunk, map_frames(load, chunk))
+
+    for n_done, (i, (rgb, depth_mm, mask)) in enumerate(loaded()):
         sel = labels_table[labels_table["frame_index"] == i]
-        rgb = read_rgb(images[i])
-        depth_mm = depth_of(i)
-        guesses = models.locate([rgb], [bone_mask_of(i) if bone_mask_of else None], sides=[side])[0] \
-            if models else {}
+        guesses = models.locate([rgb], [mask], sides=[side])[0] if models else {}
         for r in sel.itertuples(index=False):
             key, kind = f"{r.bone}/{r.landmark}", r.kind
             lm = lm_of.get(key)
