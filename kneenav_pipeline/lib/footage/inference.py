@@ -73,8 +73,8 @@ def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landm
     """The models to apply: the newest versions unless named (``landmarks="none"``: no landmarks);
     ``landmark_options``: how the landmark networks' maps are read, the keywords of
     :func:`..landmarks.models.load_landmark_models` (:func:`..landmarks.models.reading_options` of
-    the landmark stage's parameters; None: that function's defaults on the ``auto`` runtime, which
-    the segmentation network runs on too).
+    the landmark stage's parameters; None: that function's defaults), on the ``auto`` runtime
+    (the segmentation network's) unless they name another.
     InputError when there is no segmentation model, or a named version is missing."""
     from ..landmarks.models import load_landmark_models
     from ..segmentation.train import load_checkpoint, resolve_device
@@ -94,8 +94,8 @@ def load_model_set(layout: DataLayout, *, segmentation: str | None = None, landm
         found = version_folder(layout, "landmarks", landmarks)
         if found is not None:
             out.landmarks_version, lm_folder = found
-            options = {"runtime": "auto"} if landmark_options is None else landmark_options
-            out.landmarks = load_landmark_models(lm_folder, dev, **options)
+            # the segmentation network's runtime unless the options name one
+            out.landmarks = load_landmark_models(lm_folder, dev, **{"runtime": "auto", **(landmark_options or {})})
     return out
 
 

@@ -162,8 +162,9 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
                                        models.min_line_px if models else MIN_LINE_PX))
                     drawn.setdefault(i, {}).setdefault(key, {})[method] = pred
                 elif visible:
-                    row["reason"] = {"dl": (guesses[key].reason if key in guesses else "") or "the network finds nothing",
-                                     "fused": "neither route finds it"}.get(method, "no successful registration in this frame")
+                    dl_reason = (guesses[key].reason if key in guesses else "") or "the network finds nothing"
+                    row["reason"] = {"dl": dl_reason, "fused": "neither route finds it"}.get(
+                        method, "no successful registration in this frame")
                 elif pred is not None and method == "dl":
                     row["reason"] = "false positive: the reference is not visible"
                 rows.append(row)

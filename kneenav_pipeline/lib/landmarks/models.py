@@ -113,7 +113,7 @@ class LandmarkModels:
                     for key, chans in channels.items():
                         conf = float(presence[chans].min())
                         if conf < self.min_presence:
-                            out[k][key] = missed(self.kinds[key], f"presence {conf:.2f} below min_presence "
+                            out[k][key] = missed(self.kinds[key], f"presence {conf:.3f} below min_presence "
                                                                   f"{self.min_presence:g}")
                             continue
                         # a point: its channel's point; a line: its channel's fit, or (the first
@@ -160,7 +160,8 @@ def reading_options(p) -> dict:
 
 def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float = 0.5,
                          min_presence: float = 0.25, test_time_crops: int = 1,
-                         reading: str = "mean", runtime: str = "eager", min_line_px: float = MIN_LINE_PX) -> LandmarkModels:
+                         reading: str = "mean", runtime: str = "eager",
+                         min_line_px: float = MIN_LINE_PX) -> LandmarkModels:
     """The models of a version folder (``index.json`` and a checkpoint per network); heatmap
     networks read ``test_time_crops`` crops of a frame by ``reading`` (:func:`.heatmap.locate_points`).
     ``runtime``: the heatmap networks' inference runtime (:func:`..segmentation.runtime.inference_model`;
@@ -193,4 +194,5 @@ def load_landmark_models(folder: Path, device: str = "auto", *, threshold: float
             if cfg.head != "sigmoid":
                 raise InputError(f"{folder / entry['folder']} is not a landmark (sigmoid) model")
             networks[key] = (model, cfg)
-    return LandmarkModels(method, networks, kinds, threshold, min_presence, index, test_time_crops, reading, min_line_px)
+    return LandmarkModels(method, networks, kinds, threshold, min_presence, index, test_time_crops, reading,
+                          min_line_px)
