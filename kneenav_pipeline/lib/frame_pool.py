@@ -15,6 +15,15 @@ from typing import Callable, Iterable, TypeVar
 T = TypeVar("T")
 R = TypeVar("R")
 
+# frames decoded together by the chunked steps: enough for every thread, few enough to hold in
+# memory at once (16 x 6 MB at 1920x1080)
+CHUNK_FRAMES = 16
+
+
+def chunks(items, size: int = CHUNK_FRAMES):
+    """``items`` (a sequence) in consecutive slices of ``size``, the last one shorter."""
+    return (items[start:start + size] for start in range(0, len(items), size))
+
 
 def frame_workers() -> int:
     """Threads for per-frame work: the step's thread budget (``$OMP_NUM_THREADS``, which

@@ -50,3 +50,11 @@ def test_per_thread_builds_one_object_a_thread():
     assert get() is first and len(built) == 1
     seen = map_frames(lambda _: id(get()), range(6), workers=2)
     assert 2 <= len(built) <= 3 and len(set(seen)) == len(built) - 1      # one each for the pool's threads
+
+
+def test_chunks_are_consecutive_slices_the_last_shorter():
+    from kneenav_pipeline.lib.frame_pool import chunks
+
+    assert list(chunks(list(range(7)), 3)) == [[0, 1, 2], [3, 4, 5], [6]]
+    assert list(chunks([], 3)) == []
+    assert [len(c) for c in chunks(list(range(33)))] == [16, 16, 1]

@@ -86,7 +86,7 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
     """
     import pandas as pd
 
-    from ..frame_pool import map_frames
+    from ..frame_pool import chunks, map_frames
     from ..images import read_rgb
 
     prefix, reference = _ref_prefix(labels_table)
@@ -96,6 +96,7 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
     centre_of = {lm.bone: lm.points_mm[0] for lm in landmarks if lm.name == "knee_centre"}
     rows, drawn = [], {}
     frames = sorted(set(labels_table["frame_index"].astype(int)) & set(images))
+    min_line_px = models.min_line_px if models else MIN_LINE_PX
 
     def load(i: int):
         """A frame's RGB image, depth and bone mask (decoding is most of a full-size frame's time)."""
@@ -103,8 +104,7 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
 
     def loaded():
         # chunks decoded side by side on the step's threads (lib/frame_pool), then used in order
-        for start in range(0, len(frames), 16):
-            chunk = frames[start:start + 16]
+        for chunk in chunks(frames):
             yield from zip(chunk, map_frames(load, chunk))
 
     for n_done, (i, (rgb, depth_mm, mask)) in enumerate(loaded()):
@@ -158,8 +158,7 @@ def predict_session(*, labels_table, landmarks, images: dict, depth_of, models, 
                                 "pred_u1": pred[-1, 0] if kind == "line" else np.nan,
                                 "pred_v1": pred[-1, 1] if kind == "line" else np.nan})
                 if visible and pred is not None:
-                    row.update(_errors(kind, r, prefix, pred, depth_mm, intr, pred_3d.get(method),
-                                       models.min_line_px if models else MIN_LINE_PX))
+                    row.update(_errors(kind, r, prefix, pred, depth_mm, intr, pred_3d.get(method), min_line_px))
                     drawn.setdefault(i, {}).setdefault(key, {})[method] = pred
                 elif visible:
                     dl_reason = (guesses[key].reason if key in guesses else "") or "the network finds nothing"

@@ -11,8 +11,8 @@ measured depth, against the reference 3D point).
 A segment shorter than :data:`MIN_LINE_PX` (the label band's width; the landmark stage's
 ``min_line_length_px``) has no direction: predicted, it is reported missing
 (:mod:`.models`); as the reference, its angle is not scored (NaN), while the distances of its ends
-to the predicted line still are. On the demo's cohort (2026-12-25) the visible segment of the tibial
-A-P axis was 0.2-3.5 px long in half the frames at 640x360.
+to the predicted line still are. On the demo's cohort (2026-12-25, 27 frames at 640x360) the visible
+segment of the tibial A-P axis had a median length of 3.2 px, down to 0.2.
 """
 
 from __future__ import annotations

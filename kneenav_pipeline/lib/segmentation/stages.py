@@ -15,7 +15,7 @@ import numpy as np
 
 from ..atomic import Generation, atomic_path
 from ..errors import InputError
-from ..frame_pool import map_frames
+from ..frame_pool import chunks, map_frames
 from ..layout import DataLayout
 from .labels import load_label, read_manual_labels, read_mask_png
 from .metrics import bone_scores
@@ -88,8 +88,7 @@ def propagate_labels(layout: DataLayout, session: str, frames, inpainted, cfg: T
     order = sorted(path_of)
     # boxes from the training frames' labels only: a held-out frame's box comes from a neighbour
     near_box = _nearest_label_boxes(order, {i: labelled[i] for i in train_idx}, cfg)
-    for start in range(0, len(order), 16):
-        chunk = order[start: start + 16]
+    for chunk in chunks(order):
         imgs = map_frames(read_rgb, [img_dir / path_of[i] for i in chunk])     # decoded side by side
         preds = predict(result.model, imgs, cfg.input_size, roi=cfg.roi(), boxes=[near_box.get(i) for i in chunk],
                         runtime=runtime)
@@ -163,11 +162,9 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
     show = set(np.unique(np.round(np.linspace(0, len(order) - 1, min(overlays, len(order)))).astype(int)).tolist()) \
         if overlays and order else set()
     rows = []
-    for start in range(0, len(order), 16):
-        chunk = order[start: start + 16]
+    for chunk in chunks(order):
         imgs = map_frames(read_rgb, [img_dir / path_of[i] for i in chunk])     # decoded side by side
-        for j, (i, rgb, pred) in enumerate(zip(chunk, imgs, predict(model, imgs, cfg.input_size, roi=cfg.roi(),
-                                                                               runtime=runtime))):
+        for i, rgb, pred in zip(chunk, imgs, predict(model, imgs, cfg.input_size, roi=cfg.roi(), runtime=runtime)):
             name = f"{i:06d}.png"
             write_mask_png(gen.dir / name, pred)
             n = number_of.get(i, -1)
@@ -181,11 +178,11 @@ def predict_bone_masks(layout: DataLayout, session: str, frames, inpainted, mode
                    "tibia_px": int((pred == 2).sum()), "reference": kind}
             if ref is not None:
                 row.update(bone_scores(pred, ref, ""))
-            if start + j in show:
+            if len(rows) in show:                # this frame's position in the session's order
                 with atomic_path(out_dir / "overlays" / name) as tmp:
                     cv2.imwrite(str(tmp), np.ascontiguousarray(overlay(rgb, pred, ref)[..., ::-1]))
             rows.append(row)
-        log(f"{session}: {min(start + 16, len(order))}/{len(order)} frames segmented")
+        log(f"{session}: {len(rows)}/{len(order)} frames segmented")
     # masks of the layout before generations (NNNNNN.png beside overlays/) go once nothing lists them
     table = gen.commit(pd.DataFrame(rows), "mask_path", legacy=tuple(p.name for p in out_dir.glob("[0-9]*.png")))
     if "iou_femur" in table:
