@@ -1,5 +1,5 @@
-"""The knee region of interest: boxes by hand-computed values, jitter inside the frame, pasting,
-the two-pass prediction, the class-weighted loss."""
+"""The knee region of interest: boxes by hand-computed values, jitter inside the frame, a boxed
+result against the whole frame's, the two-pass prediction, the class-weighted loss."""
 
 import numpy as np
 import pytest
@@ -7,9 +7,11 @@ import torch
 
 from kneenav_pipeline.lib.errors import InputError
 from kneenav_pipeline.lib.segmentation.roi import (RoiParams, box_around, jitter_box, mask_box,
-                                                   paste_probabilities, place_box, probability_box)
+                                                   place_box, probability_box)
 from kneenav_pipeline.lib.segmentation.config import TrainConfig
-from kneenav_pipeline.lib.segmentation.predict import predict_probabilities
+from kneenav_pipeline.lib.segmentation.predict import (FrameProbabilities, class_confidence, class_mask,
+                                                      predict, predict_boxed, predict_probabilities,
+                                                      probabilities_at_input)
 from kneenav_pipeline.lib.segmentation.train import dice_ce_loss
 
 
@@ -46,14 +48,21 @@ def test_jitter_stays_in_the_frame_and_keeps_the_aspect():
         assert (x1 - x0) / (y1 - y0) == pytest.approx(140 / 60, rel=0.05)
 
 
-def test_paste_puts_the_crop_in_the_box_and_background_outside():
-    full = np.zeros((3, 10, 20), np.float32)
-    full[1] = 1.0                                   # the coarse pass: bone everywhere
+def test_a_boxed_result_is_the_crop_in_the_box_and_background_outside():
     crop = np.zeros((3, 4, 4), np.float32)
     crop[2] = 1.0
-    out = paste_probabilities(full, crop, (5, 2, 9, 6))
-    assert out[2, 2:6, 5:9].min() == 1.0 and out[0, 2:6, 5:9].max() == 0.0
-    assert out[0].sum() == 200 - 16 and out[1].sum() == 0 and full[1].sum() == 200
+    crop[1, 0, 0], crop[2, 0, 0] = 0.7, 0.3         # one femur pixel in the box's corner
+    fp = FrameProbabilities(crop, (5, 2, 9, 6), (10, 20))
+    out = fp.full()
+    assert out.shape == (3, 10, 20) and out[2, 2:6, 5:9].sum() == pytest.approx(15.3)
+    assert out[0, 2:6, 5:9].max() == 0.0 and out[0].sum() == 200 - 16 and out[1].sum() == np.float32(0.7)
+    # the mask and the confidences read the box alone, as they would read the whole frame
+    assert np.array_equal(fp.class_mask(), class_mask(out))
+    assert fp.class_mask()[2, 5] == 1 and fp.class_mask()[3, 6] == 2 and fp.class_mask()[0, 0] == 0
+    mask = class_mask(out)
+    assert fp.class_confidence(mask) == class_confidence(out, mask) == {1: np.float32(0.7), 2: 1.0}
+    whole = FrameProbabilities(out, None, (10, 20))
+    assert whole.full() is out and np.array_equal(whole.class_mask(), mask)
 
 
 def test_the_box_takes_the_knee_not_a_far_false_positive():
@@ -128,6 +137,44 @@ def test_given_boxes_replace_the_coarse_pass():
     truth = rgb[..., 0] > 0
     assert ((told.argmax(0) == 1) == truth).mean() > ((blind.argmax(0) == 1) == truth).mean()
     assert (told.argmax(0) == 1)[114, 314]
+
+
+class _CountingModel(_BlockModel):
+    def __init__(self):
+        super().__init__()
+        self.images = 0
+
+    def forward(self, x):
+        self.images += len(x)
+        return super().forward(x)
+
+
+def test_the_boxed_prediction_is_the_whole_frame_pass_then_the_crop_pasted():
+    # the reference composed by hand: whole-frame probabilities at the frame's size, the box
+    # around their bones, the crop segmented and resized into it, background elsewhere
+    rgb = np.zeros((360, 640, 3), np.uint8)
+    rgb[100:130, 300:330, 0] = 255
+    rgb[112:118, 312:318, 0] = 180
+    blank = np.zeros_like(rgb)                      # no bone: the whole frame as it is
+    model, roi = _CountingModel(), RoiParams(min_bone_px=5)
+    coarse = probabilities_at_input(model, [rgb], (32, 64), "cpu", 4)[0]
+    x0, y0, x1, y1 = probability_box(coarse, 2.0, roi)
+    fine = probabilities_at_input(model, [rgb[y0:y1, x0:x1]], (32, 64), "cpu", 4)[0]
+    ref = np.zeros_like(coarse)
+    ref[0] = 1.0
+    for c in range(3):
+        ref[c, y0:y1, x0:x1] = fine[c]
+    ref_blank = probabilities_at_input(model, [blank], (32, 64), "cpu", 4)[0]
+    model.images = 0
+    got, none = predict_boxed(model, [rgb, blank], (32, 64), device="cpu", roi=roi)
+    assert got.box == (x0, y0, x1, y1) and np.array_equal(got.full(), ref)
+    assert none.box is None and np.array_equal(none.full(), ref_blank)
+    assert model.images == 3                        # two whole frames, one crop
+    # a frame whose box is known skips the whole-frame pass, with the same result
+    model.images = 0
+    (told,) = predict_boxed(model, [rgb], (32, 64), device="cpu", roi=roi, boxes=[(x0, y0, x1, y1)])
+    assert model.images == 1 and np.array_equal(told.full(), ref)
+    assert np.array_equal(predict(model, [rgb], (32, 64), device="cpu", roi=roi)[0], class_mask(ref))
 
 
 def test_upright_turns_the_tibia_to_femur_direction_to_the_top_and_back():

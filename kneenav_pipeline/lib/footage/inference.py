@@ -1,7 +1,7 @@
 """The trained models applied to frames of any size: the pipeline's own preprocessing.
 
 Segmentation runs exactly as the ``bone_masks`` asset runs it (:func:`..segmentation.predict.
-predict_probabilities` with the checkpoint's input size and region of interest: the whole frame,
+predict_boxed` with the checkpoint's input size and region of interest: the whole frame,
 then the knee's crop); landmarks as ``landmark_predictions`` runs them
 (:meth:`..landmarks.models.LandmarkModels.locate`, the heatmap networks on the knee crop of the
 frame's own mask). Nothing here depends on the frame's size or orientation: probabilities are
@@ -103,17 +103,17 @@ def predict_frames(models: ModelSet, images: list[np.ndarray], batch_size: int =
                    side: str | None = None) -> list[FramePrediction]:
     """Masks, class confidences and landmarks of RGB frames (any sizes, one batch); ``side``: the
     knee's ("left" | "right"), for landmark networks trained on one side's view."""
-    from ..segmentation.predict import class_confidence, class_mask, predict_probabilities
+    from ..segmentation.predict import predict_boxed
 
     cfg = models.segmentation_cfg
-    probs = predict_probabilities(models.segmentation, images, cfg.input_size, device=models.device,
-                                  batch_size=batch_size, roi=cfg.roi(), runtime="auto")
-    masks = [class_mask(p, cfg.head) for p in probs]
+    probs = predict_boxed(models.segmentation, images, cfg.input_size, device=models.device,
+                          batch_size=batch_size, roi=cfg.roi(), runtime="auto")
+    masks = [p.class_mask(cfg.head) for p in probs]
     guesses = models.landmarks.locate(images, masks, sides=[side] * len(images), batch_size=batch_size) \
         if models.landmarks else \
         [{} for _ in images]
     out = []
     for p, mask, g in zip(probs, masks, guesses):
-        conf = class_confidence(p, mask)
+        conf = p.class_confidence(mask)
         out.append(FramePrediction(mask, {"femur": conf[1], "tibia": conf[2]}, g))
     return out

@@ -2,10 +2,15 @@
 each frame, class masks, and the median scores over labelled samples.
 
 With a region of interest (:class:`.roi.RoiParams`, from ``TrainConfig.roi()``) prediction runs
-twice: the whole frame, then the crop around the bones it found, pasted back.
+twice: the whole frame, then the crop around the bones it found, pasted back. Every pixel outside
+that crop is background, so a frame's result is kept as the crop's probabilities and its box
+(:class:`FrameProbabilities`) and widened to the whole frame only where a caller asks for it
+(at 1920x1080 the three full planes are 25 MB a frame, and the class mask needs only the box).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -14,11 +19,60 @@ from .labels import load_label
 from .config import Sample, TrainConfig
 
 
-def probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[int, int], dev,
-                            batch_size: int) -> list[np.ndarray]:
-    """One pass of the network over whole images: (C,H,W) probabilities resized back to each
-    image (bilinear); ``dev`` the torch device, ``input_size`` (H, W) of the network."""
+@dataclass(frozen=True)
+class FrameProbabilities:
+    """A frame's class probabilities: ``prob`` (C,h,w) float32 over ``box`` (``(x0, y0, x1, y1)``
+    px of the frame, :mod:`.roi`'s convention; None: the whole frame) of a frame of
+    ``frame_hw`` (H, W) px; outside the box every pixel is background (probability 1 of class 0)."""
+
+    prob: np.ndarray
+    box: tuple[int, int, int, int] | None
+    frame_hw: tuple[int, int]
+
+    def _slices(self):
+        if self.box is None:
+            return slice(None), slice(None)
+        x0, y0, x1, y1 = self.box
+        return slice(y0, y1), slice(x0, x1)
+
+    def full(self) -> np.ndarray:
+        """(C,H,W) float32 probabilities of the whole frame."""
+        if self.box is None:
+            return self.prob
+        out = np.zeros((len(self.prob), *self.frame_hw), np.float32)
+        out[0] = 1.0
+        out[(slice(None), *self._slices())] = self.prob
+        return out
+
+    def class_mask(self, head: str = "softmax") -> np.ndarray:
+        """(H,W) uint8 class mask (:func:`class_mask` of the whole frame's probabilities)."""
+        out = np.zeros(self.frame_hw, np.uint8)
+        out[self._slices()] = class_mask(self.prob, head)
+        return out
+
+    def class_confidence(self, mask: np.ndarray, classes=(1, 2)) -> dict[int, float]:
+        """:func:`class_confidence` of the whole frame's probabilities, for classes other than
+        background (whose pixels all lie in the box)."""
+        assert 0 not in classes, "background's confidence needs the whole frame"
+        return class_confidence(self.prob, mask[self._slices()], classes)
+
+
+def resized_planes(prob: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """(C,H,W) float32: each (h,w) plane of ``prob`` (C,h,w) resized to ``hw`` (H, W), bilinear,
+    into its plane of one array (a stack would copy 25 MB again for a 1920x1080 frame)."""
     import cv2
+
+    h, w = hw
+    out = np.empty((len(prob), h, w), np.float32)
+    for c, plane in zip(prob, out):
+        cv2.resize(c, (w, h), dst=plane, interpolation=cv2.INTER_LINEAR)
+    return out
+
+
+def network_probabilities(model, images: list[np.ndarray], input_size: tuple[int, int], dev,
+                          batch_size: int) -> list[np.ndarray]:
+    """One pass of the network over whole images: (C,h,w) float32 probabilities at the network's
+    ``input_size`` (h, w); ``dev`` the torch device."""
     import torch
 
     from .model import to_tensor
@@ -26,62 +80,84 @@ def probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[in
     out = []
     with torch.inference_mode():
         for i in range(0, len(images), batch_size):
-            chunk = images[i: i + batch_size]
-            x = torch.stack([to_tensor(im, input_size) for im in chunk]).to(dev)
-            prob = model.probabilities(model(x)).float().cpu().numpy()
-            for im, p in zip(chunk, prob):
-                h, w = im.shape[:2]
-                # each channel resized into its plane of one array (a stack would copy 25 MB
-                # again for a 1920x1080 frame)
-                full = np.empty((len(p), h, w), np.float32)
-                for c, plane in zip(p, full):
-                    cv2.resize(c, (w, h), dst=plane, interpolation=cv2.INTER_LINEAR)
-                out.append(full)
+            x = torch.stack([to_tensor(im, input_size) for im in images[i: i + batch_size]]).to(dev)
+            out.extend(model.probabilities(model(x)).float().cpu().numpy())
+    return out
+
+
+def probabilities_at_input(model, images: list[np.ndarray], input_size: tuple[int, int], dev,
+                           batch_size: int) -> list[np.ndarray]:
+    """One pass of the network over whole images: (C,H,W) probabilities resized back to each
+    image (bilinear); ``dev`` the torch device, ``input_size`` (H, W) of the network."""
+    return [resized_planes(p, im.shape[:2])
+            for im, p in zip(images, network_probabilities(model, images, input_size, dev, batch_size))]
+
+
+def predict_boxed(model, images: list[np.ndarray], input_size: tuple[int, int], *,
+                  device: str | None = None, batch_size: int = 8, roi=None,
+                  boxes: list | None = None, runtime: str = "eager") -> list[FrameProbabilities]:
+    """Each RGB frame's probabilities (:class:`FrameProbabilities`), resized back to the frame
+    (bilinear).
+
+    With ``roi`` (:class:`.roi.RoiParams`, a softmax model) each frame is segmented whole, then
+    the box around the bones found is segmented at the input size, ``roi.passes`` times (each box
+    around the previous pass's bones). ``boxes`` (one per image, a ``(x0, y0, x1, y1)`` or None)
+    replace the first pass's boxes where given: the region of interest known from elsewhere (a
+    neighbouring frame's label); such a frame skips the whole-frame pass. ``runtime``:
+    :mod:`.runtime`'s (``auto`` for a whole session's frames: ONNX Runtime on the CPU; eager for a
+    few frames, where the export's seconds would not pay)."""
+    from .roi import probability_box
+    from .runtime import inference_model
+
+    dev = device or next(model.parameters()).device
+    model.eval()
+    model = inference_model(model, input_size, runtime)
+    hw = [im.shape[:2] for im in images]
+    if roi is None:
+        return [FrameProbabilities(p, None, s) for p, s in
+                zip(probabilities_at_input(model, images, input_size, dev, batch_size), hw)]
+    h, w = input_size
+    given = boxes if boxes is not None else [None] * len(images)
+    whole = [k for k in range(len(images)) if given[k] is None]
+    low = dict(zip(whole, network_probabilities(model, [images[k] for k in whole], input_size, dev, batch_size)))
+    # the box from the background plane alone (all probability_box reads)
+    box = {k: given[k] if k not in low else probability_box(resized_planes(low[k][:1], hw[k]), w / h, roi)
+           for k in range(len(images))}
+    out: list[FrameProbabilities | None] = [None] * len(images)
+    for n in range(roi.passes):
+        if n:
+            box = {k: probability_box(out[k].full(), w / h, roi) for k in range(len(images))}
+        todo = [k for k in range(len(images)) if box[k] is not None and box[k] != (0, 0, hw[k][1], hw[k][0])]
+        crops = [images[k][box[k][1]:box[k][3], box[k][0]:box[k][2]] for k in todo]
+        for k, fine in zip(todo, network_probabilities(model, crops, input_size, dev, batch_size)):
+            x0, y0, x1, y1 = box[k]
+            out[k] = FrameProbabilities(resized_planes(fine, (y1 - y0, x1 - x0)), box[k], hw[k])
+        for k in set(range(len(images))) - set(todo):
+            if out[k] is None:      # no bones found (or a box of the whole frame): the frame as it is
+                if k not in low:
+                    low[k] = network_probabilities(model, [images[k]], input_size, dev, 1)[0]
+                out[k] = FrameProbabilities(resized_planes(low[k], hw[k]), None, hw[k])
     return out
 
 
 def predict_probabilities(model, images: list[np.ndarray], input_size: tuple[int, int], *,
                           device: str | None = None, batch_size: int = 8, roi=None,
                           boxes: list | None = None, runtime: str = "eager") -> list[np.ndarray]:
-    """(C,H,W) float32 probabilities for RGB frames, resized back to each frame's size (bilinear).
-
-    With ``roi`` (:class:`.roi.RoiParams`, a softmax model) each frame is segmented whole, then
-    the box around the bones found is segmented at the input size and pasted back, ``roi.passes``
-    times (each box around the previous pass's bones). ``boxes`` (one per image, a
-    ``(x0, y0, x1, y1)`` or None) replace the first pass's boxes where given: the region of
-    interest known from elsewhere (a neighbouring frame's label). ``runtime``: :mod:`.runtime`'s
-    (``auto`` for a whole session's frames: ONNX Runtime on the CPU; eager for a few frames, where
-    the export's seconds would not pay)."""
-    from .roi import paste_probabilities, probability_box
-    from .runtime import inference_model
-
-    dev = device or next(model.parameters()).device
-    model.eval()
-    model = inference_model(model, input_size, runtime)
-    coarse = probabilities_at_input(model, images, input_size, dev, batch_size)
-    if roi is None:
-        return coarse
-    h, w = input_size
-    given = boxes
-    for n in range(roi.passes):
-        boxes = [given[k] if n == 0 and given is not None and given[k] is not None
-                 else probability_box(p, w / h, roi) for k, p in enumerate(coarse)]
-        todo = [k for k, b in enumerate(boxes)
-                if b is not None and b != (0, 0, images[k].shape[1], images[k].shape[0])]
-        crops = [images[k][boxes[k][1]:boxes[k][3], boxes[k][0]:boxes[k][2]] for k in todo]
-        for k, fine in zip(todo, probabilities_at_input(model, crops, input_size, dev, batch_size)):
-            coarse[k] = paste_probabilities(coarse[k], fine, boxes[k])
-    return coarse
+    """(C,H,W) float32 probabilities for RGB frames, resized back to each frame's size (bilinear);
+    the arguments as in :func:`predict_boxed`."""
+    return [fp.full() for fp in predict_boxed(model, images, input_size, device=device, batch_size=batch_size,
+                                              roi=roi, boxes=boxes, runtime=runtime)]
 
 
 def predict(model, images: list[np.ndarray], input_size: tuple[int, int], *, device: str | None = None,
             batch_size: int = 8, roi=None, boxes: list | None = None, runtime: str = "eager") -> list[np.ndarray]:
     """(H,W) uint8 class masks for RGB frames (softmax head: argmax of the resized probabilities,
     smoother borders than resizing labels; sigmoid head: probability >= 0.5); ``roi`` as in
-    :func:`predict_probabilities`."""
-    probs = predict_probabilities(model, images, input_size, device=device, batch_size=batch_size, roi=roi,
-                                  boxes=boxes, runtime=runtime)
-    return [class_mask(p, getattr(model, "head", "softmax")) for p in probs]
+    :func:`predict_boxed`."""
+    head = getattr(model, "head", "softmax")
+    return [fp.class_mask(head) for fp in predict_boxed(model, images, input_size, device=device,
+                                                        batch_size=batch_size, roi=roi, boxes=boxes,
+                                                        runtime=runtime)]
 
 
 def class_mask(prob: np.ndarray, head: str = "softmax") -> np.ndarray:

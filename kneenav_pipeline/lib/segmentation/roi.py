@@ -108,20 +108,6 @@ def jitter_box(box: tuple[int, int, int, int], frame_hw: tuple[int, int], rng: n
     return place_box(cy, cx, h * s, frame_hw, w / h)
 
 
-def paste_probabilities(full: np.ndarray, crop: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
-    """``full`` (C,H,W) with the box's pixels replaced by ``crop`` (C,h,w) resized to the box
-    (bilinear) and every pixel outside the box background (class 0, probability 1): the bones are
-    in the knee's box, and what the coarse pass took for bone elsewhere (a glove, a saw) is not."""
-    import cv2
-
-    x0, y0, x1, y1 = box
-    out = np.zeros_like(full)
-    out[0] = 1.0
-    for c, plane in zip(crop, out):
-        plane[y0:y1, x0:x1] = cv2.resize(c, (x1 - x0, y1 - y0), interpolation=cv2.INTER_LINEAR)
-    return out
-
-
 def upright_affine(labels: np.ndarray | None, min_px: int = 20) -> np.ndarray:
     """(2,3) float64 affine (frame px to frame px, ``cv2.warpAffine``'s convention) that turns the
     knee upright: a rotation about the bones' centroid that points the vector from the tibia's
