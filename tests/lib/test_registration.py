@@ -149,6 +149,62 @@ def test_deterministic_with_a_seed_and_clear_failures(femur, tmp_path):
         register(view.points_mm, tmp_path / "missing.ply")
 
 
+def test_the_bones_chains_on_threads_give_the_serial_table_and_read_each_depth_once(femur, tmp_path):
+    import pandas as pd
+
+    from kneenav_pipeline.lib.pointcloud import write_ply
+    from kneenav_pipeline.lib.registration.session import register_session
+
+    b, mesh = femur
+    tb = procedural_tibia(np.random.default_rng(2))
+    meshes = {"femur": mesh, "tibia": trimesh.Trimesh(tb.vertices, tb.faces)}
+    rng = np.random.default_rng(5)
+    rows = []
+    for k in range(3):
+        for bone, bm in (("femur", b), ("tibia", tb)):
+            view = render_view(bm.vertices, bm.faces, rng, view_dir=np.array([0.1, 1.0, 0.2]) + 0.03 * k,
+                               outlier_fraction=0.1)
+            (tmp_path / bone).mkdir(exist_ok=True)
+            write_ply(tmp_path / bone / f"{k:06d}.ply", view.points_mm)
+            rows.append({"frame_index": k, "bone": bone, "points": len(view.points_mm),
+                         "path": f"{bone}/{k:06d}.ply", "reason": ""})
+    rows.append({"frame_index": 3, "bone": "tibia", "points": 12, "path": "", "reason": "12 points, fewer than 200"})
+    clouds = pd.DataFrame(rows).sample(frac=1.0, random_state=0)      # any order in, frame order out
+    reads = []
+
+    def depth_of(k):
+        reads.append(k)
+        return None          # no depth: the test rasterizes the scene points
+
+    serial = register_session(tmp_path, clouds, meshes, RegistrationParams(), workers=1)
+    threaded = register_session(tmp_path, clouds, meshes, RegistrationParams(), workers=2, depth_of=depth_of)
+    assert sorted(reads) == [0, 1, 2]                # once a frame, for both bones; none for frame 3
+    assert list(threaded["frame_index"]) == [0, 0, 1, 1, 2, 2, 3] and list(threaded["bone"][:2]) == ["femur", "tibia"]
+    keep = [c for c in serial.columns if c != "seconds"]
+    pd.testing.assert_frame_equal(serial[keep], threaded[keep])
+    assert threaded["success"].iloc[:6].sum() >= 4
+
+
+def test_frame_depths_share_one_read_and_pass_on_its_error():
+    from kneenav_pipeline.lib.registration.session import FrameDepths
+
+    calls = []
+
+    def depth_of(k):
+        calls.append(k)
+        if k == 2:
+            raise OSError("frame 2 unreadable")
+        return np.full((2, 2), float(k))
+
+    d = FrameDepths(depth_of, {1: 2, 2: 2})
+    assert d.get(1)[0, 0] == 1.0 and d.get(1)[0, 0] == 1.0 and calls == [1]
+    assert d.held == []                               # dropped after its last read
+    for _ in range(2):
+        with pytest.raises(OSError, match="frame 2"):
+            d.get(2)
+    assert calls == [1, 2]
+
+
 def test_session_registration_tracks_from_frame_to_frame(femur, tmp_path):
     import pandas as pd
 

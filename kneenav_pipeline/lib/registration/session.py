@@ -58,9 +58,54 @@ def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return np.asarray(pc.points), (np.asarray(pc.normals) if pc.has_normals() else None)
 
 
+class FrameDepths:
+    """Each frame's depth image, computed once for all the bones registered in it and dropped
+    when the last of them has read it: the bones' chains run on their own threads, each in frame
+    order, so at most a few frames are held. ``needed``: {frame_index: how many reads}."""
+
+    def __init__(self, depth_of, needed: dict[int, int]):
+        import threading
+
+        self._depth_of, self._left = depth_of, dict(needed)
+        self._lock = threading.Lock()
+        self._slots: dict[int, dict] = {}
+
+    @property
+    def held(self) -> list[int]:
+        """The frames whose depth is held now (computed, or being computed, and not read by all)."""
+        with self._lock:
+            return sorted(self._slots)
+
+    def get(self, k: int):
+        """Frame ``k``'s ``depth_of(k)``: computed by the first reader, the others wait for it;
+        its error is raised to every reader."""
+        import threading
+
+        with self._lock:
+            slot = self._slots.get(k)
+            first = slot is None
+            if first:
+                slot = self._slots[k] = {"ready": threading.Event(), "value": None, "error": None}
+        if first:
+            try:
+                slot["value"] = self._depth_of(k)
+            except BaseException as e:      # the other bone's read raises it too
+                slot["error"] = e
+            slot["ready"].set()
+        slot["ready"].wait()
+        with self._lock:
+            self._left[k] -= 1
+            if self._left[k] <= 0:
+                self._slots.pop(k, None)
+        if slot["error"] is not None:
+            raise slot["error"]
+        return slot["value"]
+
+
 def register_session(clouds_dir: Path, clouds, meshes: dict, params: RegistrationParams, *, tracking: bool = True,
                      truth: dict | None = None, reference_points: dict | None = None, depth_of=None,
-                     intrinsics: Intrinsics | None = None, confidence=None, progress=None):
+                     intrinsics: Intrinsics | None = None, confidence=None, progress=None,
+                     workers: int | None = None):
     """One row per cloud row (frame, bone): success (the confidence test), thesis_success,
     inlier_ratio, the evidence (violation_ratio, consistent_ratio, tested_pixels, rival_ratio, and the
     pose's predicted SDs predicted_rot_sd_deg / predicted_trans_sd_mm, :mod:`.uncertainty`), rmse_mm,
@@ -68,50 +113,69 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
     and, when ``truth`` ({(frame_index, bone): T_cam_model}) is given, the true rotation (deg) and
     translation (mm, at the bone's knee centre in ``reference_points`` {bone: (3,) model frame};
     NaN without one) error (:func:`.evaluation.pose_error`). ``depth_of(frame_index)``: the frame's depth (mm) aligned to
-    ``intrinsics`` (the color camera), the free-space evidence of the test."""
+    ``intrinsics`` (the color camera), the free-space evidence of the test; called once a frame,
+    from any thread.
+
+    Each bone is a chain in frame order (a frame tracks from the same bone's previous pose); the
+    chains are independent and run on ``workers`` threads (default: one per bone, at most
+    :func:`..frame_pool.frame_workers`), which gives the rows the serial loop gives: ICP's numpy and
+    Open3D's ray casts release the GIL for much of a registration. ``seconds`` is each
+    registration's own wall time, so with several threads it includes waiting for a core."""
+    import threading
+
     import pandas as pd
 
-    rows = []
-    previous: dict[str, np.ndarray | None] = {b: None for b in meshes}
-    depth_cache: dict[int, np.ndarray | None] = {}
-    for r in clouds.sort_values(["frame_index", "bone"]).itertuples(index=False):
-        row = {"frame_index": int(r.frame_index), "bone": r.bone, "success": False, "thesis_success": False,
-               "inlier_ratio": np.nan, "violation_ratio": np.nan, "consistent_ratio": np.nan, "tested_pixels": 0,
-               "rival_ratio": np.nan, "predicted_rot_sd_deg": np.nan, "predicted_trans_sd_mm": np.nan,
-               "rmse_mm": np.nan, "T_cam_model": None, "seconds": 0.0, "points": int(r.points), "mode": "none",
-               "reason": r.reason}
-        if r.path:
-            pts, normals = read_ply_points(Path(clouds_dir) / r.path)
-            init = previous[r.bone] if tracking else None
-            k = int(r.frame_index)
-            if depth_of is not None and k not in depth_cache:
-                depth_cache.clear()                  # frames come in order: keep only the current one
-                depth_cache[k] = depth_of(k)
-            depth = depth_cache.get(k)
-            reg: Registration = register(pts, meshes[r.bone], scene_normals=normals, init=init, params=params,
-                                         depth_mm=depth, intrinsics=intrinsics if depth is not None else None,
-                                         confidence=confidence)
-            ev = reg.evidence
-            row.update(success=bool(reg.success), thesis_success=bool(reg.thesis_success),
-                       inlier_ratio=reg.inlier_ratio, rmse_mm=reg.rmse_mm,
-                       T_cam_model=reg.T_scene_model.ravel().tolist(), seconds=reg.seconds, mode=reg.mode,
-                       reason=reg.reason)
-            if ev is not None:
-                row.update(violation_ratio=ev.violation_ratio, consistent_ratio=ev.consistent_ratio,
-                           tested_pixels=ev.tested_pixels, rival_ratio=ev.rival_ratio,
-                           predicted_rot_sd_deg=ev.predicted_rot_sd_deg, predicted_trans_sd_mm=ev.predicted_trans_sd_mm)
-            previous[r.bone] = reg.T_scene_model if reg.success else None
-            key = (int(r.frame_index), r.bone)
-            if truth is not None and key in truth:
-                ref = (reference_points or {}).get(r.bone)
-                rot, trans = pose_error(reg.T_scene_model, truth[key], ref if ref is not None else np.zeros(3))
-                row["true_rot_err_deg"], row["true_trans_err_mm"] = rot, trans if ref is not None else np.nan
-        else:
-            previous[r.bone] = None
-        rows.append(row)
-        if progress:
-            progress(1)
-    return pd.DataFrame(rows)
+    from ..frame_pool import frame_workers, map_frames
+
+    ordered = clouds.sort_values(["frame_index", "bone"], kind="stable").reset_index(drop=True)
+    needed = ordered[ordered["path"].astype(bool)]["frame_index"].astype(int).value_counts().to_dict()
+    depths = FrameDepths(depth_of, needed) if depth_of is not None else None
+    by_bone = {b: g for b, g in ordered.groupby("bone", sort=False)}
+    n_threads = max(1, min(len(by_bone), workers or frame_workers()))
+    progress_lock = threading.Lock()
+
+    def chain(bone: str) -> list[tuple[int, dict]]:
+        out = []
+        previous = None
+        for pos, r in zip(by_bone[bone].index, by_bone[bone].itertuples(index=False)):
+            row = {"frame_index": int(r.frame_index), "bone": r.bone, "success": False, "thesis_success": False,
+                   "inlier_ratio": np.nan, "violation_ratio": np.nan, "consistent_ratio": np.nan, "tested_pixels": 0,
+                   "rival_ratio": np.nan, "predicted_rot_sd_deg": np.nan, "predicted_trans_sd_mm": np.nan,
+                   "rmse_mm": np.nan, "T_cam_model": None, "seconds": 0.0, "points": int(r.points), "mode": "none",
+                   "reason": r.reason}
+            if r.path:
+                pts, normals = read_ply_points(Path(clouds_dir) / r.path)
+                depth = depths.get(int(r.frame_index)) if depths is not None else None
+                reg: Registration = register(pts, meshes[r.bone], scene_normals=normals,
+                                             init=previous if tracking else None, params=params,
+                                             depth_mm=depth, intrinsics=intrinsics if depth is not None else None,
+                                             confidence=confidence)
+                ev = reg.evidence
+                row.update(success=bool(reg.success), thesis_success=bool(reg.thesis_success),
+                           inlier_ratio=reg.inlier_ratio, rmse_mm=reg.rmse_mm,
+                           T_cam_model=reg.T_scene_model.ravel().tolist(), seconds=reg.seconds, mode=reg.mode,
+                           reason=reg.reason)
+                if ev is not None:
+                    row.update(violation_ratio=ev.violation_ratio, consistent_ratio=ev.consistent_ratio,
+                               tested_pixels=ev.tested_pixels, rival_ratio=ev.rival_ratio,
+                               predicted_rot_sd_deg=ev.predicted_rot_sd_deg,
+                               predicted_trans_sd_mm=ev.predicted_trans_sd_mm)
+                previous = reg.T_scene_model if reg.success else None
+                key = (int(r.frame_index), r.bone)
+                if truth is not None and key in truth:
+                    ref = (reference_points or {}).get(r.bone)
+                    rot, trans = pose_error(reg.T_scene_model, truth[key], ref if ref is not None else np.zeros(3))
+                    row["true_rot_err_deg"], row["true_trans_err_mm"] = rot, trans if ref is not None else np.nan
+            else:
+                previous = None
+            out.append((pos, row))
+            if progress:
+                with progress_lock:
+                    progress(1)
+        return out
+
+    done = dict(p_row for rows in map_frames(chain, list(by_bone), workers=n_threads) for p_row in rows)
+    return pd.DataFrame([done[pos] for pos in ordered.index])
 
 
 def overlay_model(rgb: np.ndarray, mesh, T_cam_model: np.ndarray, intr: Intrinsics, colour=(0, 255, 0),
