@@ -61,6 +61,8 @@ def test_a_boxed_result_is_the_crop_in_the_box_and_background_outside():
     assert fp.class_mask()[2, 5] == 1 and fp.class_mask()[3, 6] == 2 and fp.class_mask()[0, 0] == 0
     mask = class_mask(out)
     assert fp.class_confidence(mask) == class_confidence(out, mask) == {1: np.float32(0.7), 2: 1.0}
+    with pytest.raises(ValueError, match="background"):
+        fp.class_confidence(mask, classes=(0, 1))
     whole = FrameProbabilities(out, None, (10, 20))
     assert whole.full() is out and np.array_equal(whole.class_mask(), mask)
 

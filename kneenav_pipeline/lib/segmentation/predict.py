@@ -53,7 +53,8 @@ class FrameProbabilities:
     def class_confidence(self, mask: np.ndarray, classes=(1, 2)) -> dict[int, float]:
         """:func:`class_confidence` of the whole frame's probabilities, for classes other than
         background (whose pixels all lie in the box)."""
-        assert 0 not in classes, "background's confidence needs the whole frame"
+        if 0 in classes:
+            raise ValueError("background's confidence needs the whole frame: use class_confidence(fp.full(), mask)")
         return class_confidence(self.prob, mask[self._slices()], classes)
 
 
