@@ -6,6 +6,7 @@ its pose and falls back to the global search when the refinement fails the succe
 
 from __future__ import annotations
 
+import threading
 from dataclasses import replace
 from pathlib import Path
 
@@ -64,8 +65,6 @@ class FrameDepths:
     order, so at most a few frames are held. ``needed``: {frame_index: how many reads}."""
 
     def __init__(self, depth_of, needed: dict[int, int]):
-        import threading
-
         self._depth_of, self._left = depth_of, dict(needed)
         self._lock = threading.Lock()
         self._slots: dict[int, dict] = {}
@@ -79,8 +78,6 @@ class FrameDepths:
     def get(self, k: int):
         """Frame ``k``'s ``depth_of(k)``: computed by the first reader, the others wait for it;
         its error is raised to every reader."""
-        import threading
-
         with self._lock:
             slot = self._slots.get(k)
             first = slot is None
@@ -121,8 +118,6 @@ def register_session(clouds_dir: Path, clouds, meshes: dict, params: Registratio
     :func:`..frame_pool.frame_workers`), which gives the rows the serial loop gives: ICP's numpy and
     Open3D's ray casts release the GIL for much of a registration. ``seconds`` is each
     registration's own wall time, so with several threads it includes waiting for a core."""
-    import threading
-
     import pandas as pd
 
     from ..frame_pool import frame_workers, map_frames

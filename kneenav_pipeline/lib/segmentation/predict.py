@@ -119,24 +119,28 @@ def predict_boxed(model, images: list[np.ndarray], input_size: tuple[int, int], 
                 zip(probabilities_at_input(model, images, input_size, dev, batch_size), hw)]
     h, w = input_size
     given = boxes if boxes is not None else [None] * len(images)
-    whole = [k for k in range(len(images)) if given[k] is None]
+
+    def frame_box(k: int) -> tuple[int, int, int, int]:
+        return 0, 0, hw[k][1], hw[k][0]
+
+    # the whole-frame pass, for the frames whose box is not given (or is the whole frame: then
+    # the frame is kept as it is)
+    whole = [k for k in range(len(images)) if given[k] is None or given[k] == frame_box(k)]
     low = dict(zip(whole, network_probabilities(model, [images[k] for k in whole], input_size, dev, batch_size)))
     # the box from the background plane alone (all probability_box reads)
-    box = {k: given[k] if k not in low else probability_box(resized_planes(low[k][:1], hw[k]), w / h, roi)
+    box = {k: given[k] if given[k] is not None else probability_box(resized_planes(low[k][:1], hw[k]), w / h, roi)
            for k in range(len(images))}
     out: list[FrameProbabilities | None] = [None] * len(images)
     for n in range(roi.passes):
         if n:
             box = {k: probability_box(out[k].full(), w / h, roi) for k in range(len(images))}
-        todo = [k for k in range(len(images)) if box[k] is not None and box[k] != (0, 0, hw[k][1], hw[k][0])]
+        todo = [k for k in range(len(images)) if box[k] is not None and box[k] != frame_box(k)]
         crops = [images[k][box[k][1]:box[k][3], box[k][0]:box[k][2]] for k in todo]
         for k, fine in zip(todo, network_probabilities(model, crops, input_size, dev, batch_size)):
             x0, y0, x1, y1 = box[k]
             out[k] = FrameProbabilities(resized_planes(fine, (y1 - y0, x1 - x0)), box[k], hw[k])
-        for k in set(range(len(images))) - set(todo):
-            if out[k] is None:      # no bones found (or a box of the whole frame): the frame as it is
-                if k not in low:
-                    low[k] = network_probabilities(model, [images[k]], input_size, dev, 1)[0]
+        for k in range(len(images)):
+            if out[k] is None:      # first pass only: no bones found, or a box of the whole frame
                 out[k] = FrameProbabilities(resized_planes(low[k], hw[k]), None, hw[k])
     return out
 
