@@ -7,8 +7,9 @@ sessions of the demo's test subject are then simulated at 1, 2 and 4 s (10, 20, 
 
 Timed: every per-session asset (ingest through the session report) of each test session, as one
 Dagster run in a fresh process, with the multiprocess executor (each step its own process, as the
-UI and the daemon run them: forked from a preloaded forkserver with the per-step thread budget,
-the same without the budget, and Dagster's default spawn) and, as the baseline, the in-process
+UI and the daemon run them: forked from a preloaded forkserver with the per-step thread budget
+that follows the running steps, the same with the budget fixed at the fork, the same without a
+budget, and Dagster's default spawn) and, as the baseline, the in-process
 executor (what ``kneenav materialize`` uses); repeats alternate the order. Per run: wall time, and the peak of the
 summed RSS of the whole process tree (polled every 0.1 s). Per step (multiprocess runs): its time
 from the run's events and its own peak RSS (``process_peak_rss_mb`` of its materialization).
@@ -39,6 +40,7 @@ RESULTS = REPO / "benchmarks" / "RESULTS.md"
 SIZES_S = (1.0, 2.0, 4.0)
 MULTIPROCESS_SPAWN = "multiprocess (spawn, Dagster's default)"
 MULTIPROCESS_NO_BUDGET = "multiprocess (forkserver, no thread budget)"
+MULTIPROCESS_FIXED = "multiprocess (forkserver, fixed thread budget)"
 FULL_FRAMES = 6000                      # 10 min at 10 fps
 FULL_PIXELS = 1920 * 1080
 # steps whose work is per full-resolution pixel (decode, PNG writes, inpainting, point clouds);
@@ -198,8 +200,12 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
             instance.add_dynamic_partitions("sessions", list(sessions))
         dagster = lambda s: [sys.executable, "-m", "dagster", "asset", "materialize", "-m",  # noqa: E731
                              "kneenav_pipeline.definitions", "--select", ",".join(assets), "--partition", s]
+        from kneenav_pipeline.defs.step_threads import step_threads
+
+        fixed = str(step_threads())            # cores // concurrent steps, set once at each fork
         commands = {   # executor: (command, its environment)
             "multiprocess": (dagster, {**env, "KNEENAV_START_METHOD": "forkserver"}),
+            MULTIPROCESS_FIXED: (dagster, {**env, "KNEENAV_START_METHOD": "forkserver", "KNEENAV_STEP_THREADS": fixed}),
             MULTIPROCESS_NO_BUDGET: (dagster, {**env, "KNEENAV_START_METHOD": "forkserver", "KNEENAV_STEP_THREADS": "0"}),
             MULTIPROCESS_SPAWN: (dagster, {**env, "KNEENAV_START_METHOD": "spawn"}),
             "in-process": (lambda s: [sys.executable, "-m", "kneenav_pipeline", "materialize", "--data", str(root),
@@ -262,17 +268,20 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
                       "peak RSS of all processes (MB), median (IQR)": med_iqr(g["tree_peak_rss_mb"], "{:.0f}")})
     lines += [pd.DataFrame(table).to_markdown(index=False), ""]
     med = runs.groupby(["executor", "frames"])["seconds"].median().unstack(0)
-    for mp in ("multiprocess", MULTIPROCESS_NO_BUDGET, MULTIPROCESS_SPAWN):
+    for mp in ("multiprocess", MULTIPROCESS_FIXED, MULTIPROCESS_NO_BUDGET, MULTIPROCESS_SPAWN):
         if {mp, "in-process"} <= set(med.columns):
             ratio = (med["in-process"] / med[mp]).round(2)
             lines += [f"Speed-up of the {mp} executor over in-process, by frames: "
                       + ", ".join(f"{f}: {r}x" for f, r in ratio.items()), ""]
     lines += ["The multiprocess executor runs each step in its own process: `multiprocess` forks them from "
-              "Dagster's `forkserver` with the pipeline's modules preloaded and each step's thread pools capped at "
-              "cores / concurrent steps (`defs/deployment.py: local_executor`, `defs/step_threads.py`; the default); "
-              "`no thread budget` is the same with `KNEENAV_STEP_THREADS=0` (every step sizes its pools to the whole "
-              "machine); `spawn` starts each step from a fresh interpreter that imports Dagster, torch and Open3D "
-              "again.", ""]
+              "Dagster's `forkserver` with the pipeline's modules preloaded, the garbage collector frozen on them, and "
+              "each step's thread pools sized to the cores // the steps running at that moment (a registry of the "
+              "step processes, read at each chunk of frames and each training epoch; `defs/deployment.py: "
+              "local_executor`, `defs/step_threads.py`, `lib/frame_pool.py`; the default); `fixed thread budget` "
+              "is the same with the budget fixed at each fork to cores // concurrent steps (`KNEENAV_STEP_THREADS`, "
+              "the default before 2026-12-25's dynamic budget); `no thread budget` with `KNEENAV_STEP_THREADS=0` "
+              "(every step sizes its pools to the whole machine); `spawn` starts each step from a fresh interpreter "
+              "that imports Dagster, torch and Open3D again.", ""]
     cohort_s = runs[runs.executor == "multiprocess"].groupby("frames")["seconds"].median()
     a, b = fit_line(cohort_s.index, cohort_s.values)
     lines += [f"Growth (multiprocess): {a:.1f} s per session + {b:.2f} s per frame (least squares over the sizes); "

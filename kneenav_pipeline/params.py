@@ -220,6 +220,9 @@ class HeatmapParams(StageParams):
     max_steps: int | None = Field(None, ge=1, description="at most this many optimizer steps (fewer epochs when "
                                                           "there are many training frames); None: the epochs")
     learning_rate: float = Field(1e-3, gt=0)
+    lr_schedule: Literal["constant", "cosine"] = Field(
+        "constant", description="the learning rate over the training: constant, or falling from learning_rate to 0 "
+                                "along a half cosine over the optimizer steps")
     dropout: float = Field(0.3, ge=0, lt=1)
     decoder_filters: Literal[16, 32] = 32
     input_size: list[int] = Field(default=[256, 320], min_length=2, max_length=2,

@@ -71,9 +71,16 @@ def cluster_executor():
 
 
 # what every step process imports: loaded once by the forkserver, then forked per step; the thread
-# budget first, before the libraries that size their pools when they load
+# budget first, before the libraries that size their pools when they load. Then the instance's
+# sqlite storage (with SQLAlchemy and Alembic: about 0.7 s that every step process imported again
+# to open the instance, measured by cProfile in the step processes of a demo run), the readers
+# the IO manager and the recording use, and the stages' modules that the asset bodies import
 PRELOAD_MODULES = ("kneenav_pipeline.defs.step_threads", "kneenav_pipeline.definitions", "torch", "open3d", "cv2",
-                   "pandas", "pyarrow.parquet", "scipy.spatial", "trimesh")
+                   "pandas", "pyarrow.parquet", "pyarrow.dataset", "scipy.spatial", "trimesh",
+                   "dagster._core.storage.sqlite_storage", "upath", "fsspec", "rosbags.highlevel",
+                   "kneenav_pipeline.lib.recording", "kneenav_pipeline.lib.registration.pipeline",
+                   "kneenav_pipeline.lib.registration.session", "kneenav_pipeline.lib.segmentation.stages",
+                   "kneenav_pipeline.lib.landmarks.stages")
 
 
 def local_executor():

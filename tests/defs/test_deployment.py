@@ -166,3 +166,72 @@ def test_steps_forked_from_the_forkserver_get_the_thread_budget(monkeypatch, tmp
             assert (int(torch_threads), int(cv2_threads), omp) == (budget, budget, str(budget))
         parents.add(parent_threads)
     assert len(parents) == 1 and int(parents.pop()) >= 1           # the parent keeps its default, every time
+
+
+SHARED_STEPS = """
+import multiprocessing, os
+
+def step(queue, together, done):
+    import torch
+    from kneenav_pipeline.lib.frame_pool import sync_library_threads
+    together.wait()                          # both steps running
+    queue.put(("together", sync_library_threads(), torch.get_num_threads()))
+    done.wait()
+
+def alone(queue):
+    import gc, cv2, torch
+    from kneenav_pipeline.lib.frame_pool import sync_library_threads
+    queue.put(("alone", sync_library_threads(), torch.get_num_threads(), cv2.getNumThreads(),
+               os.environ.get("KNEENAV_STEP_REGISTRY", "none"), gc.get_freeze_count() > 100000))
+
+if __name__ == "__main__":
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["kneenav_pipeline.defs.step_threads", "torch", "cv2"])
+    queue, together, done = ctx.Queue(), ctx.Barrier(2), ctx.Event()
+    steps = [ctx.Process(target=step, args=(queue, together, done)) for _ in range(2)]
+    for p in steps:
+        p.start()
+    print(*queue.get(timeout=120), *queue.get(timeout=120))
+    done.set()
+    for p in steps:
+        p.join()
+    last = ctx.Process(target=alone, args=(queue,))
+    last.start()
+    print(*queue.get(timeout=120))
+    last.join()
+"""
+
+
+def test_the_step_budget_follows_the_steps_running_beside(tmp_path):
+    """Under the forkserver each step process is entered in the step registry as it forks: two
+    steps running together share the cores, a step running alone gets them all (torch and OpenCV
+    sized to it when the step's frame pool or training asks); the registry goes with the
+    forkserver; a fixed $KNEENAV_STEP_THREADS keeps no registry. Either way a step starts with
+    the preloaded modules' objects frozen out of the garbage collector's walks."""
+    import os
+    import time
+
+    script = tmp_path / "shared_steps.py"
+    script.write_text(SHARED_STEPS)
+    cores = os.cpu_count() or 1
+    run_env = {k: v for k, v in os.environ.items() if k not in
+               ("KNEENAV_STEP_THREADS", "OMP_NUM_THREADS", "DAGSTER_MULTIPROCESS_EXECUTOR_MAX_CONCURRENT",
+                "KNEENAV_STEP_REGISTRY")}
+
+    def steps(env):
+        return subprocess.run([sys.executable, str(script)], env={**run_env, **env}, capture_output=True, text=True,
+                              timeout=300, check=True).stdout.splitlines()
+
+    out = steps({})
+    shared = max(1, cores // 2)
+    assert out[0].split() == ["together", str(shared), str(shared), "together", str(shared), str(shared)]
+    word, budget, torch_threads, cv2_threads, registry, frozen = out[1].split()
+    assert (word, int(budget), int(torch_threads), int(cv2_threads), frozen) == ("alone", cores, cores, cores, "True")
+    for _ in range(100):                   # the forkserver exits once it sees its parent gone
+        if not os.path.exists(registry):
+            break
+        time.sleep(0.1)
+    assert registry != "none" and not os.path.exists(registry)
+    fixed = steps({"KNEENAV_STEP_THREADS": "1"})
+    assert fixed[0].split() == ["together", "1", "1", "together", "1", "1"]
+    assert fixed[1].split() == ["alone", "1", "1", "1", "none", "True"]

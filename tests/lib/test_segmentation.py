@@ -281,3 +281,26 @@ def test_epochs_for_steps_by_hand():
     assert epochs_for_steps(60, 10, 4, max_steps=30) == 10        # floor(30 / 3)
     assert epochs_for_steps(60, 10, 4, max_steps=2) == 1          # at least one epoch
     assert epochs_for_steps(5, 10, 4, max_steps=300) == 5
+
+
+def test_the_cosine_schedule_by_hand_and_in_a_training(tmp_path):
+    """``lr_schedule``: constant keeps the rate; cosine starts at it, is half of it halfway and
+    falls toward 0 (0.5 lr (1 + cos(pi k / n))); in a training the first step is the same, the
+    later ones are not."""
+    from dataclasses import replace
+
+    from kneenav_pipeline.lib.segmentation.train import learning_rate_at
+
+    const, cos = TrainConfig(learning_rate=1e-3), TrainConfig(learning_rate=1e-3, lr_schedule="cosine")
+    assert [learning_rate_at(const, k, 10) for k in (0, 5, 9)] == [1e-3, 1e-3, 1e-3]
+    assert learning_rate_at(cos, 0, 10) == pytest.approx(1e-3)
+    assert learning_rate_at(cos, 5, 10) == pytest.approx(5e-4)
+    assert learning_rate_at(cos, 9, 10) == pytest.approx(0.5e-3 * (1 + np.cos(0.9 * np.pi)))    # 2.45e-5
+    with pytest.raises(InputError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
+    samples = _toy_samples(tmp_path)
+    cfg = TrainConfig(epochs=4, learning_rate=1e-3, input_size=(64, 96), batch_size=4, seed=3, augment=False)
+    flat = train_model(samples, cfg, log=lambda m: None)
+    falling = train_model(samples, replace(cfg, lr_schedule="cosine"), log=lambda m: None)
+    assert falling.history[0]["loss"] == pytest.approx(flat.history[0]["loss"], rel=1e-6)   # one step an epoch
+    assert falling.history[-1]["loss"] != pytest.approx(flat.history[-1]["loss"], rel=1e-4)

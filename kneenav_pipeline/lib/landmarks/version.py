@@ -66,7 +66,7 @@ def train_landmark_version(layout: DataLayout, subject_of: dict[str, str], p, *,
     models_dir = Path(models_dir or layout.model_dir("landmarks"))
     if method == "heatmap":
         h = p.heatmap
-        cfg = TrainConfig(epochs=h.epochs, learning_rate=h.learning_rate, dropout=h.dropout,
+        cfg = TrainConfig(epochs=h.epochs, learning_rate=h.learning_rate, lr_schedule=h.lr_schedule, dropout=h.dropout,
                           decoder_filters=h.decoder_filters, input_size=tuple(h.input_size), head="heatmap",
                           roi_share=h.roi_share, roi_margin=h.roi_margin, heatmap_sigma_px=h.sigma_px,
                           upright=h.upright, presence_maps=h.presence_maps,

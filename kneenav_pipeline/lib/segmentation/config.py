@@ -14,6 +14,8 @@ from ..errors import InputError
 class TrainConfig:
     epochs: int = 4
     learning_rate: float = 1e-4
+    lr_schedule: str = "constant"                # "constant" | "cosine": the rate falls from learning_rate to 0
+                                                 # along a half cosine over the training's optimizer steps
     dropout: float = 0.0
     freeze_encoder: bool = False
     frozen_blocks: int = 0                       # encoder blocks conv1 ... conv<k> kept at their starting weights
@@ -43,6 +45,8 @@ class TrainConfig:
             raise InputError(f"head must be softmax, sigmoid or heatmap, got {self.head!r}")
         if self.class_weights not in ("none", "inverse_sqrt"):
             raise InputError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise InputError(f"lr_schedule must be constant or cosine, got {self.lr_schedule!r}")
         if self.precision not in ("auto", "fp32", "bf16"):
             raise InputError(f"precision must be auto, fp32 or bf16, got {self.precision!r}")
         if not 0 <= self.frozen_blocks <= 5:

@@ -156,6 +156,15 @@ def epochs_for_steps(epochs: int, samples: int, batch_size: int, *, min_steps: i
     return epochs if max_steps is None else max(1, min(epochs, max_steps // per_epoch))
 
 
+def learning_rate_at(cfg: TrainConfig, step: int, steps: int) -> float:
+    """The learning rate of optimizer step ``step`` (0-based) of a training's ``steps``:
+    ``cfg.learning_rate`` throughout (``lr_schedule`` constant), or along a half cosine,
+    ``0.5 lr (1 + cos(pi step / steps))``: lr at the first step, lr / 2 halfway, near 0 at the last."""
+    if cfg.lr_schedule == "constant":
+        return cfg.learning_rate
+    return float(0.5 * cfg.learning_rate * (1.0 + np.cos(np.pi * step / max(steps, 1))))
+
+
 def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | None = None,
                 vgg11_weights: str | None = None, init_weights: str | None = None, device: str = "auto",
                 log=print) -> TrainResult:
@@ -182,6 +191,7 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
         model = model.to(memory_format=torch.channels_last)
     log(f"training in {precision}")
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate)
+    from ..frame_pool import sync_library_threads
     from .dataset import TrainingDataset
 
     ds = TrainingDataset(train, cfg, augment=cfg.augment)
@@ -189,13 +199,18 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
     loader = torch.utils.data.DataLoader(ds, batch_size=min(cfg.batch_size, len(ds)), shuffle=True,
                                          generator=gen, num_workers=0, drop_last=False)
     result = TrainResult(model)
+    steps, step_index = cfg.epochs * len(loader), 0
     t_start = time.perf_counter()
     for epoch in range(cfg.epochs):
+        sync_library_threads()        # under the multiprocess executor: the cores the running steps leave
         model.train()
         t0, losses = time.perf_counter(), []
         for step, (x, y) in enumerate(loader):
             x, y = x.to(dev), y.to(dev)
             opt.zero_grad(set_to_none=True)
+            for group in opt.param_groups:
+                group["lr"] = learning_rate_at(cfg, step_index, steps)
+            step_index += 1
             if precision == "bf16":
                 x = x.contiguous(memory_format=torch.channels_last)
             with (torch.autocast(torch.device(dev).type, dtype=torch.bfloat16) if precision == "bf16"
