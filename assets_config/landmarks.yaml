@@ -7,6 +7,11 @@ heatmap:
   epochs: 30
   max_steps: null        # at most this many optimizer steps (epochs cut to fit); null: every epoch
   learning_rate: 1.0e-3
+  # constant | cosine (falling to 0 over the steps). On a demo root (2026-12-25, train s01+s02, unseen s03 at
+  # 640x360, seed 0, DL median px of the femur's distal condyles / knee centre / Whiteside's line; the tibia's
+  # four missed in most runs): 60 constant 12.0 / 12.0 / 3.2 / 14.5; 60 cosine 14.3 / 24.1 / 3.0 / missed;
+  # 40 cosine 22.9 / 28.3 / 3.4 / missed; 40 constant 15.5 / 17.8 / 3.5 / 14.2 (/tmp/lm/probe.py)
+  lr_schedule: constant
   dropout: 0.3
   decoder_filters: 32
   input_size: [256, 320]

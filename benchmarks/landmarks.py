@@ -282,6 +282,21 @@ def full_size_test_root(root: Path, seconds: float, preset: str, progress):
     return added, note
 
 
+def warm_up_training() -> float:
+    """Load, before either method is timed, what the first training of a process loads once
+    (albumentations, the training modules, torch's optimizer, whose first instance imports
+    ``torch._dynamo``: about 2 s), so that the method timed first does not pay it alone;
+    returns its seconds."""
+    t0 = time.perf_counter()
+    import albumentations  # noqa: F401
+    import torch
+
+    from kneenav_pipeline.lib.segmentation import dataset, train  # noqa: F401
+
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+    return time.perf_counter() - t0
+
+
 def _trained_tables(layout, train, p, method: str, sessions, inputs, folder: Path):
     """(the trained version, its prediction tables on ``sessions``, routes renamed by ``method``)."""
     from kneenav_pipeline.lib.landmarks.models import load_landmark_models, reading_options
@@ -322,6 +337,7 @@ def _report(layout, sessions, train, preset, command: str, test_note: str, t0: f
                   ("recording", "frames", "inpainted_frames", "landmark_labels", "bone_registrations", "bone_masks")}
               for s in sessions}
     tables, timing, curve = [], [], {}
+    warm_s = warm_up_training()
     with tempfile.TemporaryDirectory(prefix="bench_landmarks_") as tmp:
         for method in METHODS:
             progress(f"training {method} on {sorted(train)}")
@@ -367,7 +383,8 @@ def _report(layout, sessions, train, preset, command: str, test_note: str, t0: f
               "Share of the test frames in which each landmark lies on visible bone (the simulator's reference; "
               "the camera path of `sim/camera_path.py`):", "",
               visibility.to_markdown(index=False), "",
-              "Training, both methods on the same frames in this run:", "",
+              f"Training, both methods on the same frames in this run (after {warm_s:.1f} s of one-time loads "
+              "that neither pays: `warm_up_training`):", "",
               pd.DataFrame(timing).to_markdown(index=False), ""]
     if len(curve) > 1:
         parts += ["The learned (heatmap) route by training set, on the same test frames (the networks trained in "
