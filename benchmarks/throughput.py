@@ -239,14 +239,17 @@ def run(seconds: float | None = None, repeats: int = 2, results: Path = RESULTS,
     # the measurements themselves, so the tables can be re-derived without re-running
     runs.to_csv(Path(results).parent / "throughput_runs.csv", index=False)
     steps.to_csv(Path(results).parent / "throughput_steps.csv", index=False)
-    return _write(runs, steps, repeats, results)
+    return write_section(runs, steps, repeats, results)
 
 
 def med_iqr(s, fmt="{:.1f}") -> str:
     return f"{fmt.format(s.median())} ({fmt.format(s.quantile(.25))}-{fmt.format(s.quantile(.75))})"
 
 
-def _write(runs, steps, repeats: int, results: Path) -> str:
+def write_section(runs, steps, repeats: int, results: Path) -> str:
+    """The throughput section of ``results`` from the measurements (``runs``: one row per run;
+    ``steps``: one per step of the default multiprocess runs), as written beside it in
+    throughput_runs.csv and throughput_steps.csv; returns the markdown."""
     import pandas as pd
 
     from kneenav_pipeline.config import load_stage_params
@@ -284,10 +287,14 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
               "that imports Dagster, torch and Open3D again.", ""]
     cohort_s = runs[runs.executor == "multiprocess"].groupby("frames")["seconds"].median()
     a, b = fit_line(cohort_s.index, cohort_s.values)
-    lines += [f"Growth (multiprocess): {a:.1f} s per session + {b:.2f} s per frame (least squares over the sizes); "
-              f"a cohort of N sessions of F frames takes about N x ({a:.0f} + {b:.2f} F) s here.", "",
-              "### Per step (multiprocess runs): time and the step process's own peak RSS", ""]
-    per = []
+    if b > 0:
+        lines += [f"Growth (multiprocess): {a:.1f} s per session + {b:.2f} s per frame (least squares over the sizes); "
+                  f"a cohort of N sessions of F frames takes about N x ({a:.0f} + {b:.2f} F) s here.", ""]
+    else:
+        lines += [f"Growth (multiprocess): the longer sessions ran faster than the shorter ones (a slope of {b:.2f} s "
+                  "a frame over the sizes), so no per-frame growth can be read from this run.", ""]
+    lines += ["### Per step (multiprocess runs): time and the step process's own peak RSS", ""]
+    per, falling = [], []
     for step, g in steps.groupby("step"):
         row = {"step": step}
         for frames, gg in g.groupby("frames"):
@@ -296,6 +303,8 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
             row[f"MB @ {frames} fr"] = f"{gg['rss_mb'].median():.0f}" if gg["rss_mb"].notna().any() else "-"
         sec = g.groupby("frames")["seconds"].median()
         sa, sb = fit_line(sec.index, sec.values)
+        if sb < 0 and step in (*PIXEL_BOUND, "propagated_labels", "bone_registrations"):
+            falling.append(step)
         sb = max(sb, 0.0)                   # a negative slope is noise: no growth with frames
         scale = pixel_ratio if step in PIXEL_BOUND else 1.0
         row["full-size session, h (extrapolated)"] = f"{(sa + sb * FULL_FRAMES * scale) / 3600:.2f}"
@@ -308,8 +317,13 @@ def _write(runs, steps, repeats: int, results: Path) -> str:
     lines += [pd.DataFrame(per).to_markdown(index=False), "",
               f"**A full-size session's per-session path, extrapolated: {total_h:.1f} h** on these {os.cpu_count()} "
               "cores (the sum of the steps; the multiprocess executor overlaps independent steps, so the run "
-              "itself can be shorter).", "",
-              f"Extrapolation: per step, time = a + b x frames fitted over the three sizes, at {FULL_FRAMES} frames; "
+              "itself can be shorter).", ""]
+    if falling:
+        lines += [f"**Not a sizing:** {len(falling)} of the steps that carry the per-frame cost ({', '.join(falling)}) "
+                  "took longer on the shorter sessions than on the longer ones in this run, so their slopes were cut "
+                  "to 0 and the extrapolation above leaves their per-frame cost out. `kneenav bench full-size` "
+                  "measures the full-size path directly.", ""]
+    lines += [f"Extrapolation: per step, time = a + b x frames fitted over the three sizes, at {FULL_FRAMES} frames; "
               f"steps that work on full-resolution pixels ({', '.join(PIXEL_BOUND)}) are scaled by the pixel ratio "
               f"{pixel_ratio:.1f} (1920x1080 / demo color). The networks run at their fixed input size, the "
               f"registration on subsampled clouds, so their per-frame cost does not scale with the color size. "

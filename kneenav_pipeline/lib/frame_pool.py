@@ -17,7 +17,9 @@ site (the calling thread's, for torch's OpenMP); :func:`map_frames` and each tra
 from __future__ import annotations
 
 import os
+import sys
 import threading
+import time
 from pathlib import Path
 from typing import Callable, Iterable, TypeVar
 
@@ -115,8 +117,6 @@ def frame_workers(cpu_count: int | None = None) -> int:
     cores = cpu_count or os.cpu_count() or 1
     registry = os.environ.get(REGISTRY_VARIABLE, "").strip()
     if registry:
-        import time
-
         return max(1, cores // STEP_COUNT.update(running_steps(registry), time.monotonic()))
     value = os.environ.get("OMP_NUM_THREADS", "").strip()
     if value.isdigit() and int(value) > 0:
@@ -129,8 +129,6 @@ def sync_library_threads() -> int:
     count is per thread) and OpenCV's to :func:`frame_workers` now; returns that budget. Without
     a registry nothing is changed (the in-process executor, tests, a user's own settings). Torch
     is not imported here: a step that has not loaded it has no pool to size."""
-    import sys
-
     threads = frame_workers()
     if not os.environ.get(REGISTRY_VARIABLE, "").strip():
         return threads
