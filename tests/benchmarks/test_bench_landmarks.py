@@ -3,7 +3,8 @@
 import numpy as np
 import pandas as pd
 
-from benchmarks.landmarks import error_model_rows, fusion_rows, learning_curve_rows, must_show_rows, upstream_partitioned
+from benchmarks.landmark_tables import error_model_rows, fusion_rows, learning_curve_rows, must_show_rows
+from benchmarks.landmarks import upstream_partitioned
 
 
 def _table():
