@@ -108,6 +108,11 @@ class StepCount:
 STEP_COUNT = StepCount()
 
 
+def step_registry() -> str:
+    """The step registry folder this process runs under (``$KNEENAV_STEP_REGISTRY``), "" for none."""
+    return os.environ.get(REGISTRY_VARIABLE, "").strip()
+
+
 def frame_workers(cpu_count: int | None = None) -> int:
     """Threads this step may use now: under a step registry (``$KNEENAV_STEP_REGISTRY``) the
     ``cpu_count`` cores (default the machine's) // the running steps (:class:`StepCount`: a
@@ -115,7 +120,7 @@ def frame_workers(cpu_count: int | None = None) -> int:
     step's fixed budget (``$OMP_NUM_THREADS``, which ``defs/step_threads`` sets in each step
     process of the multiprocess executor, or the user does); else every core."""
     cores = cpu_count or os.cpu_count() or 1
-    registry = os.environ.get(REGISTRY_VARIABLE, "").strip()
+    registry = step_registry()
     if registry:
         return max(1, cores // STEP_COUNT.update(running_steps(registry), time.monotonic()))
     value = os.environ.get("OMP_NUM_THREADS", "").strip()
@@ -130,7 +135,7 @@ def sync_library_threads() -> int:
     a registry nothing is changed (the in-process executor, tests, a user's own settings). Torch
     is not imported here: a step that has not loaded it has no pool to size."""
     threads = frame_workers()
-    if not os.environ.get(REGISTRY_VARIABLE, "").strip():
+    if not step_registry():
         return threads
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != threads:

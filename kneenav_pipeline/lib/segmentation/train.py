@@ -199,7 +199,7 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
     loader = torch.utils.data.DataLoader(ds, batch_size=min(cfg.batch_size, len(ds)), shuffle=True,
                                          generator=gen, num_workers=0, drop_last=False)
     result = TrainResult(model)
-    steps, step_index = cfg.epochs * len(loader), 0
+    steps = cfg.epochs * len(loader)
     t_start = time.perf_counter()
     for epoch in range(cfg.epochs):
         sync_library_threads()        # under the multiprocess executor: the cores the running steps leave
@@ -209,8 +209,7 @@ def train_model(train: list[Sample], cfg: TrainConfig, *, val: list[Sample] | No
             x, y = x.to(dev), y.to(dev)
             opt.zero_grad(set_to_none=True)
             for group in opt.param_groups:
-                group["lr"] = learning_rate_at(cfg, step_index, steps)
-            step_index += 1
+                group["lr"] = learning_rate_at(cfg, epoch * len(loader) + step, steps)
             if precision == "bf16":
                 x = x.contiguous(memory_format=torch.channels_last)
             with (torch.autocast(torch.device(dev).type, dtype=torch.bfloat16) if precision == "bf16"
